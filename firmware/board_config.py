@@ -16,6 +16,8 @@ from dataclasses import dataclass
 
 from firmware.design_model import check_positive
 
+STANDARD_GRAVITY = 9.80665  # the "g" of an accelerometer datasheet
+
 
 @dataclass(frozen=True)
 class ImuScale:
@@ -56,7 +58,7 @@ class EncoderScale:
     to the body (φ − θ), not relative to the ground.
     """
 
-    counts_per_rev: int = 4096
+    counts_per_rev: int = 16384  # a 14-bit magnetic encoder (AS5047 class)
 
     def __post_init__(self) -> None:
         check_positive("EncoderScale", counts_per_rev=self.counts_per_rev)

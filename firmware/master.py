@@ -1,0 +1,206 @@
+"""The master board's control period: ADC samples in, wheel torques out (Figure 5).
+
+One call of `MasterController.step` is one control period of the master dsPIC:
+
+1. IMU counts → gyro rate and accelerometer tilt, the latter compensated with the forward
+   acceleration the wheel odometry shows (the accelerometer feels the vehicle's own
+   acceleration, not only gravity) → pitch Kalman filter → θ̂, θ̇̂.
+2. Wheel angles from the wheel drivers → eq. (6) → yaw Kalman filter → δ̂, δ̇̂.
+3. Handlebar potentiometer → filtered → the rider's turn demand δ̇_ref, integrated to δ_ref.
+   The paper says the potentiometer "measures the yaw angle"; a potentiometer on the
+   handlebar cannot measure the vehicle's heading, so it is read as the turn demand and δ
+   itself comes from the wheels (eq. 6).
+4. Adaptive backstepping → C_θa (eq. 52); yaw PD → C_δ (eq. 34).
+5. Decoupling and per-wheel saturation (Figure 4) → C_L, C_R.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from enum import IntEnum
+
+from firmware.backstepping import (
+    PAPER_GAINS,
+    AdaptiveBackstepping,
+    BacksteppingGains,
+    RobustOptions,
+    gains_for_rate,
+)
+from firmware.board_config import STANDARD_GRAVITY, BoardConfig
+from firmware.design_model import PendulumParams, check_positive
+from firmware.mixer import decouple
+from firmware.pitch_filter import PitchFilter, PitchFilterParams, accel_tilt
+from firmware.samples import ImuSample, WheelStatus
+from firmware.yaw_filter import HandlebarFilter, YawFilter
+from firmware.yaw_pd import YawPD, YawPDParams
+
+CONTROLLER_KINDS = ("paper", "robust")
+
+
+class MasterState(IntEnum):
+    BALANCING = 2
+    FAULT = 3
+
+
+@dataclass(frozen=True)
+class MasterConfig:
+    """What the master firmware is built with. `design` is the nominal vehicle: the true
+    rider's mass and height are unknown to the controller (that is what ĝ, τ̂ adapt to)."""
+
+    controller: str = "robust"
+    rate_hz: float = 200.0
+    delay_periods: int = 1  # bus delay the gains are chosen for (robust only)
+    torque_limit_nm: float = 80.0  # per wheel
+    design: PendulumParams = field(default_factory=PendulumParams)
+    board: BoardConfig = field(default_factory=BoardConfig)
+    pitch_filter: PitchFilterParams = field(default_factory=PitchFilterParams)
+    yaw_pd: YawPDParams = field(default_factory=YawPDParams)
+    gains: BacksteppingGains | None = None  # None: the paper's, or the rate rule for robust
+    robust: RobustOptions | None = None
+    tilt_cutoff_rad: float = math.radians(45.0)
+    odometry_accel_tau_s: float = 0.05  # low-pass on d/dt of the wheel speed
+    max_yaw_error_rad: float = 0.35  # δ_ref is held within this of δ̂ (no wind-up)
+
+    def __post_init__(self) -> None:
+        if self.controller not in CONTROLLER_KINDS:
+            raise ValueError(
+                f"controller must be one of {', '.join(CONTROLLER_KINDS)}, got {self.controller!r}"
+            )
+        check_positive(
+            "controller",
+            rate_hz=self.rate_hz,
+            torque_limit_nm=self.torque_limit_nm,
+            tilt_cutoff_rad=self.tilt_cutoff_rad,
+            odometry_accel_tau_s=self.odometry_accel_tau_s,
+            max_yaw_error_rad=self.max_yaw_error_rad,
+        )
+        if not isinstance(self.delay_periods, int) or self.delay_periods < 0:
+            raise ValueError(
+                f"controller.delay_periods must be a whole number >= 0, got {self.delay_periods!r}"
+            )
+
+    @property
+    def dt(self) -> float:
+        return 1.0 / self.rate_hz
+
+    def balance_gains(self) -> BacksteppingGains:
+        if self.gains is not None:
+            return self.gains
+        if self.controller == "paper":
+            return PAPER_GAINS
+        return gains_for_rate(self.rate_hz, self.delay_periods)
+
+
+@dataclass(frozen=True)
+class MasterOutput:
+    torque_left_nm: float
+    torque_right_nm: float
+    saturated: bool
+    state: MasterState
+    theta: float  # θ̂
+    theta_dot: float  # θ̇̂
+    delta: float  # δ̂
+    delta_dot: float  # δ̇̂
+    delta_ref: float
+    delta_dot_ref: float
+    C_theta: float
+    C_delta: float
+    ghat: float
+    tauhat: float
+
+
+class MasterController:
+    def __init__(self, config: MasterConfig) -> None:
+        self.config = config
+        dt = config.dt
+        self.pitch_filter = PitchFilter(config.pitch_filter, dt)
+        self.yaw_filter = YawFilter(dt)
+        self.handlebar_filter = HandlebarFilter(dt)
+        self.balance = AdaptiveBackstepping(
+            config.design,
+            config.balance_gains(),
+            dt,
+            variant=config.controller,
+            robust=config.robust,
+        )
+        self.yaw_pd = YawPD(config.design, config.yaw_pd)
+        self.state = MasterState.BALANCING
+        self._started = False
+        self._speed_prev = 0.0
+        self._accel = 0.0
+        self._delta_ref = 0.0
+        self._saturated = False
+
+    def _gyro_rad_s(self, counts: int) -> float:
+        return math.radians(counts / self.config.board.imu.gyro_lsb_per_dps)
+
+    def _accel_mps2(self, counts: int) -> float:
+        return counts / self.config.board.imu.accel_lsb_per_g * STANDARD_GRAVITY
+
+    def step(
+        self, imu: ImuSample, pot_counts: int, left: WheelStatus, right: WheelStatus
+    ) -> MasterOutput:
+        cfg = self.config
+        dt = cfg.dt
+        R, D = cfg.design.R, cfg.design.D
+
+        # Axle speed over ground: the encoders see the wheel against the platform, so add
+        # the platform's own pitch rate back (φ̇ = ω_rel + θ̇).
+        gyro_pitch = self._gyro_rad_s(imu.gyro_y)
+        speed = R * (0.5 * (left.speed_rad_s + right.speed_rad_s) + self.pitch_filter.rate)
+        if self._started:
+            a = (speed - self._speed_prev) / dt
+            self._accel += (a - self._accel) * dt / (cfg.odometry_accel_tau_s + dt)
+        self._speed_prev = speed
+
+        f_x, f_z = self._accel_mps2(imu.accel_x), self._accel_mps2(imu.accel_z)
+        tilt_acc = accel_tilt(f_x, f_z, self._accel)
+        if not self._started:
+            # Start the filter from the accelerometer rather than from zero: the scooter may
+            # be switched on tilted.
+            self.pitch_filter.reset(tilt_acc)
+            self._started = True
+        theta, theta_dot = self.pitch_filter.update(gyro_pitch, tilt_acc)
+
+        # Eq. (6) with x = R·(φ_rel + θ): the θ terms cancel in the difference.
+        delta, delta_dot = self.yaw_filter.update(R * left.angle_rad, R * right.angle_rad, D)
+
+        pot = cfg.board.pot
+        handlebar = self.handlebar_filter.update((pot_counts - pot.centre_count) / pot.counts_per_rad)
+        delta_dot_ref = cfg.board.turn.yaw_rate_per_rad * handlebar
+        self._delta_ref += delta_dot_ref * dt
+        err = self._delta_ref - delta
+        if abs(err) > cfg.max_yaw_error_rad:
+            self._delta_ref = delta + math.copysign(cfg.max_yaw_error_rad, err)
+
+        if abs(theta) > cfg.tilt_cutoff_rad:
+            self.state = MasterState.FAULT
+        if self.state is MasterState.FAULT:
+            C_theta = C_delta = 0.0
+        else:
+            C_theta = self.balance.step(theta, theta_dot, self._saturated)
+            C_delta = self.yaw_pd.step(self._delta_ref, delta_dot_ref, delta, delta_dot)
+            if cfg.controller == "robust":
+                # Balance first: give the turn only the torque the wheels have left, so a
+                # hard turn can never starve the balance loop (Figure 4 saturates blindly).
+                room = max(0.0, 2.0 * cfg.torque_limit_nm - abs(C_theta))
+                C_delta = max(-room, min(room, C_delta))
+        wheels = decouple(C_theta, C_delta, cfg.torque_limit_nm)
+        self._saturated = wheels.saturated
+        return MasterOutput(
+            torque_left_nm=wheels.left_nm,
+            torque_right_nm=wheels.right_nm,
+            saturated=wheels.saturated,
+            state=self.state,
+            theta=theta,
+            theta_dot=theta_dot,
+            delta=delta,
+            delta_dot=delta_dot,
+            delta_ref=self._delta_ref,
+            delta_dot_ref=delta_dot_ref,
+            C_theta=C_theta,
+            C_delta=C_delta,
+            ghat=self.balance.ghat,
+            tauhat=self.balance.tauhat,
+        )

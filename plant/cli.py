@@ -1,0 +1,318 @@
+"""The `escooter` command.
+
+    escooter sim [--scenario NAME|FILE.toml] [--model paper|rigorous]
+                 [--controller paper|robust] [--duration S] [--seed N] [--out DIR] [--json]
+
+Each subcommand is an `_add_<name>(subparsers)` that registers its arguments and sets
+`func` to the function that runs it, `(args) -> int`. Bad input ends with status 2 and one
+line `escooter: error: ...` on stderr, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import re
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, TextIO
+
+from plant.scenario import (
+    BUILTIN_NAMES,
+    CONTROLLER_KINDS,
+    MODELS,
+    Scenario,
+    ScenarioError,
+    load,
+    with_overrides,
+)
+from plant.trajectory import Trajectory
+
+PROG = "escooter"
+EXIT_OK = 0
+EXIT_FAILURE = 1  # the tool could not do its job (e.g. the simulator is missing)
+EXIT_USAGE = 2  # the input was wrong: same status as argparse's own usage errors
+
+Progress = Callable[[float], None]
+
+
+class CliError(Exception):
+    """A failure to report as one line; `status` is the exit status."""
+
+    def __init__(self, message: str, status: int = EXIT_USAGE) -> None:
+        super().__init__(message)
+        self.status = status
+
+
+# --- logging: one line per record, each message once ----------------------------------------
+
+
+class _OneLineFormatter(logging.Formatter):
+    def format(self, record: logging.LogRecord) -> str:
+        text = " ".join(record.getMessage().split())  # whatever it contains, one line
+        return f"{PROG}: {record.levelname.lower()}: {text}"
+
+
+class _Once(logging.Filter):
+    """Drops repeats: the same warning may be logged each time an object is rebuilt (a
+    VehicleParams copy warns about a heavy rider again) but the user needs it once."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._seen: set[tuple[str, str]] = set()
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        key = (record.name, record.getMessage())
+        if key in self._seen:
+            return False
+        self._seen.add(key)
+        return True
+
+
+class _StderrHandler(logging.Handler):
+    """Writes to whatever sys.stderr is at the time (it may be replaced, e.g. by tests)."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            sys.stderr.write(self.format(record) + "\n")
+        except Exception:  # logging must never crash the run
+            self.handleError(record)
+
+
+def _install_logging(verbose: bool) -> Callable[[], None]:
+    """Attach the handler to the root logger; returns the function that removes it again,
+    so repeated in-process calls of main() do not stack handlers."""
+    root = logging.getLogger()
+    handler = _StderrHandler(level=logging.INFO if verbose else logging.WARNING)
+    handler.setFormatter(_OneLineFormatter())
+    handler.addFilter(_Once())
+    old_level = root.level
+    root.addHandler(handler)
+    if verbose:
+        root.setLevel(logging.INFO)
+
+    def remove() -> None:
+        root.removeHandler(handler)
+        root.setLevel(old_level)
+
+    return remove
+
+
+# --- progress -------------------------------------------------------------------------------
+
+
+class _ProgressLine:
+    """`t = 3.2 / 35.0 s` on one rewritten stderr line, only on a terminal and only once
+    the run has taken a second of wall time (short runs stay quiet)."""
+
+    def __init__(self, stream: TextIO, duration_s: float, after_s: float = 1.0) -> None:
+        self._stream = stream
+        self._duration_s = duration_s
+        self._start: float | None = None  # the first report, not construction: imports and
+        # set-up before the first step do not count towards "long"
+        self._after_s = after_s
+        self._last_draw = 0.0
+        self._drawn = False
+
+    def __call__(self, t: float) -> None:
+        now = time.monotonic()
+        if self._start is None:
+            self._start = now
+        if now - self._start < self._after_s or now - self._last_draw < 0.1:
+            return
+        self._last_draw = now
+        self._drawn = True
+        pct = 100.0 * t / self._duration_s
+        self._stream.write(f"\r{PROG}: simulating t = {t:6.2f} / {self._duration_s:.2f} s ")
+        self._stream.write(f"({pct:3.0f} %)")
+        self._stream.flush()
+
+    def close(self) -> None:
+        if self._drawn:
+            self._stream.write("\r\033[K")
+            self._stream.flush()
+
+
+# --- sim ------------------------------------------------------------------------------------
+
+
+def _add_sim(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "sim",
+        help="run a scenario in-process and write its trajectory, metrics and figures",
+        description=(
+            "Run a scenario (a built-in or a TOML file) through the plant and the boards, "
+            "print a summary, and write trajectory.csv, metrics.json and PNG figures."
+        ),
+    )
+    p.add_argument(
+        "--scenario",
+        default="push",
+        metavar="NAME|FILE.toml",
+        help=f"a built-in ({', '.join(BUILTIN_NAMES)}) or a scenario file (default: push)",
+    )
+    p.add_argument("--model", choices=MODELS, help="plant model (default: the scenario's)")
+    p.add_argument(
+        "--controller", choices=CONTROLLER_KINDS, help="balance law (default: the scenario's)"
+    )
+    p.add_argument("--duration", type=float, metavar="S", help="simulated seconds")
+    p.add_argument("--seed", type=int, metavar="N", help="noise seed")
+    p.add_argument(
+        "--out", type=Path, metavar="DIR", help="output directory (default: out/<scenario>)"
+    )
+    p.add_argument("--json", action="store_true", help="print only the metrics, as JSON, on stdout")
+    p.set_defaults(func=_cmd_sim)
+
+
+def _safe_dir_name(name: str) -> str:
+    # Scenario names come from files too: keep the default output path one plain directory.
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("._") or "scenario"
+
+
+def _run_scenario(scenario: Scenario, progress: Progress | None) -> Trajectory:
+    """The simulator, imported only when a run is asked for (tests replace plant.sim)."""
+    try:
+        from plant.sim import run_scenario
+    except ModuleNotFoundError as e:
+        if e.name != "plant.sim":
+            raise
+        raise CliError(
+            "the simulator (plant/sim.py) is not installed in this checkout", EXIT_FAILURE
+        ) from e
+    return run_scenario(scenario, progress=progress)
+
+
+def _fmt(value: float | None, spec: str, unit: str = "") -> str:
+    if value is None:
+        return "n/a"
+    return f"{value:{spec}}{unit}"
+
+
+def _summary(m: dict[str, Any], files: list[Path], out_dir: Path) -> str:
+    if m["fell"]:
+        verdict = "FELL" + (" (the run ended early)" if m["ended_early"] else "")
+    elif m["settle_time_s"] is not None:
+        verdict = f"balanced; settled {m['settle_time_s']:.2f} s after the push"
+    elif m["settled"]:
+        verdict = "balanced; tilt ends within the band"
+    else:
+        verdict = "balanced but NOT settled (tilt still outside the band at the end)"
+    sat = m["saturated_fraction"]
+    sat_pct = None if sat is None else 100.0 * sat
+    lines = [
+        f"scenario     {m['scenario']}: model {m['model']}, controller {m['controller']} "
+        f"@ {m['rate_hz']:g} Hz, delay {m['delay_periods']} period(s), seed {m['seed']}",
+        f"simulated    {_fmt(m['duration_s'], '.3f', ' s')} "
+        f"of {m['requested_duration_s']:g} s ({m['rows']} control periods)",
+        f"result       {verdict}",
+        f"tilt         max {_fmt(m['max_tilt_deg'], '.2f', ' deg')}, "
+        f"rms after 2 s {_fmt(m['rms_tilt_deg'], '.3f', ' deg')}",
+        f"wheels       peak {_fmt(m['peak_wheel_torque_nm'], '.1f', ' N*m')} "
+        f"(limit {_fmt(m['torque_limit_nm'], 'g', ' N*m')}), "
+        f"saturated {_fmt(sat_pct, '.1f', ' %')} of periods",
+        f"tracking     speed rms error {_fmt(m['speed_rms_error_mps'], '.3f', ' m/s')}, "
+        f"yaw-rate rms error {_fmt(m['yaw_rate_rms_error_dps'], '.2f', ' deg/s')}",
+        f"adaptation   ghat {_fmt(m['ghat_final'], '.4g')}, "
+        f"tauhat {_fmt(m['tauhat_final'], '.4g')}, "
+        f"hhat {_fmt(m['hhat_final'], '.4g', ' N*m')} (final values)",
+        f"files        {out_dir}/: {', '.join(f.name for f in files)}",
+    ]
+    return "\n".join(lines)
+
+
+def _cmd_sim(args: argparse.Namespace) -> int:
+    # Imported here so `escooter --help` stays quick (matplotlib is slow to import).
+    from plant.figures import write_figures
+    from plant.metrics import compute_metrics
+
+    scenario = load(args.scenario)
+    overrides = (
+        ("--model", "model", args.model),
+        ("--controller", "controller_kind", args.controller),
+        ("--duration", "duration_s", args.duration),
+        ("--seed", "seed", args.seed),
+    )
+    for flag, key, value in overrides:
+        if value is None:
+            continue
+        try:
+            scenario = with_overrides(scenario, **{key: value})
+        except ScenarioError as e:
+            raise ScenarioError(f"{flag} {value}: {e}") from e
+    out_dir: Path = (
+        args.out if args.out is not None else Path("out") / _safe_dir_name(scenario.name)
+    )
+
+    progress = _ProgressLine(sys.stderr, scenario.duration_s) if sys.stderr.isatty() else None
+    try:
+        traj = _run_scenario(scenario, progress)
+    finally:
+        if progress is not None:
+            progress.close()
+    metrics = compute_metrics(traj, scenario)
+
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        files = [out_dir / "trajectory.csv", out_dir / "metrics.json"]
+        traj.write_csv(files[0])
+        files[1].write_text(json.dumps(metrics, indent=2, allow_nan=False) + "\n")
+        files += write_figures(traj, scenario, out_dir)
+    except OSError as e:
+        raise CliError(f"cannot write the results to {str(out_dir)!r}: {e.strerror or e}") from e
+
+    if args.json:
+        print(json.dumps(metrics, indent=2, allow_nan=False))
+    else:
+        print(_summary(metrics, files, out_dir))
+    return EXIT_OK
+
+
+# --- entry point ----------------------------------------------------------------------------
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog=PROG,
+        description="Emulator of Son & Anh's self-balancing two-wheel e-scooter.",
+    )
+    parser.add_argument(
+        "-v", "--verbose", action="store_true", help="also log informational messages"
+    )
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    _add_sim(subparsers)
+    return parser
+
+
+def _error(message: str) -> None:
+    sys.stderr.write(f"{PROG}: error: {' '.join(str(message).split())}\n")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as e:  # argparse has printed its usage message (or --help)
+        if e.code is None:
+            return EXIT_OK
+        return e.code if isinstance(e.code, int) else EXIT_USAGE
+    remove_logging = _install_logging(args.verbose)
+    try:
+        return args.func(args)
+    except ScenarioError as e:
+        _error(str(e))
+        return EXIT_USAGE
+    except CliError as e:
+        _error(str(e))
+        return e.status
+    except KeyboardInterrupt:
+        _error("interrupted")
+        return 130
+    finally:
+        remove_logging()
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,136 @@
+"""The numbers a run is judged by, from its trajectory.
+
+Every value is a plain JSON type (bool, int, float, str or None); a quantity that cannot be
+computed (no rows, no push, a run shorter than the window it needs, a non-finite value) is
+None rather than NaN, so `json.dumps(..., allow_nan=False)` always works.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from plant.scenario import Scenario
+from plant.trajectory import Trajectory
+
+FALL_TILT_DEG = 45.0  # past this the rider is on the ground, whatever the controller does
+SETTLE_BAND_DEG = 0.5  # "returns to equilibrium": the tilt stays within ±0.5°
+# A tilt that enters the band in the last moments of a run has not shown it stays there:
+# ask for this long inside the band (or the rest of the run if shorter) before calling it
+# settled.
+SETTLE_HOLD_S = 0.5
+RMS_TILT_SKIP_S = 2.0  # the first 2 s hold the start-up transient (Figure 10's 1.8 s)
+
+
+def _num(x: float | np.floating | None) -> float | None:
+    """A plain float, or None for NaN/inf/None."""
+    if x is None:
+        return None
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def _rms(a: np.ndarray) -> float | None:
+    if a.size == 0:
+        return None
+    return _num(np.sqrt(np.mean(np.square(a))))
+
+
+def _last(traj: Trajectory, name: str) -> float | None:
+    return _num(traj[name][-1]) if len(traj) else None
+
+
+def settle_index(t: np.ndarray, tilt_deg: np.ndarray, start_s: float) -> int | None:
+    """Index of the first row from which |tilt| stays within the band to the end, looking
+    from `start_s` on; None if it never does, or has not yet for long enough to tell: the
+    stretch inside must last SETTLE_HOLD_S, or the whole window when that is shorter.
+    """
+    after = np.flatnonzero(t >= start_s)
+    if after.size == 0:
+        return None
+    inside = np.abs(tilt_deg[after]) <= SETTLE_BAND_DEG  # NaN compares False: outside
+    outside = np.flatnonzero(~inside)
+    if outside.size == 0:
+        return int(after[0])
+    first = int(after[outside[-1]]) + 1
+    if first >= len(t) or t[-1] - t[first] < SETTLE_HOLD_S:
+        return None
+    return first
+
+
+def compute_metrics(traj: Trajectory, scenario: Scenario) -> dict[str, Any]:
+    """Fall, tilt, settling, torque, tracking and adaptation figures of one run."""
+    n = len(traj)
+    t = traj["t"]
+    theta_deg = np.degrees(traj["theta"])
+    dt = 1.0 / scenario.controller.rate_hz
+    # Rows are stamped at the start of the control period they record (plant.sim), so the
+    # run reached t[-1] + dt. One that stops more than 3/4 of a period short (more than
+    # rounding the duration to whole periods explains) was cut short.
+    simulated_s = float(t[-1]) + dt if n else None
+    ended_early = simulated_s is None or simulated_s < scenario.duration_s - 0.75 * dt
+    finite_tilt = bool(np.all(np.isfinite(theta_deg)))
+    max_tilt = float(np.max(np.abs(theta_deg))) if n and finite_tilt else None
+    fell = ended_early or not finite_tilt or (max_tilt is not None and max_tilt > FALL_TILT_DEG)
+
+    last_push = None
+    if n:
+        started = [p for p in scenario.pushes if p.at_s <= t[-1]]
+        last_push = started[-1] if started else None
+
+    settle_time: float | None = None
+    if fell:
+        settled = False
+    elif last_push is not None:
+        i = settle_index(t, theta_deg, last_push.at_s)
+        settled = i is not None
+        if i is not None:
+            settle_time = _num(t[i] - last_push.at_s)
+    else:
+        # No push: the tilt must end within the band, and have been there for the last
+        # SETTLE_HOLD_S (one lucky last sample is not an end state).
+        settled = bool(np.all(np.abs(theta_deg[t >= t[-1] - SETTLE_HOLD_S]) <= SETTLE_BAND_DEG))
+
+    # Also for runs without a push (e.g. "balance" from a tilted start): when the tilt
+    # entered the band for good, counted from t = 0.
+    initial_settle: float | None = None
+    if n and not fell:
+        i0 = settle_index(t, theta_deg, float(t[0]))
+        initial_settle = _num(t[i0] - t[0]) if i0 is not None else None
+
+    if n:
+        peak_torque = _num(np.max(np.maximum(np.abs(traj["C_L"]), np.abs(traj["C_R"]))))
+        saturated = _num(np.mean(traj["saturated"] > 0.5))
+    else:
+        peak_torque = saturated = None
+
+    return {
+        "scenario": scenario.name,
+        "model": scenario.model,
+        "controller": scenario.controller.kind,
+        "rate_hz": float(scenario.controller.rate_hz),
+        "delay_periods": int(scenario.controller.delay_periods),
+        "seed": int(scenario.seed),
+        "rider_mass_kg": float(scenario.vehicle.rider_mass_kg),
+        "body_cog_height_m": float(scenario.vehicle.body_cog_height_m),
+        "duration_s": _num(simulated_s),  # how far it ran
+        "requested_duration_s": float(scenario.duration_s),
+        "rows": int(n),
+        "ended_early": bool(ended_early),
+        "fell": bool(fell),
+        "max_tilt_deg": _num(max_tilt),
+        "rms_tilt_deg": _rms(theta_deg[t >= RMS_TILT_SKIP_S]),
+        "settled": bool(settled),
+        "settle_time_s": settle_time,
+        "initial_settle_time_s": initial_settle,
+        "peak_wheel_torque_nm": peak_torque,
+        "torque_limit_nm": _num(traj.torque_limit_nm),
+        "saturated_fraction": saturated,
+        "speed_rms_error_mps": _rms(traj["v"] - traj["speed_ref"]),
+        "yaw_rate_rms_error_dps": _rms(np.degrees(traj["delta_dot"] - traj["yaw_rate_ref"])),
+        "ghat_final": _last(traj, "ghat"),
+        "tauhat_final": _last(traj, "tauhat"),
+        "hhat_final": _last(traj, "hhat"),
+    }

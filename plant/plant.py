@@ -1,0 +1,151 @@
+"""The emulated hardware as one object: body and wheels, BLDC motors, sensors, rider, pushes.
+
+The plant advances in control periods. Inside one it integrates the mechanics with RK4 at
+the physics rate (1 kHz by default), the motors' current loops following the demands the
+wheel drivers hold, and the rider updating their lean and handlebar once per period (a
+person does not react faster). Its sensors give raw counts, as the boards' ADCs and encoder
+inputs would see them.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from firmware.board_config import BoardConfig
+from firmware.samples import ImuSample
+from plant.dynamics import DELTA_DOT, THETA, THETA_DOT, X, X_DOT, Inputs, make_model
+from plant.integrator import rk4_step, solve_ivp_step
+from plant.motor import WheelMotor
+from plant.params import PlantParams
+from plant.rider import Rider
+from plant.scenario import Scenario
+from plant.sensors import Imu, Potentiometer, WheelEncoder
+
+FALL_TILT_RAD = math.radians(45.0)
+INTEGRATORS = ("rk4", "solve_ivp")
+
+
+@dataclass(frozen=True)
+class PlantSamples:
+    """Everything the plant's sensors say at the start of a control period."""
+
+    tick: int
+    imu: ImuSample
+    pot_counts: int
+    encoder_left: int
+    encoder_right: int
+
+
+class Plant:
+    def __init__(
+        self,
+        scenario: Scenario,
+        control_rate_hz: float,
+        params: PlantParams | None = None,
+        board: BoardConfig | None = None,
+        integrator: str = "rk4",
+    ) -> None:
+        if integrator not in INTEGRATORS:
+            raise ValueError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
+        base = params or PlantParams()
+        self.params = PlantParams(
+            vehicle=scenario.vehicle,
+            motor=base.motor,
+            sensors=base.sensors if scenario.noise else replace(base.sensors, noise=False),
+            physics_rate_hz=base.physics_rate_hz,
+        )
+        self.scenario = scenario
+        board = board or BoardConfig()
+        substeps = self.params.physics_rate_hz / control_rate_hz
+        if abs(substeps - round(substeps)) > 1e-9 or round(substeps) < 1:
+            raise ValueError(
+                f"the physics rate ({self.params.physics_rate_hz:g} Hz) must be a whole multiple "
+                f"of the control rate ({control_rate_hz:g} Hz)"
+            )
+        self.substeps = round(substeps)
+        self.dt_physics = 1.0 / self.params.physics_rate_hz
+        self.dt_control = self.substeps * self.dt_physics
+        self._step = rk4_step if integrator == "rk4" else solve_ivp_step
+
+        vehicle = self.params.vehicle
+        self.model = make_model(scenario.model, vehicle)
+        imu_seed, pot_seed = np.random.SeedSequence(scenario.seed).spawn(2)
+        self.imu = Imu(self.params.sensors, board.imu, vehicle, np.random.default_rng(imu_seed))
+        self.pot = Potentiometer(self.params.sensors, board.pot, np.random.default_rng(pot_seed))
+        self.encoder = WheelEncoder(board.encoder)
+        self.motor_left = WheelMotor(self.params.motor, self.dt_physics)
+        self.motor_right = WheelMotor(self.params.motor, self.dt_physics)
+        self.rider = Rider(vehicle, board.turn)
+
+        self.state = np.zeros(6)
+        self.state[THETA] = math.radians(scenario.initial_tilt_deg)
+        self.tick = 0
+        self.inputs = Inputs(0.0, 0.0)
+        self.fell = False
+        self._encoder_zero = (self._wheel_angles()[0], self._wheel_angles()[1])
+
+    @property
+    def t(self) -> float:
+        return self.tick * self.dt_control
+
+    def _wheel_angles(self) -> tuple[float, float]:
+        """Each wheel's angle against the platform (φ − θ), what its encoder measures."""
+        v = self.params.vehicle
+        half = 0.5 * v.track_m * self.state[2]
+        x = self.state[X]
+        theta = self.state[THETA]
+        return (x + half) / v.wheel_radius_m - theta, (x - half) / v.wheel_radius_m - theta
+
+    def _wheel_rel_speeds(self) -> tuple[float, float]:
+        v = self.params.vehicle
+        half = 0.5 * v.track_m * self.state[DELTA_DOT]
+        xd, thd = self.state[X_DOT], self.state[THETA_DOT]
+        return (xd + half) / v.wheel_radius_m - thd, (xd - half) / v.wheel_radius_m - thd
+
+    def sample(self) -> PlantSamples:
+        state_dot = self.model.derivatives(self.state, self.inputs)
+        left, right = self._wheel_angles()
+        return PlantSamples(
+            tick=self.tick,
+            imu=self.imu.sample(self.state, state_dot),
+            pot_counts=self.pot.sample(self.rider.handlebar_rad),
+            encoder_left=self.encoder.sample(left - self._encoder_zero[0]),
+            encoder_right=self.encoder.sample(right - self._encoder_zero[1]),
+        )
+
+    def advance(self, demand_left_nm: float, demand_right_nm: float) -> None:
+        """Integrate one control period with the wheel drivers' demands held (zero-order hold)."""
+        sc = self.scenario
+        t0 = self.t
+        h = 0.5 * self.dt_control
+        target_accel = (sc.speed.at(t0 + h) - sc.speed.at(t0 - h)) / (2.0 * h)
+        self.rider.step(
+            self.dt_control,
+            speed_mps=self.state[X_DOT],
+            target_mps=sc.speed.at(t0),
+            target_accel_mps2=target_accel,
+            yaw_rate=self.state[DELTA_DOT],
+            target_yaw_rate=sc.steer.at(t0),
+        )
+        model = self.model
+        for i in range(self.substeps):
+            t = t0 + i * self.dt_physics
+            rel_left, rel_right = self._wheel_rel_speeds()
+            push_force, push_height = sc.push_at(t)
+            self.inputs = inputs = Inputs(
+                torque_left_nm=self.motor_left.step(demand_left_nm, rel_left),
+                torque_right_nm=self.motor_right.step(demand_right_nm, rel_right),
+                push_force_n=push_force,
+                push_height_m=push_height,
+                lean_rad=self.rider.lean_rad,
+            )
+            self.state = self._step(
+                lambda y, u=inputs: model.derivatives(y, u), self.state, self.dt_physics
+            )
+        self.tick += 1
+        if not np.all(np.isfinite(self.state)) or abs(self.state[THETA]) > FALL_TILT_RAD:
+            self.fell = True
+

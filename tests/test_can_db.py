@@ -1,0 +1,431 @@
+"""The CAN databases and their codec: structure, round trips, E2E protection, bus load."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+
+import can
+import cantools
+import pytest
+from cantools.database.can import Database, Message, Signal
+
+from can_db import (
+    EMCY_BASE_ID,
+    HEARTBEAT_BASE_ID,
+    IO_DBC,
+    NODE_IDS,
+    VEHICLE_DBC,
+    emcy_name,
+    heartbeat_name,
+    load_io,
+    load_vehicle,
+)
+from can_db.codec import (
+    Codec,
+    CounterCheck,
+    CounterStatus,
+    FrameError,
+    RollingCounter,
+    bus_load_percent,
+    crc8_j1850,
+    extend_tick,
+    frame_bits_worst_case,
+    lowest_bitrate,
+    tick_low,
+)
+
+BOTH = pytest.mark.parametrize("load", [load_vehicle, load_io], ids=["vehicle", "io"])
+
+
+@pytest.fixture(scope="module")
+def vehicle() -> Codec:
+    return Codec(load_vehicle())
+
+
+def _mid_value(signal: Signal) -> float | int:
+    """A value inside the signal's range, off-centre so that a swapped sign or offset shows."""
+    if signal.choices:
+        return max(signal.choices)  # the last choice: not the all-zero default
+    low, high = signal.minimum, signal.maximum
+    assert low is not None and high is not None, f"{signal.name} has no DBC range"
+    if signal.length == 1:
+        return 1
+    value = low + 0.37 * (high - low)
+    if float(signal.scale).is_integer():
+        return round(value)
+    return value
+
+
+def _forge(codec: Codec, name: str, values: dict[str, float]) -> bytes:
+    """A payload with a *valid* CRC but values the codec's own encode refuses to send."""
+    message = codec.message(name)
+    crc_name = next(s.name for s in message.signals if s.name.endswith("_CRC"))
+    data = message.encode({**values, crc_name: 0}, strict=False)
+    body = data[:-1]  # the CRC is the last byte in escooter.dbc
+    return message.encode({**values, crc_name: crc8_j1850(body)}, strict=False)
+
+
+# --- the databases -------------------------------------------------------------------------
+
+
+@BOTH
+def test_loads_strictly(load) -> None:
+    db = load()
+    assert isinstance(db, Database) and db.messages
+    # The same file loads through cantools directly, as the command-line tools do.
+    path = VEHICLE_DBC if load is load_vehicle else IO_DBC
+    assert len(cantools.database.load_file(str(path), strict=True).messages) == len(db.messages)
+
+
+def test_ids_disjoint_standard_and_io_below_vehicle() -> None:
+    vehicle_ids = {m.frame_id for m in load_vehicle().messages}
+    io_ids = {m.frame_id for m in load_io().messages}
+    assert not vehicle_ids & io_ids
+    assert all(not m.is_extended_frame for m in load_vehicle().messages + load_io().messages)
+    # The wiring wins arbitration on a shared bus: every I/O ID is below every vehicle ID.
+    assert max(io_ids) < min(vehicle_ids)
+
+
+@BOTH
+def test_every_message_declares_sender_receivers_and_cycle(load) -> None:
+    for message in load().messages:
+        assert len(message.senders) == 1, message.name
+        assert message.receivers, message.name
+        assert message.length <= 8, f"{message.name}: classic CAN only"
+        for signal in message.signals:
+            assert signal.receivers, f"{message.name}.{signal.name}"
+            assert set(signal.receivers) <= set(message.receivers)
+            assert signal.minimum is not None and signal.maximum is not None
+        if message.name.startswith("EMCY_"):
+            assert message.cycle_time is None and message.send_type == "Event"
+        else:
+            assert message.cycle_time, f"{message.name} has no GenMsgCycleTime"
+
+
+def test_cycle_times_follow_the_spec() -> None:
+    vehicle = {m.name: m.cycle_time for m in load_vehicle().messages}
+    for name in ("TORQUE_CMD", "WHEEL_STATUS_L", "WHEEL_STATUS_R", "WHEEL_POS_L", "WHEEL_POS_R"):
+        assert vehicle[name] == 5
+    assert vehicle["MASTER_STATUS"] == 20
+    assert vehicle["HMI_STATUS"] == 100
+    for node in NODE_IDS:
+        assert vehicle[heartbeat_name(node)] == 100
+    io = {m.name: m.cycle_time for m in load_io().messages}
+    assert all(io[n] == 5 for n in io if n != "HMI_BUTTON")
+
+
+def test_node_ids_heartbeat_and_emergency_frames() -> None:
+    db = load_vehicle()
+    assert {n.name: n.dbc.attributes["NodeId"].value for n in db.nodes} == dict(NODE_IDS)
+    for node, node_id in NODE_IDS.items():
+        heartbeat = db.get_message_by_name(heartbeat_name(node))
+        assert heartbeat.frame_id == HEARTBEAT_BASE_ID + node_id
+        assert heartbeat.length == 1 and heartbeat.senders == [node]
+        state = heartbeat.get_signal_by_name("NMT_STATE")
+        assert {int(k): str(v) for k, v in state.choices.items()} == {
+            0: "BOOT",
+            4: "STOPPED",
+            5: "OPERATIONAL",
+            127: "PRE_OPERATIONAL",
+        }
+        emcy = db.get_message_by_name(emcy_name(node))
+        assert emcy.frame_id == EMCY_BASE_ID + node_id and emcy.senders == [node]
+        codes = {str(v) for v in emcy.get_signal_by_name("ERROR_CODE").choices.values()}
+        assert {"TORQUE_CMD_TIMEOUT", "HEARTBEAT_LOST", "TILT_CUTOFF", "BUS_ERROR"} <= codes
+        assert "ERROR_REGISTER" in {s.name for s in emcy.signals}
+    with pytest.raises(KeyError, match="WHEEL_X"):
+        heartbeat_name("WHEEL_X")
+
+
+def test_enumerations_of_mode_and_state() -> None:
+    db = load_vehicle()
+    mode = db.get_message_by_name("TORQUE_CMD").get_signal_by_name("MODE")
+    assert {str(v) for v in mode.choices.values()} == {"OFF", "BALANCE", "FAULT_STOP"}
+    state = db.get_message_by_name("MASTER_STATUS").get_signal_by_name("STATE")
+    assert [str(state.choices[i]) for i in range(5)] == [
+        "INIT",
+        "CALIBRATING",
+        "BALANCING",
+        "FAULT",
+        "STOPPED",
+    ]
+
+
+def test_torque_resolution_and_range() -> None:
+    message = load_vehicle().get_message_by_name("TORQUE_CMD")
+    for name in ("TORQUE_L", "TORQUE_R"):
+        signal = message.get_signal_by_name(name)
+        assert signal.scale <= 0.01 and signal.unit == "N.m" and signal.is_signed
+        assert signal.minimum <= -100 and signal.maximum >= 100
+        # The raw field itself holds the DBC range.
+        assert signal.scale * (2 ** (signal.length - 1) - 1) >= signal.maximum
+    for side in "LR":
+        drive = load_io().get_message_by_name(f"MOTOR_DRIVE_{side}")
+        assert drive.get_signal_by_name("DRIVE_TORQUE").scale <= 0.01
+
+
+def test_wheel_angle_covers_a_ride_at_fine_resolution() -> None:
+    """Eq. (6) needs the wheel positions: 35 s at 5 m/s, resolution ≤ 0.1 mm at R = 0.2 m."""
+    radius = 0.2
+    for side in "LR":
+        angle = (
+            load_vehicle()
+            .get_message_by_name(f"WHEEL_POS_{side}")
+            .get_signal_by_name("WHEEL_ANGLE")
+        )
+        assert angle.unit == "rad" and angle.length == 32
+        assert angle.scale * radius <= 1e-4
+        assert angle.maximum * radius >= 35 * 5.0 and angle.minimum * radius <= -35 * 5.0
+
+
+@BOTH
+def test_protected_messages_have_crc_and_4_bit_counter(load) -> None:
+    codec = Codec(load())
+    for message in load().messages:
+        if codec.is_protected(message.name):
+            counter = codec.counter_signal(message.name)
+            assert counter is not None, message.name
+            assert message.get_signal_by_name(counter).length == 4
+    assert {"TORQUE_CMD", "WHEEL_STATUS_L", "WHEEL_POS_R"} <= {
+        m.name for m in load_vehicle().messages if Codec(load_vehicle()).is_protected(m.name)
+    }
+
+
+def test_io_frames_carry_the_tick() -> None:
+    for message in load_io().messages:
+        names = {s.name for s in message.signals}
+        if message.name == "PLANT_TICK":
+            assert message.get_signal_by_name("TICK").length == 32
+        else:
+            assert message.get_signal_by_name("TICK_LOW").length >= 16, message.name
+            assert "TICK_LOW" in names
+
+
+# --- codec ---------------------------------------------------------------------------------
+
+
+def test_crc8_j1850_check_value() -> None:
+    assert crc8_j1850(b"123456789") == 0x4B
+    assert crc8_j1850(b"") == 0x00  # init 0xFF xor-out 0xFF
+
+
+@pytest.mark.parametrize(
+    ("load", "name"),
+    [(load, m.name) for load in (load_vehicle, load_io) for m in load().messages],
+)
+def test_round_trip_every_message(load, name: str) -> None:
+    db = load()
+    message: Message = db.get_message_by_name(name)
+    codec = Codec(db)
+    values = {s.name: _mid_value(s) for s in message.signals if not s.name.endswith("_CRC")}
+    frame = codec.encode(message.name, values)
+    assert frame.arbitration_id == message.frame_id and not frame.is_extended_id
+    assert frame.dlc == message.length
+    assert codec.check(message.name, frame.data) is None
+    name, decoded = codec.decode(frame)
+    assert name == message.name
+    for signal in message.signals:
+        value = decoded[signal.name]
+        assert type(value) in (int, float), f"{signal.name}: {type(value)}"
+        if signal.name in values:
+            assert value == pytest.approx(values[signal.name], abs=abs(signal.scale) / 2 + 1e-12)
+
+
+def test_encode_accepts_choice_names_and_fills_crc(vehicle: Codec) -> None:
+    frame = vehicle.encode(
+        "TORQUE_CMD",
+        {"TORQUE_L": 12.34, "TORQUE_R": -56.78, "MODE": "BALANCE", "TORQUE_CMD_COUNTER": 9},
+    )
+    data = bytes(frame.data)
+    assert data[-1] == crc8_j1850(data[:-1])
+    _, decoded = vehicle.decode(frame)
+    assert decoded["MODE"] == 1 and decoded["TORQUE_CMD_COUNTER"] == 9
+    assert decoded["TORQUE_L"] == pytest.approx(12.34) and decoded["TORQUE_R"] == -56.78
+    # A stale CRC handed in (re-encoding a decoded frame) is replaced, not trusted.
+    again = vehicle.encode("TORQUE_CMD", {**decoded, "TORQUE_CMD_CRC": 0})
+    assert bytes(again.data) == data
+
+
+def test_flipped_bit_fails_crc(vehicle: Codec) -> None:
+    frame = vehicle.encode(
+        "TORQUE_CMD",
+        {"TORQUE_L": 40.0, "TORQUE_R": -3.21, "MODE": 1, "TORQUE_CMD_COUNTER": 5},
+    )
+    data = bytes(frame.data)
+    for bit in range(8 * len(data)):
+        bad = bytearray(data)
+        bad[bit // 8] ^= 1 << (bit % 8)
+        assert vehicle.check("TORQUE_CMD", bytes(bad)) == "crc", f"bit {bit}"
+
+
+def test_check_reasons(vehicle: Codec) -> None:
+    good = {"TORQUE_L": 1.0, "TORQUE_R": 1.0, "MODE": 1, "TORQUE_CMD_COUNTER": 0}
+    data = bytes(vehicle.encode("TORQUE_CMD", good).data)
+    assert vehicle.check("TORQUE_CMD", data[:-1]) == "length"
+    assert vehicle.check("TORQUE_CMD", _forge(vehicle, "TORQUE_CMD", {**good, "MODE": 7})) == (
+        "choice"
+    )
+    too_much = {**good, "TORQUE_L": 150.0}
+    assert vehicle.check("TORQUE_CMD", _forge(vehicle, "TORQUE_CMD", too_much)) == "range"
+    heartbeat = vehicle.message("HEARTBEAT_MASTER").encode({"NMT_STATE": 3}, strict=False)
+    assert vehicle.check("HEARTBEAT_MASTER", heartbeat) == "choice"
+
+
+def test_encode_rejects_bad_input(vehicle: Codec) -> None:
+    good = {"TORQUE_L": 1.0, "TORQUE_R": 1.0, "MODE": 1, "TORQUE_CMD_COUNTER": 0}
+    with pytest.raises(ValueError, match="needs signal"):
+        vehicle.encode("TORQUE_CMD", {"TORQUE_L": 1.0})
+    with pytest.raises(ValueError, match="no signal"):
+        vehicle.encode("TORQUE_CMD", {**good, "TORQUE_X": 1.0})
+    with pytest.raises(ValueError, match="outside its DBC range"):
+        vehicle.encode("TORQUE_CMD", {**good, "TORQUE_L": 100.5})
+    with pytest.raises(ValueError, match="finite"):
+        vehicle.encode("TORQUE_CMD", {**good, "TORQUE_R": math.nan})
+    with pytest.raises(ValueError, match="no choice"):
+        vehicle.encode("TORQUE_CMD", {**good, "MODE": "TURBO"})
+    with pytest.raises(KeyError, match="TORQUE_COMMAND"):
+        vehicle.encode("TORQUE_COMMAND", good)
+
+
+def test_clamp_saturates_diagnostics(vehicle: Codec) -> None:
+    values = {**vehicle.defaults("MASTER_ADAPT"), "GHAT": -5700.0, "TAUHAT": 1e6}
+    _, decoded = vehicle.decode(vehicle.encode("MASTER_ADAPT", values, clamp=True))
+    assert decoded["GHAT"] == pytest.approx(-327.68)
+    assert decoded["TAUHAT"] == pytest.approx(327.67)
+
+
+def test_defaults_are_encodable(vehicle: Codec) -> None:
+    for name in vehicle.names:
+        defaults = vehicle.defaults(name)
+        assert not any(k.endswith("_CRC") for k in defaults)
+        assert vehicle.check(name, vehicle.encode(name, defaults).data) is None
+
+
+def test_decode_foreign_and_malformed_frames(vehicle: Codec) -> None:
+    assert vehicle.decode(can.Message(arbitration_id=0x011, data=bytes(8))) is None  # I/O bus
+    extended = can.Message(arbitration_id=0x110, data=bytes(6), is_extended_id=True)
+    assert vehicle.decode(extended) is None
+    with pytest.raises(FrameError) as caught:
+        vehicle.decode(can.Message(arbitration_id=0x110, data=bytes(8), is_extended_id=False))
+    assert caught.value.reason == "length"
+
+
+def test_tick_low_and_extend() -> None:
+    for tick in (0, 1, 65535, 65536, 70000, 2**32 - 1):
+        assert extend_tick(tick_low(tick), tick) == tick
+        assert extend_tick(tick_low(tick), tick + 3) == tick  # reference a little later
+        assert extend_tick(tick_low(tick), max(tick - 3, 0)) == tick
+    assert extend_tick(2, 65534) == 65538  # across the wrap
+
+
+# --- counters ------------------------------------------------------------------------------
+
+
+def test_rolling_counter_wraps() -> None:
+    counter = RollingCounter(bits=4, start=14)
+    assert [counter.next() for _ in range(4)] == [14, 15, 0, 1]
+    with pytest.raises(ValueError):
+        RollingCounter(bits=4, start=16)
+
+
+def test_counter_check_counts_gaps_and_repeats() -> None:
+    check = CounterCheck(bits=4)
+    statuses = [check.update(c) for c in (14, 15, 0, 0, 3, 4, 2)]
+    assert statuses == [
+        CounterStatus.FIRST,
+        CounterStatus.OK,
+        CounterStatus.OK,  # wrap 15 -> 0
+        CounterStatus.REPEATED,
+        CounterStatus.LOST,  # 1 and 2 lost
+        CounterStatus.OK,
+        CounterStatus.LOST,  # 4 -> 2 is 13 frames lost (mod 16), not "late"
+    ]
+    assert check.repeats == 1 and check.gaps == 2 and check.lost == 2 + 13
+    assert check.received == 6 and check.last_gap == 13
+    check.reset()
+    assert check.update(9) is CounterStatus.FIRST
+    with pytest.raises(ValueError):
+        check.update(16)
+
+
+def test_counter_check_with_a_sender_that_drops_frames() -> None:
+    sender, receiver = RollingCounter(), CounterCheck()
+    dropped = {5, 6, 20, 33}
+    for frame in range(40):
+        value = sender.next()
+        if frame not in dropped:
+            receiver.update(value)
+    assert receiver.lost == len(dropped) and receiver.gaps == 3 and receiver.repeats == 0
+
+
+# --- bus load ------------------------------------------------------------------------------
+
+
+def test_worst_case_frame_bits() -> None:
+    # Davis et al. 2007: 135 bits for 8 data bytes with an 11-bit ID, 160 with a 29-bit ID.
+    assert frame_bits_worst_case(8) == 135
+    assert frame_bits_worst_case(8, extended=True) == 160
+    assert frame_bits_worst_case(0) == 55
+    with pytest.raises(ValueError):
+        frame_bits_worst_case(9)
+
+
+def test_bus_load_of_a_known_database() -> None:
+    db = cantools.database.load_string(
+        'BU_: A\nBO_ 1 M: 8 A\n SG_ S : 0|8@1+ (1,0) [0|255] "" A\n'
+        'BA_DEF_ BO_ "GenMsgCycleTime" INT 0 65535;\nBA_ "GenMsgCycleTime" BO_ 1 1;\n',
+        database_format="dbc",
+    )
+    assert bus_load_percent(db, 1_000_000) == pytest.approx(13.5)  # 135 bits per ms
+    assert bus_load_percent(db, 500_000, periods_override={"M": 2}) == pytest.approx(13.5)
+    assert bus_load_percent(db, 500_000, periods_override={"M": None}) == 0.0
+    with pytest.raises(KeyError):
+        bus_load_percent(db, 500_000, periods_override={"N": 1})
+
+
+def test_vehicle_bus_load() -> None:
+    db = load_vehicle()
+    load_1m = bus_load_percent(db, 1_000_000)
+    assert 10.0 < load_1m < 15.0  # < 25 % required, ≲ 15 % aimed at
+    assert bus_load_percent(db, 500_000) == pytest.approx(2 * load_1m)
+    assert lowest_bitrate(db, limit_percent=50.0) == 500_000
+    # Emergency frames only add when something happens: a burst of all four at 5 ms still fits.
+    burst = {emcy_name(n): 5 for n in NODE_IDS}
+    assert bus_load_percent(db, 1_000_000, periods_override=burst) < 25.0
+
+
+# --- command-line tools --------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("path", [VEHICLE_DBC, IO_DBC], ids=["vehicle", "io"])
+def test_cantools_dump(path) -> None:
+    result = subprocess.run(
+        [sys.executable, "-m", "cantools", "dump", str(path)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert result.returncode == 0, result.stderr
+    assert "Messages" in result.stdout
+
+
+def test_cantools_decode_a_candump_line(vehicle: Codec) -> None:
+    frame = vehicle.encode(
+        "TORQUE_CMD",
+        {"TORQUE_L": 12.34, "TORQUE_R": -7.5, "MODE": "BALANCE", "TORQUE_CMD_COUNTER": 3},
+    )
+    line = f"(1700000000.000000) vcan0 {frame.arbitration_id:03X}#{bytes(frame.data).hex().upper()}"
+    result = subprocess.run(
+        [sys.executable, "-m", "cantools", "decode", str(VEHICLE_DBC)],
+        input=line + "\n",
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert result.returncode == 0, result.stderr
+    out = result.stdout
+    assert "TORQUE_CMD(" in out, out
+    assert "TORQUE_L: 12.34 N.m" in out and "TORQUE_R: -7.5 N.m" in out, out
+    assert "MODE: BALANCE" in out and "TORQUE_CMD_COUNTER: 3" in out, out

@@ -1,0 +1,220 @@
+"""The estimators of Section 4 on synthetic, seeded signals whose truth is known.
+
+Noise levels are the plant's defaults (gyro 0.05 °/s and accelerometer 4 mg per sample, 1.5
+ADC counts on the handlebar); each bound below is stated with the figure it was measured at.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from firmware.board_config import STANDARD_GRAVITY, EncoderScale
+from firmware.pitch_filter import DEG2_TO_RAD2, PitchFilter, PitchFilterParams, accel_tilt
+from firmware.yaw_filter import (
+    DEFAULT_HANDLEBAR_R,
+    DEFAULT_YAW_R,
+    HandlebarFilter,
+    YawFilter,
+    encoder_yaw_variance,
+    q_for_bandwidth,
+)
+
+DT = 0.005  # 200 Hz
+GYRO_NOISE = math.radians(0.05)  # [rad/s], one sigma per sample
+ACCEL_ANGLE_NOISE = 0.004  # [rad]: 4 mg of f_x noise at 1 g
+
+
+def tkj_kalman_degrees(gyro_dps, accel_deg, dt, p: PitchFilterParams):
+    """TKJ Electronics' KalmanFilter::getAngle, transcribed, in its own units (degrees).
+
+    The only change: P starts at diag(p0_angle, p0_bias) rather than 0, as PitchFilter does.
+    """
+    angle, bias = 0.0, 0.0
+    P = [[p.p0_angle, 0.0], [0.0, p.p0_bias]]
+    out = []
+    for new_rate, new_angle in zip(gyro_dps, accel_deg, strict=True):
+        rate = new_rate - bias
+        angle += dt * rate
+        P[0][0] += dt * (dt * P[1][1] - P[0][1] - P[1][0] + p.q_angle)
+        P[0][1] -= dt * P[1][1]
+        P[1][0] -= dt * P[1][1]
+        P[1][1] += p.q_bias * dt
+        S = P[0][0] + p.r_measure
+        K = [P[0][0] / S, P[1][0] / S]
+        y = new_angle - angle
+        angle += K[0] * y
+        bias += K[1] * y
+        P00, P01 = P[0][0], P[0][1]
+        P[0][0] -= K[0] * P00
+        P[0][1] -= K[0] * P01
+        P[1][0] -= K[1] * P00
+        P[1][1] -= K[1] * P01
+        out.append((angle, bias))
+    return np.array(out)
+
+
+def slow_sine(duration: float, amplitude_deg: float = 3.0, freq_hz: float = 0.3):
+    t = np.arange(0.0, duration, DT)
+    w = 2 * math.pi * freq_hz
+    a = math.radians(amplitude_deg)
+    return t, a * np.sin(w * t), a * w * np.cos(w * t)
+
+
+def test_pitch_filter_in_radians_is_tkj_filter_in_degrees():
+    rng = np.random.default_rng(11)
+    t, theta, theta_dot = slow_sine(3.0)
+    gyro = theta_dot + math.radians(0.5) + rng.normal(0, GYRO_NOISE, t.size)
+    accel = theta + rng.normal(0, ACCEL_ANGLE_NOISE, t.size)
+    params = PitchFilterParams()
+    f = PitchFilter(params, DT)
+    ours = np.array([f.update(g, a)[0] for g, a in zip(gyro, accel, strict=True)])
+    ref = tkj_kalman_degrees(np.degrees(gyro), np.degrees(accel), DT, params)
+    np.testing.assert_allclose(np.degrees(ours), ref[:, 0], rtol=0, atol=1e-9)
+    assert math.degrees(f.bias) == pytest.approx(ref[-1, 1], abs=1e-9)
+    assert params.q_angle_rad == pytest.approx(0.001 * DEG2_TO_RAD2)
+
+
+def test_pitch_filter_finds_the_gyro_bias_and_tracks_the_angle():
+    rng = np.random.default_rng(3)
+    true_bias = math.radians(0.8)
+    t, theta, theta_dot = slow_sine(20.0)
+    gyro = theta_dot + true_bias + rng.normal(0, GYRO_NOISE, t.size)
+    accel = theta + rng.normal(0, ACCEL_ANGLE_NOISE, t.size)
+    f = PitchFilter(PitchFilterParams(), DT)
+    est = np.array([(*f.update(g, a), f.bias) for g, a in zip(gyro, accel, strict=True)])
+    bias_err = np.degrees(np.abs(est[:, 2] - true_bias))
+    angle_err = np.degrees(np.abs(est[:, 0] - theta))
+    settled = t >= 3.0
+    # Measured (seed 3): |b̂ − b| ≤ 0.098 °/s from 2 s on, 0.025 °/s rms in steady state;
+    # the angle error ≤ 0.07° from 5 s on, 0.028° rms (the accelerometer alone: 0.23° rms).
+    assert bias_err[settled].max() < 0.15
+    assert abs(np.mean(np.degrees(est[t >= 5.0, 2] - true_bias))) < 0.03
+    assert angle_err[t >= 5.0].max() < 0.15
+    assert np.sqrt(np.mean(angle_err[t >= 5.0] ** 2)) < 0.05
+    # The rate handed on is the gyro less the bias after the update.
+    assert f.rate == pytest.approx(gyro[-1] - f.bias)
+    assert est[-1, 1] == pytest.approx(f.rate)
+
+
+def test_pitch_filter_reset_and_validation():
+    f = PitchFilter(PitchFilterParams(), DT)
+    f.reset(0.2, bias=0.01)
+    assert (f.angle, f.bias) == (0.2, 0.01)
+    with pytest.raises(ValueError, match="finite"):
+        f.update(float("nan"), 0.0)
+    with pytest.raises(ValueError, match="q_bias"):
+        PitchFilterParams(q_bias=0.0)
+    with pytest.raises(ValueError, match="r_measure"):
+        PitchFilterParams(r_measure=float("inf"))
+    with pytest.raises(ValueError, match="dt"):
+        PitchFilter(PitchFilterParams(), -1.0)
+
+
+# ---------------------------------------------------------------------------------------
+# The accelerometer's tilt
+# ---------------------------------------------------------------------------------------
+
+
+def specific_force(theta: float, a: float, g: float = STANDARD_GRAVITY) -> tuple[float, float]:
+    """What the accelerometer reads tilted by θ while accelerating forward at a."""
+    return a * math.cos(theta) - g * math.sin(theta), a * math.sin(theta) + g * math.cos(theta)
+
+
+@pytest.mark.parametrize("theta_deg", [-30.0, -7.5, -1.0, 0.0, 0.3, 5.0, 20.0, 45.0])
+def test_accel_tilt_exact_at_rest(theta_deg):
+    theta = math.radians(theta_deg)
+    f_x, f_z = specific_force(theta, 0.0)
+    assert accel_tilt(f_x, f_z) == pytest.approx(theta, abs=1e-12)
+    # Only the direction counts: a 5 % scale error changes nothing.
+    assert accel_tilt(1.05 * f_x, 1.05 * f_z) == pytest.approx(theta, abs=1e-12)
+
+
+@pytest.mark.parametrize("a", [-3.0, -0.5, 0.2, 1.0, 2.5])
+@pytest.mark.parametrize("theta_deg", [-5.0, 0.0, 3.0])
+def test_accel_tilt_compensates_forward_acceleration(a, theta_deg):
+    theta = math.radians(theta_deg)
+    f_x, f_z = specific_force(theta, a)
+    uncompensated = accel_tilt(f_x, f_z) - theta
+    compensated = accel_tilt(f_x, f_z, forward_accel_mps2=a) - theta
+    # Without the odometry the angle is off by atan(a/g) ≈ a/g — speeding up looks like
+    # leaning back; with it, exact.
+    assert uncompensated == pytest.approx(-math.atan2(a, STANDARD_GRAVITY), rel=1e-9)
+    assert abs(compensated) < 1e-9 * abs(a / STANDARD_GRAVITY)
+
+
+def test_accel_tilt_validation():
+    with pytest.raises(ValueError, match="f_x"):
+        accel_tilt(float("nan"), 9.8)
+    with pytest.raises(ValueError, match="g"):
+        accel_tilt(0.0, 9.8, 0.0, g=0.0)
+
+
+# ---------------------------------------------------------------------------------------
+# Yaw and handlebar
+# ---------------------------------------------------------------------------------------
+
+TRACK = 0.6
+WHEEL_R = 0.2
+
+
+def quantise(x_m: np.ndarray, counts_per_rev: int) -> np.ndarray:
+    step = 2 * math.pi * WHEEL_R / counts_per_rev
+    return np.round(x_m / step) * step
+
+
+@pytest.mark.parametrize("counts_per_rev", [EncoderScale().counts_per_rev, 4096])
+def test_yaw_filter_tracks_a_constant_rate_turn(counts_per_rev):
+    """Straight at 2 m/s for 1 s, then a 0.5 rad/s turn, wheels quantised to encoder counts."""
+    rate, t_turn = 0.5, 1.0
+    t = np.arange(0.0, 3.0, DT)
+    delta = rate * np.clip(t - t_turn, 0.0, None)
+    x_left = quantise(2.0 * t + 0.5 * TRACK * delta, counts_per_rev)
+    x_right = quantise(2.0 * t - 0.5 * TRACK * delta, counts_per_rev)
+    r = encoder_yaw_variance(counts_per_rev, WHEEL_R, TRACK)
+    f = YawFilter(DT, q=q_for_bandwidth(50.0, r, DT), r=r)
+    est = np.array([f.update(xl, xr, TRACK) for xl, xr in zip(x_left, x_right, strict=True)])
+    in_turn = t >= t_turn + 0.2
+    # Measured at 16384 counts: |δ̂ − δ| ≤ 4.6e-5 rad (0.9 σ_δ), δ̇̂ noise 0.55 mrad/s; at
+    # 4096 counts 3.2e-4 rad (1.5 σ_δ) and 4.7 mrad/s. The model is type 2: no steady lag on
+    # a constant rate (mean δ̇̂ error measured < 1e-4 rad/s).
+    sigma_delta = math.sqrt(r)
+    assert np.abs(est[in_turn, 0] - delta[in_turn]).max() < 6 * sigma_delta
+    assert abs(np.mean(est[in_turn, 1]) - rate) < 0.01 * rate
+    assert np.std(est[in_turn, 1]) < 0.02 * rate
+    # The turn's onset: δ̇̂ reaches 90 % of the rate in 55 ms (≈ 2.75/ω_f at ω_f = 50 rad/s).
+    reached = t[(t >= t_turn) & (est[:, 1] >= 0.9 * rate)][0]
+    assert reached - t_turn < 0.07
+    assert (f.delta, f.delta_dot) == tuple(est[-1])
+
+
+def test_yaw_filter_defaults_follow_the_board_encoder():
+    assert (
+        pytest.approx(encoder_yaw_variance(EncoderScale().counts_per_rev, WHEEL_R, TRACK))
+        == DEFAULT_YAW_R
+    )
+    with pytest.raises(ValueError, match="track_m"):
+        YawFilter().update(0.0, 0.0, 0.0)
+    with pytest.raises(ValueError, match="q"):
+        YawFilter(DT, q=-1.0)
+
+
+def test_handlebar_filter_reduces_noise_and_follows_the_rider():
+    rng = np.random.default_rng(5)
+    sigma = math.sqrt(DEFAULT_HANDLEBAR_R)
+    # Held still: the variance falls by ≥ 8× (measured 12.5× at the 15 rad/s bandwidth).
+    raw = 0.1 + rng.normal(0.0, sigma, 4000)
+    f = HandlebarFilter(DT)
+    out = np.array([f.update(z) for z in raw])
+    assert np.var(raw[400:]) / np.var(out[400:]) > 8.0
+    assert np.mean(out[400:]) == pytest.approx(0.1, abs=3 * sigma)
+    # A rider swinging the bar ±0.2 rad at 0.5 Hz: followed within 8 % (measured 4 %).
+    t = np.arange(0.0, 10.0, DT)
+    bar = 0.2 * np.sin(2 * math.pi * 0.5 * t)
+    f = HandlebarFilter(DT)
+    out = np.array([f.update(z) for z in bar + rng.normal(0.0, sigma, t.size)])
+    assert np.abs(out - bar)[t > 1.0].max() < 0.08 * 0.2
+    # The first sample is taken as it is: no false transient at boot with the bar turned.
+    assert HandlebarFilter(DT).update(0.15) == 0.15

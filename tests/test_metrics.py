@@ -1,0 +1,215 @@
+"""Metrics on synthetic trajectories whose answers are known by construction."""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable
+
+import numpy as np
+import pytest
+
+from plant.metrics import (
+    FALL_TILT_DEG,
+    RMS_TILT_SKIP_S,
+    SETTLE_BAND_DEG,
+    SETTLE_HOLD_S,
+    compute_metrics,
+)
+from plant.scenario import Scenario, builtin, with_overrides
+from plant.trajectory import COLUMNS, Trajectory
+
+RATE_HZ = 200.0
+DT = 1.0 / RATE_HZ
+
+
+def make_traj(
+    duration_s: float,
+    theta_deg: Callable[[np.ndarray], np.ndarray],
+    limit_nm: float = 80.0,
+    **columns: Callable[[np.ndarray], np.ndarray],
+) -> Trajectory:
+    """Rows at t = 0, dt, ..., duration (the column functions take the time array)."""
+    t = np.arange(0.0, duration_s + DT / 2, DT)
+    data = {name: np.zeros_like(t) for name in COLUMNS}
+    data["t"] = t
+    data["theta"] = np.radians(theta_deg(t))
+    for name, f in columns.items():
+        data[name] = np.broadcast_to(f(t), t.shape).astype(float)
+    traj = Trajectory(torque_limit_nm=limit_nm)
+    for i in range(len(t)):
+        traj.append(**{name: data[name][i] for name in COLUMNS})
+    return traj
+
+
+def push_scenario(duration_s: float = 5.0) -> Scenario:
+    return with_overrides(builtin("push"), duration_s=duration_s)
+
+
+def still_scenario(duration_s: float = 5.0) -> Scenario:
+    return with_overrides(builtin("balance"), duration_s=duration_s)
+
+
+def assert_plain_json(m: dict) -> None:
+    json.dumps(m, allow_nan=False)  # no NaN, no numpy scalars
+    for key, value in m.items():
+        assert value is None or type(value) in (bool, int, float, str), (key, type(value))
+
+
+def test_exponential_decay_after_the_push_settles_when_it_enters_the_band() -> None:
+    s = push_scenario()
+    t_push = s.pushes[-1].at_s
+    amp, tau = 4.0, 0.25
+
+    def theta(t: np.ndarray) -> np.ndarray:
+        return np.where(t < t_push, 0.0, amp * np.exp(-(t - t_push) / tau))
+
+    m = compute_metrics(make_traj(s.duration_s, theta), s)
+    expected = tau * math.log(amp / SETTLE_BAND_DEG)  # amp e^(-T/τ) = band
+    assert m["settled"] is True and m["fell"] is False
+    assert m["settle_time_s"] == pytest.approx(expected, abs=DT)
+    assert m["max_tilt_deg"] == pytest.approx(amp)
+    assert_plain_json(m)
+
+
+def test_decaying_oscillation_settles_after_its_last_excursion() -> None:
+    s = push_scenario()
+    t_push = s.pushes[-1].at_s
+    sway_s, freq = 0.7, 3.0  # a 0.7 s sway, as in Figure 10, then a small residual
+
+    def theta(t: np.ndarray) -> np.ndarray:
+        sway = 5.0 * np.exp(-(t - t_push)) * np.sin(2 * np.pi * freq * (t - t_push) + 0.5)
+        residual = 0.3 * np.sin(2 * np.pi * 0.5 * t)
+        during = (t >= t_push) & (t < t_push + sway_s)
+        return np.where(during, sway, residual)
+
+    m = compute_metrics(make_traj(s.duration_s, theta), s)
+    assert m["settled"] is True
+    assert m["settle_time_s"] == pytest.approx(sway_s, abs=1.5 * DT)
+
+
+def test_the_last_push_counts() -> None:
+    base = push_scenario(6.0)
+    first = base.pushes[0]
+    second = type(first)(at_s=4.0, force_n=-200.0, duration_s=0.1, height_m=1.0)
+    s = Scenario(**{**base.__dict__, "pushes": (first, second)})
+
+    def theta(t: np.ndarray) -> np.ndarray:
+        return np.where((t >= 2.0) & (t < 2.5), 3.0, 0.0) + np.where(
+            (t >= 4.0) & (t < 4.3), -3.0, 0.0
+        )
+
+    m = compute_metrics(make_traj(s.duration_s, theta), s)
+    assert m["settle_time_s"] == pytest.approx(0.3, abs=1.5 * DT)
+
+
+def test_a_fall() -> None:
+    s = push_scenario()
+    m = compute_metrics(make_traj(s.duration_s, lambda t: np.where(t < 2, 0.0, 30.0 * (t - 2))), s)
+    assert m["fell"] is True
+    assert m["max_tilt_deg"] > FALL_TILT_DEG
+    assert m["settled"] is False and m["settle_time_s"] is None
+    assert_plain_json(m)
+
+
+def test_a_run_that_stopped_early_fell() -> None:
+    s = push_scenario(5.0)
+    m = compute_metrics(make_traj(3.0, lambda t: 0.0 * t), s)
+    assert m["fell"] is True and m["ended_early"] is True
+    assert m["duration_s"] == pytest.approx(3.0 + DT)  # its last period ends at 3 s + dt
+    assert m["requested_duration_s"] == 5.0
+
+
+def test_full_length_run_did_not_end_early_whether_it_stamps_t_or_t_minus_dt() -> None:
+    s = still_scenario(5.0)
+    for end in (5.0, 5.0 - DT):
+        m = compute_metrics(make_traj(end, lambda t: 0.0 * t), s)
+        assert m["ended_early"] is False and m["fell"] is False
+
+
+def test_non_finite_tilt_is_a_fall_and_never_nan_in_the_output() -> None:
+    s = push_scenario()
+
+    def theta(t: np.ndarray) -> np.ndarray:
+        return np.where(t > 3.0, np.nan, 0.0)
+
+    m = compute_metrics(make_traj(s.duration_s, theta, ghat=lambda t: np.full_like(t, np.nan)), s)
+    assert m["fell"] is True
+    assert m["max_tilt_deg"] is None and m["ghat_final"] is None
+    assert_plain_json(m)
+
+
+def test_limit_cycle_never_settles() -> None:
+    s = push_scenario()
+    m = compute_metrics(make_traj(s.duration_s, lambda t: 1.0 * np.sin(2 * np.pi * 4 * t)), s)
+    assert m["fell"] is False
+    assert m["settled"] is False and m["settle_time_s"] is None
+    assert m["rms_tilt_deg"] == pytest.approx(1.0 / math.sqrt(2), rel=0.02)
+
+
+def test_entering_the_band_at_the_very_end_is_not_yet_settled() -> None:
+    s = push_scenario()
+    late = s.duration_s - SETTLE_HOLD_S / 2
+    m = compute_metrics(make_traj(s.duration_s, lambda t: np.where(t < late, 2.0, 0.0)), s)
+    assert m["settled"] is False and m["settle_time_s"] is None
+
+
+def test_no_push_settled_means_the_tilt_ends_in_the_band() -> None:
+    s = still_scenario()
+    ok = compute_metrics(make_traj(s.duration_s, lambda t: 3.0 * np.exp(-t / 0.2)), s)
+    assert ok["settled"] is True and ok["settle_time_s"] is None
+    assert ok["initial_settle_time_s"] == pytest.approx(0.2 * math.log(3.0 / 0.5), abs=DT)
+    off = compute_metrics(make_traj(s.duration_s, lambda t: 0.0 * t + 2.0), s)
+    assert off["settled"] is False and off["settle_time_s"] is None
+
+
+def test_rms_tilt_skips_the_first_seconds() -> None:
+    s = still_scenario()
+    m = compute_metrics(
+        make_traj(s.duration_s, lambda t: np.where(t < RMS_TILT_SKIP_S, 20, 1.5)), s
+    )
+    assert m["rms_tilt_deg"] == pytest.approx(1.5)
+    short = compute_metrics(make_traj(1.0, lambda t: 0.0 * t), still_scenario(1.0))
+    assert short["rms_tilt_deg"] is None  # nothing after the first 2 s
+
+
+def test_torque_saturation_tracking_and_adaptation() -> None:
+    s = still_scenario()
+    speed_err, yaw_err_dps = 0.1, 2.0
+    traj = make_traj(
+        s.duration_s,
+        lambda t: 0.0 * t,
+        C_L=lambda t: 50.0 * np.sin(t),
+        C_R=lambda t: np.where(np.abs(t - 2.5) < 1e-9, -79.0, 10.0),
+        saturated=lambda t: (t < 1.0).astype(float),
+        v=lambda t: 1.0 + speed_err,
+        speed_ref=lambda t: np.ones_like(t),
+        delta_dot=lambda t: np.radians(yaw_err_dps) * np.sign(np.sin(7 * t) + 1e-12),
+        ghat=lambda t: -10.0 - t,
+        tauhat=lambda t: 0.5 * t,
+        hhat=lambda t: (-10.0 - t) * 0.5 * t,
+    )
+    m = compute_metrics(traj, s)
+    t = traj["t"]
+    assert m["peak_wheel_torque_nm"] == pytest.approx(79.0)
+    assert m["torque_limit_nm"] == 80.0
+    assert m["saturated_fraction"] == pytest.approx(np.mean(t < 1.0))
+    assert m["speed_rms_error_mps"] == pytest.approx(speed_err)
+    assert m["yaw_rate_rms_error_dps"] == pytest.approx(yaw_err_dps)
+    end = t[-1]
+    assert m["ghat_final"] == pytest.approx(-10.0 - end)
+    assert m["tauhat_final"] == pytest.approx(0.5 * end)
+    assert m["hhat_final"] == pytest.approx((-10.0 - end) * 0.5 * end)
+    assert (m["scenario"], m["model"], m["controller"], m["seed"]) == (
+        s.name,
+        s.model,
+        s.controller.kind,
+        s.seed,
+    )
+    assert_plain_json(m)
+
+
+def test_empty_trajectory() -> None:
+    m = compute_metrics(Trajectory(torque_limit_nm=80.0), push_scenario())
+    assert m["fell"] is True and m["rows"] == 0 and m["duration_s"] is None
+    assert_plain_json(m)

@@ -1,0 +1,316 @@
+"""Scenarios: built-ins, profiles, pushes, and the TOML reader's acceptance and errors."""
+
+from __future__ import annotations
+
+import logging
+import math
+from pathlib import Path
+
+import pytest
+
+from plant.params import VehicleParams
+from plant.scenario import (
+    BUILTIN_NAMES,
+    ControllerSpec,
+    Profile,
+    Push,
+    Scenario,
+    ScenarioError,
+    builtin,
+    from_dict,
+    load,
+    with_overrides,
+)
+
+EXAMPLE = Path(__file__).resolve().parents[1] / "scripts" / "scenarios" / "example.toml"
+DEG = math.pi / 180.0
+
+
+def write(tmp_path: Path, text: str, name: str = "s.toml") -> str:
+    path = tmp_path / name
+    path.write_text(text)
+    return str(path)
+
+
+# --- Profile ---------------------------------------------------------------------------------
+
+
+def test_profile_interpolates_and_holds_its_ends() -> None:
+    p = Profile(((1.0, 2.0), (3.0, 6.0), (4.0, 6.0)))
+    assert p.at(-5.0) == 2.0  # before the first point: the first value
+    assert p.at(1.0) == 2.0
+    assert p.at(2.0) == pytest.approx(4.0)
+    assert p.at(2.5) == pytest.approx(5.0)
+    assert p.at(3.5) == pytest.approx(6.0)
+    assert p.at(100.0) == 6.0  # after the last: the last value
+
+
+def test_profile_single_point_is_constant() -> None:
+    p = Profile.constant(1.5)
+    assert [p.at(t) for t in (-1.0, 0.0, 7.0)] == [1.5, 1.5, 1.5]
+
+
+@pytest.mark.parametrize(
+    "points", [((0.0, 0.0), (0.0, 1.0)), ((1.0, 0.0), (0.5, 1.0)), (), ((0.0, math.nan),)]
+)
+def test_profile_rejects_bad_points(points: tuple) -> None:
+    with pytest.raises(ScenarioError):
+        Profile(points)
+
+
+# --- Push and Scenario -----------------------------------------------------------------------
+
+
+def test_push_at_is_the_force_only_inside_its_interval() -> None:
+    s = with_overrides(builtin("push"), duration_s=5.0)
+    (p,) = s.pushes
+    assert s.push_at(p.at_s - 1e-9) == (0.0, 0.0)
+    assert s.push_at(p.at_s) == (p.force_n, p.height_m)
+    assert s.push_at(p.at_s + p.duration_s / 2) == (p.force_n, p.height_m)
+    assert s.push_at(p.at_s + p.duration_s) == (0.0, 0.0)  # half-open interval
+
+
+def test_overlapping_pushes_are_rejected() -> None:
+    base = builtin("balance")
+    a = Push(at_s=1.0, force_n=100.0, duration_s=0.5, height_m=1.0)
+    b = Push(at_s=1.2, force_n=-50.0, duration_s=0.1, height_m=0.5)
+    with pytest.raises(ScenarioError, match="overlap"):
+        Scenario(**{**base.__dict__, "pushes": (a, b)})
+
+
+def test_pushes_are_kept_in_time_order() -> None:
+    base = builtin("balance")
+    late = Push(at_s=3.0, force_n=100.0, duration_s=0.1, height_m=1.0)
+    early = Push(at_s=1.0, force_n=-100.0, duration_s=0.1, height_m=1.0)
+    s = Scenario(**{**base.__dict__, "pushes": (late, early)})
+    assert s.pushes == (early, late)
+    assert s.push_at(1.05) == (-100.0, 1.0)
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"at_s": -1.0},
+        {"duration_s": 0.0},
+        {"height_m": -0.1},
+        {"force_n": math.inf},
+        {"force_n": "300"},
+    ],
+)
+def test_push_rejects_bad_values(kwargs: dict) -> None:
+    good = {"at_s": 1.0, "force_n": 10.0, "duration_s": 0.1, "height_m": 1.0}
+    with pytest.raises(ScenarioError, match=next(iter(kwargs))):
+        Push(**(good | kwargs))
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "field"),
+    [
+        ({"kind": "pid"}, "kind"),
+        ({"rate_hz": 0.0}, "rate_hz"),
+        ({"delay_periods": -1}, "delay_periods"),
+        ({"delay_periods": 1.5}, "delay_periods"),
+    ],
+)
+def test_controller_spec_rejects_bad_values(kwargs: dict, field: str) -> None:
+    with pytest.raises(ScenarioError, match=field):
+        ControllerSpec(**kwargs)
+
+
+# --- built-ins -------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", BUILTIN_NAMES)
+def test_builtins_share_the_defaults(name: str) -> None:
+    s = builtin(name)
+    assert s.name == name
+    assert s.model == "rigorous"
+    assert s.controller == ControllerSpec("robust", 200.0, 1)
+    assert s.vehicle.rider_mass_kg == 70.0
+    assert s.vehicle.body_cog_height_m == 0.85
+    assert s.seed == 1
+    assert load(name) == s
+
+
+def test_balance_starts_tilted_and_stands_still() -> None:
+    s = builtin("balance")
+    assert (s.duration_s, s.initial_tilt_deg, s.pushes) == (8.0, 3.0, ())
+    assert all(s.speed.at(t) == 0.0 and s.steer.at(t) == 0.0 for t in (0.0, 4.0, 8.0))
+
+
+def test_push_is_300_n_for_0_2_s_at_1_m_at_2_s() -> None:
+    s = builtin("push")
+    assert s.duration_s == 5.0
+    assert s.pushes == (Push(at_s=2.0, force_n=300.0, duration_s=0.2, height_m=1.0),)
+    assert s.initial_tilt_deg == 0.0
+
+
+def test_ride_profile_follows_its_plan() -> None:
+    s = builtin("ride")
+    assert s.duration_s == 35.0
+    assert s.pushes == ()
+    v = s.speed.at
+    # stand, ramp to 2 m/s by 5 s, hold to 9 s, to 0 by 12 s, hold to 13 s
+    assert (v(0.5), v(1.0), v(3.0), v(5.0), v(9.0), v(12.0), v(13.0)) == pytest.approx(
+        (0.0, 0.0, 1.0, 2.0, 2.0, 0.0, 0.0)
+    )
+    # backward: -1 m/s by 16 s, held to 18 s, back to 0 by 20 s, then 1 m/s forward by 23 s
+    assert (v(16.0), v(18.0), v(20.0), v(23.0)) == pytest.approx((-1.0, -1.0, 0.0, 1.0))
+    assert v(34.0) == pytest.approx(0.0) and v(35.0) == pytest.approx(0.0)
+    r = s.steer.at
+    assert r(23.9) == 0.0
+    assert r(25.5) == pytest.approx(-30.0 * DEG)  # left turn: negative
+    assert r(24.25) == pytest.approx(-15.0 * DEG)  # ramped, not stepped
+    assert r(27.5) == pytest.approx(0.0)
+    assert r(29.5) == pytest.approx(30.0 * DEG)  # right turn: positive
+    assert r(32.0) == pytest.approx(0.0)
+    assert v(25.5) == pytest.approx(1.0) and v(29.5) == pytest.approx(1.0)  # turns while moving
+
+
+def test_unknown_builtin_names_the_choices() -> None:
+    with pytest.raises(ScenarioError, match="unknown scenario 'bogus'.*balance, push, ride"):
+        load("bogus")
+
+
+# --- overrides -------------------------------------------------------------------------------
+
+
+def test_with_overrides_replaces_only_what_is_given() -> None:
+    s = builtin("push")
+    o = with_overrides(s, model="paper", controller_kind="paper", duration_s=1.5, seed=9)
+    assert (o.model, o.controller.kind, o.duration_s, o.seed) == ("paper", "paper", 1.5, 9)
+    assert o.controller.rate_hz == s.controller.rate_hz
+    assert o.pushes == s.pushes
+    assert with_overrides(s) == s
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"duration_s": 0.0},
+        {"duration_s": -1.0},
+        {"seed": -1},
+        {"model": "x"},
+        {"controller_kind": "x"},
+    ],
+)
+def test_with_overrides_validates(kwargs: dict) -> None:
+    with pytest.raises(ScenarioError):
+        with_overrides(builtin("push"), **kwargs)
+
+
+# --- TOML ------------------------------------------------------------------------------------
+
+
+def test_example_file_loads_with_its_values() -> None:
+    s = load(str(EXAMPLE))
+    assert s.name == "example"
+    assert (s.duration_s, s.seed, s.model) == (8.0, 7, "rigorous")
+    assert s.controller == ControllerSpec("robust", 200.0, 1)
+    assert s.vehicle == VehicleParams(rider_mass_kg=70.0, body_cog_height_m=0.85)
+    assert s.pushes == (Push(2.0, 300.0, 0.2, 1.0),)
+    assert s.speed.at(6.0) == pytest.approx(0.5)
+    assert s.steer.at(6.0) == pytest.approx(20.0 * DEG)  # degrees in the file, rad/s inside
+
+
+def test_missing_keys_take_the_defaults(tmp_path: Path) -> None:
+    s = load(write(tmp_path, "", name="empty.toml"))
+    ref = builtin("push")
+    assert s.name == "empty"  # the file's stem
+    assert (s.duration_s, s.seed, s.model, s.controller, s.vehicle) == (
+        ref.duration_s,
+        ref.seed,
+        ref.model,
+        ref.controller,
+        ref.vehicle,
+    )
+    assert s.pushes == ()  # no [[push]]: no push
+    assert s.speed.at(3.0) == 0.0 and s.steer.at(3.0) == 0.0
+    assert s.noise is True and s.initial_tilt_deg == 0.0
+
+
+def test_push_fields_default_to_the_builtin_push() -> None:
+    s = from_dict({"push": [{"at_s": 3.0}]}, name="x")
+    (ref,) = builtin("push").pushes
+    assert s.pushes == (Push(3.0, ref.force_n, ref.duration_s, ref.height_m),)
+
+
+def test_extra_vehicle_fields_and_top_level_keys() -> None:
+    s = from_dict(
+        {
+            "name": "heavy-platform",
+            "initial_tilt_deg": -2,
+            "noise": False,
+            "vehicle": {"platform_mass_kg": 25, "track_m": 0.55},
+            "controller": {"rate_hz": 500, "delay_periods": 2, "kind": "paper"},
+        },
+        name="ignored",
+    )
+    assert s.name == "heavy-platform"
+    assert (s.initial_tilt_deg, s.noise) == (-2.0, False)
+    assert (s.vehicle.platform_mass_kg, s.vehicle.track_m) == (25.0, 0.55)
+    assert s.controller == ControllerSpec("paper", 500.0, 2)
+
+
+@pytest.mark.parametrize(
+    ("doc", "pattern"),
+    [
+        ({"duraton_s": 5.0}, r"unknown key 'duraton_s' in the top level"),
+        ({"vehicle": {"rider_mas_kg": 70}}, r"unknown key 'rider_mas_kg' in \[vehicle\]"),
+        ({"controller": {"gain": 1}}, r"unknown key 'gain' in \[controller\]"),
+        ({"push": [{"at_s": 1.0}, {"force": 3}]}, r"unknown key 'force' in \[\[push\]\] #2"),
+        ({"speed": [{"at_s": 0, "mps": 0, "x": 1}]}, r"unknown key 'x' in \[\[speed\]\] #1"),
+        ({"steer": [{"at_s": 0, "rate": 1}]}, r"unknown key 'rate' in \[\[steer\]\] #1"),
+        ({"vehicle": {"rider_mass_kg": -5.0}}, r"\[vehicle\]: vehicle.rider_mass_kg must be"),
+        ({"vehicle": {"rider_mass_kg": "heavy"}}, r"\[vehicle\] rider_mass_kg must be a number"),
+        ({"vehicle": {"imu_height_m": -0.1}}, r"imu_height_m must be a finite number >= 0"),
+        ({"vehicle": 3}, r"'vehicle' must be a table"),
+        ({"duration_s": 0.0}, r"duration_s must be > 0"),
+        ({"duration_s": "5"}, r"duration_s must be a number"),
+        ({"seed": 1.5}, r"seed must be an integer"),
+        ({"model": "exact"}, r"model must be one of 'rigorous', 'paper', got 'exact'"),
+        ({"controller": {"kind": "pid"}}, r"\[controller\]: controller.kind must be one of"),
+        ({"controller": {"rate_hz": 0}}, r"\[controller\]: controller.rate_hz must be > 0"),
+        ({"controller": {"delay_periods": -1}}, r"controller.delay_periods must be >= 0"),
+        ({"push": {"at_s": 1.0}}, r"written \[\[push\]\] \(double brackets\)"),
+        ({"push": [{"duration_s": -0.2}]}, r"\[\[push\]\] #1: push.duration_s must be > 0"),
+        (
+            {"speed": [{"at_s": 1, "mps": 0}, {"at_s": 1, "mps": 1}]},
+            r"\[\[speed\]\] #2.*increasing",
+        ),
+        ({"steer": [{"at_s": 2, "yaw_rate_dps": 0}, {"at_s": 1, "yaw_rate_dps": 1}]}, r"#2"),
+        ({"speed": [{"at_s": 1}]}, r"\[\[speed\]\] #1 is missing 'mps'"),
+        ({"speed": []}, r"\[\[speed\]\] is empty"),
+        ({"noise": "yes"}, r"noise must be true or false"),
+        ({"initial_tilt_deg": 95}, r"initial_tilt_deg must be within"),
+    ],
+)
+def test_bad_documents_say_what_and_where(doc: dict, pattern: str) -> None:
+    with pytest.raises(ScenarioError, match=pattern):
+        from_dict(doc, name="bad")
+
+
+def test_file_errors_name_the_file(tmp_path: Path) -> None:
+    path = write(tmp_path, "duration_s = 5\n[vehicle]\nrider_mass_kg = -1\n")
+    with pytest.raises(ScenarioError, match=r"s\.toml: \[vehicle\]: .*rider_mass_kg"):
+        load(path)
+
+
+def test_malformed_toml(tmp_path: Path) -> None:
+    with pytest.raises(ScenarioError, match="not valid TOML"):
+        load(write(tmp_path, "duration_s = = 5\n"))
+
+
+def test_unreadable_files(tmp_path: Path) -> None:
+    with pytest.raises(ScenarioError, match="cannot read scenario file .*missing.toml"):
+        load(str(tmp_path / "missing.toml"))
+    (tmp_path / "dir.toml").mkdir()
+    with pytest.raises(ScenarioError, match="cannot read scenario file"):
+        load(str(tmp_path / "dir.toml"))
+
+
+def test_heavy_rider_warns(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    with caplog.at_level(logging.WARNING, logger="plant.params"):
+        s = load(write(tmp_path, "[vehicle]\nrider_mass_kg = 100.0\n"))
+    assert s.vehicle.rider_mass_kg == 100.0
+    assert any("100 kg" in r.getMessage() for r in caplog.records)
