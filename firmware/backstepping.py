@@ -101,7 +101,7 @@ def adaptation_rates(
 # (29°) of it, leaving ≈ 50° — the classic target, and room for a light rider (ĝ0/g up to
 # 1.8 raises ω_c) and for ĝ's own adaptation. It reproduces the prototype's findings: at
 # 200 Hz with one period of delay, k1 = 40, k2 = 15 (clean, 50° left), where the paper's
-# 118 / 26.4 keep only ≈ 7° (the saturated limit cycle). The paper's gains at 500 Hz keep
+# 118 / 26.4 keep only ≈ 6° (the saturated limit cycle). The paper's gains at 500 Hz keep
 # ≈ 44°, which this rule would also accept; a budget linear in 1/T_d cannot return both 40
 # at 200 Hz and 118 at 500 Hz (T_d only halves between them), so it gives 80 / 26.4 there.
 PHASE_BUDGET_RAD = 0.36
@@ -256,11 +256,12 @@ class RobustOptions:
                            0.5 /s is a 2 s leak: slow beside a 0.2–0.7 s push recovery, so
                            what (61) learns in a push is kept through it, but fast enough
                            that what a limit cycle or noise pumps in bleeds off in seconds.
-    e2_dead_zone           |e2| [rad/s] at or below which (61) is off. 0.04 rad/s is ≈ 2σ of
-                           e2's noise at k1 = 40 with the plant's default IMU noise after the
-                           pitch filter (σ_θ̂ ≈ 0.025°, σ_θ̇̂ ≈ 0.055 °/s give σ_e2 ≈ 0.018
-                           rad/s); at the paper's k1 = 118 σ_e2 ≈ 0.053 rad/s, so scale it
-                           (`e2_noise_dead_zone`).
+    e2_dead_zone           |e2| [rad/s] at or below which (61) is off. 0.04 rad/s covers the
+                           noise e2 gets from the sensors after the pitch filter: with the
+                           plant's default IMU noise σ_θ̂ ≈ 0.016°, σ_θ̇̂ ≈ 0.05 °/s, so
+                           σ_e2 ≈ 0.012 rad/s at k1 = 40 (0.04 ≈ 3.5σ) and 0.034 rad/s at
+                           the paper's k1 = 118 (≈ 1.2σ; scale it, `e2_noise_dead_zone`).
+                           With TKJ's R the angle is noisier (0.025°: σ_e2 0.018, 0.053).
     """
 
     g_bounds: tuple[float, float] = field(default_factory=g_bounds_for_riders)

@@ -16,7 +16,10 @@ The rate handed on to the controller is θ̇̂ = ω_y − b̂ with the bias afte
 Units. TKJ's defaults (Q_angle 0.001, Q_bias 0.003, R_measure 0.03) are tuned for angles
 in degrees and rates in °/s. A variance scales with the square of the unit, so in radians
 each is multiplied by (π/180)²; the filter's gains K = P Hᵀ (H P Hᵀ + R)⁻¹ depend only on
-the ratios Q/R, so converting all three by the same factor gives exactly TKJ's filter.
+the ratios Q/R, so converting all three by the same factor gives exactly TKJ's filter
+(`PitchFilterParams.tkj()`, checked against a transcription of TKJ's code in the tests).
+
+The default R is not TKJ's: see `PitchFilterParams`.
 """
 
 from __future__ import annotations
@@ -30,6 +33,8 @@ from filterpy.kalman import KalmanFilter
 from firmware.board_config import STANDARD_GRAVITY
 from firmware.design_model import check_positive
 
+TKJ_R_MEASURE = 0.03  # [deg²], TKJ Electronics' KalmanFilter default
+
 # A variance in deg² (or (°/s)²) times this is the same variance in rad² (or (rad/s)²).
 DEG2_TO_RAD2 = (math.pi / 180.0) ** 2
 
@@ -41,18 +46,34 @@ class PitchFilterParams:
     q_angle   process noise of the angle [deg²/s] (TKJ's Q_angle; multiplied by dt per step)
     q_bias    process noise of the bias [(deg/s)²/s] (TKJ's Q_bias; multiplied by dt per step)
     r_measure variance of the accelerometer angle [deg²] (TKJ's R_measure; not scaled by dt)
-    p0_angle  initial variance of the angle [deg²]
-    p0_bias   initial variance of the bias [(deg/s)²]
+    p0_angle  initial variance of the angle [deg²], or None: the steady state's
+    p0_bias   initial variance of the bias [(deg/s)²], or None: the steady state's
 
-    TKJ starts from P = 0 after ``setAngle``; a non-zero P0 lets the filter learn the bias
-    from its first samples instead of waiting for Q_bias to open the covariance up.
+    R. TKJ's R_measure = 0.03 deg² (σ 0.17°) is less than the accelerometer's white noise
+    alone here (4 mg ⇒ σ 0.23°), and a scooter's accelerometer also feels what the odometry
+    compensation of `accel_tilt` misses and the IMU's own pitch acceleration h θ̈ — a
+    degree or more while the wheels work. In the closed loop (rigorous plant, robust
+    controller, 200 Hz) TKJ's R lets those errors through: the bias estimate ran to 13 °/s,
+    the tilt to ±18° with the wheels saturated two thirds of the time. R = 1 deg² (σ = 1°,
+    33× TKJ's) says "trust the accelerometer to about a degree": the same runs then hold
+    balance with 0.4 % saturation, settle the default push in 0.8 s, find the gyro's bias
+    to 0.02 °/s in 8 s (R from 0.3 to 10 deg² all behaved; 0.03 and 30 did not). The cost
+    is a slower bias learning (≈ 0.1 °/s left after 3 s, 0.03 °/s after 5 s, against TKJ's
+    0.1 °/s after 2 s); the angle's noise falls (σ 0.016° against 0.025°).
+
+    P0. TKJ starts from P = 0 after ``setAngle``, so its bias is learnt only once Q_bias has
+    opened the covariance up. A wide P0 (say 1 deg²) is worse in a balancing loop: for the
+    first few hundred samples K ≈ 1 and the filter follows every dynamic acceleration the
+    accelerometer feels (a closed-loop run fell that way). The default starts at the
+    steady-state covariance for the filter's dt, so the filter behaves from its first sample
+    as it will for ever (angle gain ≈ 0.0066 per sample at 200 Hz with R = 1 deg²).
     """
 
     q_angle: float = 0.001
     q_bias: float = 0.003
-    r_measure: float = 0.03
-    p0_angle: float = 1.0
-    p0_bias: float = 1.0
+    r_measure: float = 1.0
+    p0_angle: float | None = None
+    p0_bias: float | None = None
 
     def __post_init__(self) -> None:
         check_positive(
@@ -60,9 +81,20 @@ class PitchFilterParams:
             q_angle=self.q_angle,
             q_bias=self.q_bias,
             r_measure=self.r_measure,
-            p0_angle=self.p0_angle,
-            p0_bias=self.p0_bias,
         )
+        for name in ("p0_angle", "p0_bias"):
+            value = getattr(self, name)
+            if value is not None and (
+                not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0.0
+            ):
+                raise ValueError(
+                    f"PitchFilterParams.{name} must be None or a finite number >= 0, got {value!r}"
+                )
+
+    @classmethod
+    def tkj(cls, **overrides: float | None) -> PitchFilterParams:
+        """TKJ Electronics' own defaults, R_measure = 0.03 deg² included."""
+        return cls(**{"q_angle": 0.001, "q_bias": 0.003, "r_measure": TKJ_R_MEASURE, **overrides})
 
     @property
     def q_angle_rad(self) -> float:
@@ -92,6 +124,7 @@ class PitchFilter:
         kf.Q = np.diag([p.q_angle_rad, p.q_bias_rad]) * dt
         kf.R = np.array([[p.r_measure_rad]])
         self._kf = kf
+        self._P_steady = steady_state_covariance(kf.F, kf.H, kf.Q, kf.R)
         self._rate = 0.0
         self.reset(0.0)
 
@@ -99,7 +132,16 @@ class PitchFilter:
         """Start again from θ̂ = angle, b̂ = bias, with the initial covariance P0."""
         p = self.params
         self._kf.x = np.array([[float(angle)], [float(bias)]])
-        self._kf.P = np.diag([p.p0_angle, p.p0_bias]) * DEG2_TO_RAD2
+        P = self._P_steady.copy()
+        if p.p0_angle is not None or p.p0_bias is not None:
+            # Given values replace the steady state's, with no cross-covariance (TKJ's way).
+            given = np.diag(P).copy()
+            if p.p0_angle is not None:
+                given[0] = p.p0_angle * DEG2_TO_RAD2
+            if p.p0_bias is not None:
+                given[1] = p.p0_bias * DEG2_TO_RAD2
+            P = np.diag(given)
+        self._kf.P = P
         self._rate = 0.0
 
     def update(self, gyro_rate_rad_s: float, accel_angle_rad: float) -> tuple[float, float]:
@@ -137,6 +179,34 @@ class PitchFilter:
     def P(self) -> np.ndarray:
         """The state covariance (a copy) [rad², rad²/s, (rad/s)²]."""
         return self._kf.P.copy()
+
+
+def steady_state_covariance(
+    F: np.ndarray, H: np.ndarray, Q: np.ndarray, R: np.ndarray
+) -> np.ndarray:
+    """The a-posteriori P the filter settles to.
+
+    The prior P⁻ solves the filter's discrete algebraic Riccati equation
+    P⁻ = F P⁻ Fᵀ − F P⁻ Hᵀ (H P⁻ Hᵀ + R)⁻¹ H P⁻ Fᵀ + Q, found by the structure-preserving
+    doubling algorithm (Chu, Fan & Lin 2005) on the dual pair (Fᵀ, Hᵀ): A₀ = Fᵀ,
+    G₀ = Hᵀ R⁻¹ H, X₀ = Q; W = (I + G X)⁻¹, A ← A W A, G ← G + A W G Aᵀ, X ← X + Aᵀ X W A.
+    It converges quadratically (~11 steps here, where plain iteration of the recursion takes
+    ~1300). Then P = P⁻ − P⁻ Hᵀ (H P⁻ Hᵀ + R)⁻¹ H P⁻.
+    """
+    eye = np.eye(F.shape[0])
+    A, G, X = F.T.copy(), H.T @ np.linalg.inv(R) @ H, Q.copy()
+    for _ in range(100):
+        W = np.linalg.inv(eye + G @ X)
+        A, G, X_new = A @ W @ A, G + A @ W @ G @ A.T, X + A.T @ X @ W @ A
+        converged = np.max(np.abs(X_new - X)) <= 1e-14 * np.max(np.abs(X_new))
+        X = X_new
+        if converged:
+            break
+    else:
+        raise RuntimeError("the pitch filter's Riccati equation did not converge")
+    K = X @ H.T @ np.linalg.inv(H @ X @ H.T + R)
+    P = (eye - K @ H) @ X
+    return 0.5 * (P + P.T)
 
 
 def accel_tilt(

@@ -19,7 +19,7 @@ from firmware.samples import STANDSTILL
 from firmware.wheel_driver import WheelDriver, WheelDriverConfig
 from plant.dynamics import DELTA, DELTA_DOT, THETA, THETA_DOT, X, X_DOT
 from plant.params import PlantParams
-from plant.plant import Plant
+from plant.hardware import Plant
 from plant.scenario import Scenario
 from plant.trajectory import Trajectory
 

@@ -28,10 +28,8 @@ ACCEL_ANGLE_NOISE = 0.004  # [rad]: 4 mg of f_x noise at 1 g
 
 
 def tkj_kalman_degrees(gyro_dps, accel_deg, dt, p: PitchFilterParams):
-    """TKJ Electronics' KalmanFilter::getAngle, transcribed, in its own units (degrees).
-
-    The only change: P starts at diag(p0_angle, p0_bias) rather than 0, as PitchFilter does.
-    """
+    """TKJ Electronics' KalmanFilter::getAngle, transcribed, in its own units (degrees),
+    P starting at diag(p0_angle, p0_bias) (TKJ's own start is P = 0)."""
     angle, bias = 0.0, 0.0
     P = [[p.p0_angle, 0.0], [0.0, p.p0_bias]]
     out = []
@@ -63,12 +61,13 @@ def slow_sine(duration: float, amplitude_deg: float = 3.0, freq_hz: float = 0.3)
     return t, a * np.sin(w * t), a * w * np.cos(w * t)
 
 
-def test_pitch_filter_in_radians_is_tkj_filter_in_degrees():
+@pytest.mark.parametrize("p0", [0.0, 1.0], ids=["TKJ P0=0", "P0=1"])
+def test_pitch_filter_in_radians_is_tkj_filter_in_degrees(p0):
     rng = np.random.default_rng(11)
     t, theta, theta_dot = slow_sine(3.0)
     gyro = theta_dot + math.radians(0.5) + rng.normal(0, GYRO_NOISE, t.size)
     accel = theta + rng.normal(0, ACCEL_ANGLE_NOISE, t.size)
-    params = PitchFilterParams()
+    params = PitchFilterParams.tkj(p0_angle=p0, p0_bias=p0)
     f = PitchFilter(params, DT)
     ours = np.array([f.update(g, a)[0] for g, a in zip(gyro, accel, strict=True)])
     ref = tkj_kalman_degrees(np.degrees(gyro), np.degrees(accel), DT, params)
@@ -88,8 +87,9 @@ def test_pitch_filter_finds_the_gyro_bias_and_tracks_the_angle():
     bias_err = np.degrees(np.abs(est[:, 2] - true_bias))
     angle_err = np.degrees(np.abs(est[:, 0] - theta))
     settled = t >= 3.0
-    # Measured (seed 3): |b̂ − b| ≤ 0.098 °/s from 2 s on, 0.025 °/s rms in steady state;
-    # the angle error ≤ 0.07° from 5 s on, 0.028° rms (the accelerometer alone: 0.23° rms).
+    # Measured (seed 3, R = 1 deg²): |b̂ − b| ≤ 0.096 °/s from 3 s on, ≤ 0.029 °/s from 5 s,
+    # 0.011 °/s rms in steady state; the angle error ≤ 0.05° from 5 s on, 0.015° rms (the
+    # accelerometer alone: 0.23° rms).
     assert bias_err[settled].max() < 0.15
     assert abs(np.mean(np.degrees(est[t >= 5.0, 2] - true_bias))) < 0.03
     assert angle_err[t >= 5.0].max() < 0.15
@@ -97,6 +97,19 @@ def test_pitch_filter_finds_the_gyro_bias_and_tracks_the_angle():
     # The rate handed on is the gyro less the bias after the update.
     assert f.rate == pytest.approx(gyro[-1] - f.bias)
     assert est[-1, 1] == pytest.approx(f.rate)
+
+
+def test_pitch_filter_starts_in_its_steady_state():
+    # The default P0 is the Riccati solution: updates leave P where it is, and the gain is
+    # the small steady one from the first sample (a wide P0 would give K ≈ 1).
+    f = PitchFilter(PitchFilterParams(), DT)
+    P0 = f.P
+    for _ in range(5):
+        f.update(0.01, 0.02)
+    np.testing.assert_allclose(f.P, P0, rtol=1e-9)
+    f.reset(0.0)
+    f.update(0.0, 1.0)
+    assert 0.0 < f.angle < 0.02  # K₀ ≈ 0.0066 per sample at 200 Hz
 
 
 def test_pitch_filter_reset_and_validation():
@@ -109,6 +122,8 @@ def test_pitch_filter_reset_and_validation():
         PitchFilterParams(q_bias=0.0)
     with pytest.raises(ValueError, match="r_measure"):
         PitchFilterParams(r_measure=float("inf"))
+    with pytest.raises(ValueError, match="p0_bias"):
+        PitchFilterParams(p0_bias=-1.0)
     with pytest.raises(ValueError, match="dt"):
         PitchFilter(PitchFilterParams(), -1.0)
 

@@ -1,0 +1,313 @@
+"""A CAN bus between processes of one host: UDP multicast pinned to the loopback interface.
+
+This is the fallback for machines without SocketCAN (WSL2, containers, CI kernels built
+without ``CONFIG_CAN``). python-can's own ``udp_multicast`` interface is close, but its
+defaults (``hop_limit=1``, the kernel's choice of outgoing interface) put every frame on
+the LAN, and a sender hears its own frames back. This bus:
+
+- sends with TTL 0 through ``127.0.0.1`` (``IP_MULTICAST_IF``) and joins its group on
+  ``127.0.0.1`` only, so no frame can leave the host; options that would change that are
+  refused with a ``ValueError``;
+- drops the multicast echo of its own frames, as a CAN controller does (unless
+  ``receive_own_messages=True``), and drops datagrams that do not come from 127.0.0.0/8;
+- uses a 4 MiB receive buffer (best effort) so a receiver that falls behind a burst
+  loses fewer frames.
+
+Semantics that still differ from CAN: no arbitration, and frames can be lost when a
+receiver falls behind (counted nowhere but in the gaps). Each group+port pair is one bus;
+give each parallel test run its own port.
+
+Registered as the python-can interface ``loopback`` (entry point ``can.interface``), so
+``can.Bus(interface="loopback", channel="239.74.67.1")`` and
+``python -m can.logger -i loopback -c 239.74.67.1 --port=43110`` work once the package
+is installed. ``python -m firmware.runtime.loopback GROUP --port PORT`` dumps a bus in
+``candump -L`` format without needing the registration.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ipaddress
+import logging
+import os
+import select
+import socket
+import struct
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import can
+import msgpack
+from can import BusABC, CanProtocol, Message
+
+log = logging.getLogger(__name__)
+
+#: Default groups and ports of the two buses. 239.0.0.0/8 is administratively scoped:
+#: even a misconfigured router must not forward it, a second line of defence after TTL 0.
+VEHICLE_GROUP = "239.74.67.1"
+IO_GROUP = "239.74.67.2"
+DEFAULT_PORTS: dict[str, int] = {VEHICLE_GROUP: 43110, IO_GROUP: 43111}
+DEFAULT_PORT = DEFAULT_PORTS[VEHICLE_GROUP]
+
+LOOPBACK_ADDRESS = "127.0.0.1"
+RECEIVE_BUFFER_BYTES = 4 * 1024 * 1024
+_MAX_DATAGRAM = 2048  # a packed CAN FD frame is ~120 bytes; anything larger is not ours
+_FORMAT_VERSION = 1
+
+
+@dataclass
+class LoopbackStats:
+    """Frame counters of one bus instance (for run statistics and tests)."""
+
+    sent: int = 0
+    received: int = 0
+    dropped_own: int = 0  # multicast echo of our own frames, dropped like CAN does
+    dropped_foreign: int = 0  # datagrams from outside 127.0.0.0/8 (should never happen)
+    malformed: int = 0  # datagrams on our group+port that are not our frames
+
+
+def _check_group(channel: str) -> ipaddress.IPv4Address:
+    try:
+        group = ipaddress.ip_address(channel)
+    except ValueError:
+        raise ValueError(
+            f"loopback bus channel {channel!r} is not an IP address; "
+            f"give an IPv4 multicast group in 239.0.0.0/8, e.g. {VEHICLE_GROUP}"
+        ) from None
+    if not isinstance(group, ipaddress.IPv4Address) or group not in ipaddress.ip_network(
+        "239.0.0.0/8"
+    ):
+        raise ValueError(
+            f"loopback bus channel {channel!r} is not an administratively scoped IPv4 "
+            f"multicast group; give one in 239.0.0.0/8, e.g. {VEHICLE_GROUP}"
+        )
+    return group
+
+
+def _check_pinned_to_loopback(interface: str, ttl: int) -> None:
+    """Refuse any setting that could send a frame off this host."""
+    if interface != LOOPBACK_ADDRESS:
+        raise ValueError(
+            f"loopback bus option multicast_interface={interface!r} is refused: this bus only "
+            f"runs on {LOOPBACK_ADDRESS} so that no frame leaves the host"
+        )
+    if ttl != 0:
+        raise ValueError(
+            f"loopback bus option ttl/hop_limit={ttl!r} is refused: it must be 0 so that "
+            "no frame leaves the host"
+        )
+
+
+class LoopbackMulticastBus(BusABC):
+    """python-can bus over UDP multicast on 127.0.0.1 (interface name ``loopback``).
+
+    :param channel: the bus's multicast group, in 239.0.0.0/8.
+    :param port: UDP port; defaults to 43110 for the vehicle group, 43111 for the io
+        group, 43110 for any other group.
+    :param receive_own_messages: deliver our own frames back (``is_rx=False``).
+    :param multicast_interface: must be 127.0.0.1; there only to refuse others loudly.
+    :param ttl: must be 0; ``hop_limit`` (python-can's udp_multicast name) is an alias.
+    :param can_filters: see :meth:`can.BusABC.set_filters` (applied in Python).
+    """
+
+    def __init__(
+        self,
+        channel: str = VEHICLE_GROUP,
+        port: int | None = None,
+        receive_own_messages: bool = False,
+        multicast_interface: str = LOOPBACK_ADDRESS,
+        ttl: int = 0,
+        can_filters: can.typechecking.CanFilters | None = None,
+        **kwargs: Any,
+    ) -> None:
+        ttl = kwargs.pop("hop_limit", ttl)
+        _check_pinned_to_loopback(multicast_interface, ttl)
+        group = _check_group(str(channel))
+        port = DEFAULT_PORTS.get(str(group), DEFAULT_PORT) if port is None else int(port)
+        if not 0 < port < 65536:
+            raise ValueError(f"loopback bus option port={port} is not a UDP port (1-65535)")
+        # can.Bus passes generic options through (bitrate from a config file, fd, ...);
+        # they mean nothing here, so they are ignored rather than refused.
+        kwargs.pop("bitrate", None)
+        if kwargs:
+            log.debug("loopback bus ignores options %s", sorted(kwargs))
+
+        self.channel = str(group)
+        self.port = port
+        self.channel_info = f"loopback multicast {group}:{port} on lo"
+        self.receive_own_messages = receive_own_messages
+        self.stats = LoopbackStats()
+        # Random per instance: two buses in one process (or a restarted process) must not
+        # mistake each other's frames for their own echo.
+        self.sender_id = int.from_bytes(os.urandom(8), "big")
+        self._destination = (str(group), port)
+        self._packer = msgpack.Packer(use_bin_type=True)
+        self._socket = self._open_socket(group, port)
+        self._can_protocol = CanProtocol.CAN_FD
+        super().__init__(channel=self.channel, can_filters=can_filters, **kwargs)
+
+    @staticmethod
+    def _open_socket(group: ipaddress.IPv4Address, port: int) -> socket.socket:
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            # Several processes (boards, plant, a sniffer) share one group and port.
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            if hasattr(socket, "SO_REUSEPORT"):
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER_BYTES)
+            except OSError as error:  # capped or refused: a smaller buffer still works
+                log.debug("could not enlarge the receive buffer: %s", error)
+            loopback = socket.inet_aton(LOOPBACK_ADDRESS)
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, loopback)
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
+            membership = struct.pack("4s4s", group.packed, loopback)
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, membership)
+            try:
+                # Bound to the group, a socket hears only that group even when other
+                # groups use the same port (Linux, macOS).
+                sock.bind((str(group), port))
+            except OSError:
+                sock.bind(("", port))  # Windows binds to the wildcard address only
+        except OSError as error:
+            sock.close()
+            raise can.CanInitializationError(
+                f"could not open the loopback multicast bus {group}:{port}: {error}"
+            ) from error
+        return sock
+
+    def send(self, msg: Message, timeout: float | None = None) -> None:
+        """Put one frame on the bus (``timeout`` is unused: a loopback send never waits)."""
+        wire_time = time.time()
+        datagram = self._packer.pack(
+            [
+                _FORMAT_VERSION,
+                self.sender_id,
+                wire_time,
+                msg.arbitration_id,
+                msg.is_extended_id,
+                msg.is_remote_frame,
+                msg.is_error_frame,
+                msg.is_fd,
+                msg.bitrate_switch,
+                msg.error_state_indicator,
+                msg.dlc,
+                bytes(msg.data),
+            ]
+        )
+        try:
+            self._socket.sendto(datagram, self._destination)
+        except OSError as error:
+            raise can.CanOperationError(
+                f"could not send on {self.channel_info}: {error}"
+            ) from error
+        self.stats.sent += 1
+
+    def _recv_internal(self, timeout: float | None) -> tuple[Message | None, bool]:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            remaining = None if deadline is None else max(0.0, deadline - time.monotonic())
+            readable, _, _ = select.select([self._socket], [], [], remaining)
+            if readable:
+                try:
+                    datagram, (source, _) = self._socket.recvfrom(
+                        _MAX_DATAGRAM, getattr(socket, "MSG_DONTWAIT", 0)
+                    )
+                except BlockingIOError:  # another reader of this bus took it
+                    datagram = None
+                if datagram is not None:
+                    msg = self._decode(datagram, source)
+                    if msg is not None:
+                        return msg, False
+            if deadline is not None and time.monotonic() >= deadline:
+                return None, False
+
+    def _decode(self, datagram: bytes, source: str) -> Message | None:
+        if not source.startswith("127."):
+            self.stats.dropped_foreign += 1
+            log.warning("dropped a datagram from %s on %s", source, self.channel_info)
+            return None
+        try:
+            fields = msgpack.unpackb(datagram, raw=False)
+            if not (isinstance(fields, list) and len(fields) == 12):
+                raise ValueError("not a 12-field frame record")
+            if fields[0] != _FORMAT_VERSION:
+                raise ValueError(f"format version {fields[0]!r}, expected {_FORMAT_VERSION}")
+        except (ValueError, TypeError, msgpack.UnpackException) as problem:
+            self.stats.malformed += 1
+            # Logged once: a stray sender on our port would otherwise flood the log.
+            level = logging.WARNING if self.stats.malformed == 1 else logging.DEBUG
+            log.log(
+                level,
+                "ignored a datagram that is not a frame on %s (%s); is another program "
+                "using port %d?",
+                self.channel_info,
+                problem,
+                self.port,
+            )
+            return None
+        (_, sender, wire_time, arbitration_id, extended, remote, error, fd, brs, esi, dlc,
+         data) = fields  # fmt: skip
+        own = sender == self.sender_id
+        if own and not self.receive_own_messages:
+            self.stats.dropped_own += 1
+            return None
+        self.stats.received += 1
+        return Message(
+            timestamp=wire_time,  # the same for every receiver, as on a real bus
+            arbitration_id=arbitration_id,
+            is_extended_id=extended,
+            is_remote_frame=remote,
+            is_error_frame=error,
+            is_fd=fd,
+            bitrate_switch=brs,
+            error_state_indicator=esi,
+            dlc=dlc,
+            data=data,
+            channel=self.channel,
+            is_rx=not own,
+        )
+
+    def fileno(self) -> int:
+        """The socket's descriptor, for an event loop's ``select`` (-1 once shut down)."""
+        return self._socket.fileno()
+
+    def shutdown(self) -> None:
+        """Leave the group and close the socket; safe to call twice."""
+        super().shutdown()
+        self._socket.close()
+
+    @staticmethod
+    def _detect_available_configs() -> list[can.typechecking.AutoDetectedConfig]:
+        return [
+            {"interface": "loopback", "channel": VEHICLE_GROUP},
+            {"interface": "loopback", "channel": IO_GROUP},
+        ]
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Dump a loopback bus in ``candump -L`` format (works without the entry point)."""
+    parser = argparse.ArgumentParser(
+        prog="python -m firmware.runtime.loopback", description=main.__doc__
+    )
+    parser.add_argument("group", nargs="?", default=VEHICLE_GROUP, help="multicast group")
+    parser.add_argument("--port", type=int, default=None, help="UDP port")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    with LoopbackMulticastBus(args.group, port=args.port) as bus:
+        log.info("listening on %s (Ctrl-C to stop)", bus.channel_info)
+        name = f"lo{bus.port}"
+        try:
+            for msg in bus:
+                width = 8 if msg.is_extended_id else 3
+                payload = "R" if msg.is_remote_frame else msg.data.hex().upper()
+                line = f"({msg.timestamp:.6f}) {name} {msg.arbitration_id:0{width}X}#{payload}"
+                print(line, flush=True)  # the frames are this tool's output, not a log
+        except KeyboardInterrupt:
+            pass
+
+
+if __name__ == "__main__":
+    main()
