@@ -39,6 +39,9 @@ CONTROLLER_KINDS = ("paper", "robust")
 
 
 class MasterState(IntEnum):
+    """The master's states, numbered as MASTER_STATUS.STATE in the DBC."""
+
+    CALIBRATING = 1  # scooter held still: averaging the gyro's bias and the tilt
     BALANCING = 2
     FAULT = 3
 
@@ -59,7 +62,15 @@ class MasterConfig:
     gains: BacksteppingGains | None = None  # None: the paper's, or the rate rule for robust
     robust: RobustOptions | None = None
     tilt_cutoff_rad: float = math.radians(45.0)
-    odometry_accel_tau_s: float = 0.05  # low-pass on d/dt of the wheel speed
+    # The rider holds the scooter still this long at power-up while the master averages
+    # the gyro (its bias) and the accelerometer (the starting tilt): started from a
+    # moving accelerometer the filter would believe a tilt that is not there.
+    calibration_s: float = 1.0
+    odometry_accel_tau_s: float = 0.02  # low-pass on d/dt of the wheel speed
+    # The odometry's acceleration lags the accelerometer, so the compensation is only good
+    # for slow accelerations. While the vehicle accelerates hard (a push, a catch) the
+    # accelerometer's R grows as 1 + (a / accel_trust_mps2)² and the gyro carries the tilt.
+    accel_trust_mps2: float = 0.3
     max_yaw_error_rad: float = 0.35  # δ_ref is held within this of δ̂ (no wind-up)
 
     def __post_init__(self) -> None:
@@ -73,7 +84,9 @@ class MasterConfig:
             torque_limit_nm=self.torque_limit_nm,
             tilt_cutoff_rad=self.tilt_cutoff_rad,
             odometry_accel_tau_s=self.odometry_accel_tau_s,
+            accel_trust_mps2=self.accel_trust_mps2,
             max_yaw_error_rad=self.max_yaw_error_rad,
+            calibration_s=self.calibration_s,
         )
         if not isinstance(self.delay_periods, int) or self.delay_periods < 0:
             raise ValueError(
@@ -125,8 +138,11 @@ class MasterController:
             robust=config.robust,
         )
         self.yaw_pd = YawPD(config.design, config.yaw_pd)
-        self.state = MasterState.BALANCING
-        self._started = False
+        self.state = MasterState.CALIBRATING
+        self._calibration_left = max(1, round(config.calibration_s * config.rate_hz))
+        self._gyro_sum = 0.0
+        self._tilt_sum = 0.0
+        self._calibration_n = 0
         self._speed_prev = 0.0
         self._accel = 0.0
         self._delta_ref = 0.0
@@ -138,6 +154,31 @@ class MasterController:
     def _accel_mps2(self, counts: int) -> float:
         return counts / self.config.board.imu.accel_lsb_per_g * STANDARD_GRAVITY
 
+    def _calibrate(self, gyro_pitch: float, tilt_acc: float) -> MasterOutput:
+        self._gyro_sum += gyro_pitch
+        self._tilt_sum += tilt_acc
+        self._calibration_n += 1
+        if self._calibration_n >= self._calibration_left:
+            n = self._calibration_n
+            self.pitch_filter.reset(self._tilt_sum / n, self._gyro_sum / n)
+            self.state = MasterState.BALANCING
+        return MasterOutput(
+            torque_left_nm=0.0,
+            torque_right_nm=0.0,
+            saturated=False,
+            state=MasterState.CALIBRATING,
+            theta=self._tilt_sum / self._calibration_n,
+            theta_dot=0.0,
+            delta=0.0,
+            delta_dot=0.0,
+            delta_ref=0.0,
+            delta_dot_ref=0.0,
+            C_theta=0.0,
+            C_delta=0.0,
+            ghat=self.balance.ghat,
+            tauhat=self.balance.tauhat,
+        )
+
     def step(
         self, imu: ImuSample, pot_counts: int, left: WheelStatus, right: WheelStatus
     ) -> MasterOutput:
@@ -148,26 +189,29 @@ class MasterController:
         # Axle speed over ground: the encoders see the wheel against the platform, so add
         # the platform's own pitch rate back (φ̇ = ω_rel + θ̇).
         gyro_pitch = self._gyro_rad_s(imu.gyro_y)
-        speed = R * (0.5 * (left.speed_rad_s + right.speed_rad_s) + self.pitch_filter.rate)
-        if self._started:
-            a = (speed - self._speed_prev) / dt
-            self._accel += (a - self._accel) * dt / (cfg.odometry_accel_tau_s + dt)
-        self._speed_prev = speed
-
         f_x, f_z = self._accel_mps2(imu.accel_x), self._accel_mps2(imu.accel_z)
-        tilt_acc = accel_tilt(f_x, f_z, self._accel)
-        if not self._started:
-            # Start the filter from the accelerometer rather than from zero: the scooter may
-            # be switched on tilted.
-            self.pitch_filter.reset(tilt_acc)
-            self._started = True
-        theta, theta_dot = self.pitch_filter.update(gyro_pitch, tilt_acc)
+        if self.state is MasterState.CALIBRATING:
+            return self._calibrate(gyro_pitch, accel_tilt(f_x, f_z))
+
+        speed = R * (0.5 * (left.speed_rad_s + right.speed_rad_s) + self.pitch_filter.rate)
+        a = (speed - self._speed_prev) / dt
+        self._accel += (a - self._accel) * dt / (cfg.odometry_accel_tau_s + dt)
+        self._speed_prev = speed
+        # Hard acceleration shows as the odometry's a, or as a specific force whose size
+        # is not 1 g; either way the accelerometer's angle is not the tilt.
+        surprise = max(abs(self._accel), abs(math.hypot(f_x, f_z) - STANDARD_GRAVITY))
+        r_scale = 1.0 + (surprise / cfg.accel_trust_mps2) ** 2
+        theta, theta_dot = self.pitch_filter.update(
+            gyro_pitch, accel_tilt(f_x, f_z, self._accel), r_scale
+        )
 
         # Eq. (6) with x = R·(φ_rel + θ): the θ terms cancel in the difference.
         delta, delta_dot = self.yaw_filter.update(R * left.angle_rad, R * right.angle_rad, D)
 
         pot = cfg.board.pot
-        handlebar = self.handlebar_filter.update((pot_counts - pot.centre_count) / pot.counts_per_rad)
+        handlebar = self.handlebar_filter.update(
+            (pot_counts - pot.centre_count) / pot.counts_per_rad
+        )
         delta_dot_ref = cfg.board.turn.yaw_rate_per_rad * handlebar
         self._delta_ref += delta_dot_ref * dt
         err = self._delta_ref - delta

@@ -144,11 +144,17 @@ class PitchFilter:
         self._kf.P = P
         self._rate = 0.0
 
-    def update(self, gyro_rate_rad_s: float, accel_angle_rad: float) -> tuple[float, float]:
+    def update(
+        self, gyro_rate_rad_s: float, accel_angle_rad: float, r_scale: float = 1.0
+    ) -> tuple[float, float]:
         """One period: predict with the gyro, correct with the accelerometer angle.
 
+        `r_scale` multiplies R for this one sample: the caller's way of saying the
+        accelerometer is less trustworthy now (the vehicle is accelerating hard).
         Returns (θ̂, θ̇̂ = ω_y − b̂) in rad and rad/s.
         """
+        if not (math.isfinite(r_scale) and r_scale >= 1.0):
+            raise ValueError(f"PitchFilter.update: r_scale must be >= 1, got {r_scale!r}")
         if not (math.isfinite(gyro_rate_rad_s) and math.isfinite(accel_angle_rad)):
             # A NaN would poison P for ever; the caller decides what a bad sample means.
             raise ValueError(
@@ -156,7 +162,7 @@ class PitchFilter:
                 f"accel angle={accel_angle_rad!r}"
             )
         self._kf.predict(u=np.array([[gyro_rate_rad_s]]))
-        self._kf.update(np.array([[accel_angle_rad]]))
+        self._kf.update(np.array([[accel_angle_rad]]), R=self._kf.R * r_scale)
         self._rate = gyro_rate_rad_s - self.bias
         return self.angle, self._rate
 

@@ -38,7 +38,9 @@ class WheelDriverConfig:
         if self.side not in SIDES:
             raise ValueError(f"wheel side must be 'left' or 'right', got {self.side!r}")
         check_positive(
-            "wheel", rate_hz=self.rate_hz, torque_limit_nm=self.torque_limit_nm,
+            "wheel",
+            rate_hz=self.rate_hz,
+            torque_limit_nm=self.torque_limit_nm,
             speed_window=self.speed_window,
         )
 

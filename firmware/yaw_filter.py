@@ -32,6 +32,7 @@ from filterpy.kalman import KalmanFilter
 
 from firmware.board_config import EncoderScale, PotScale
 from firmware.design_model import PendulumParams, check_positive
+from firmware.pitch_filter import steady_state_covariance
 
 # Per-sample noise of the handlebar potentiometer's 12-bit ADC, in counts (1σ): the plant's
 # default, typical of a dsPIC ADC on a shielded pot line.
@@ -39,7 +40,6 @@ POT_ADC_NOISE_COUNTS = 1.5
 
 DEFAULT_DT = 0.005  # the 200 Hz control period the bandwidths below are quoted at
 
-INITIAL_RATE_VARIANCE = 1.0  # [(rad/s)²], see `_CVFilter.reset`
 
 
 def encoder_yaw_variance(counts_per_rev: int, wheel_radius_m: float, track_m: float) -> float:
@@ -98,20 +98,27 @@ def _cv_filter(owner: str, dt: float, q: float, r: float) -> KalmanFilter:
 
 
 class _CVFilter:
-    """The constant-velocity Kalman filter shared by the two estimators."""
+    """The constant-velocity Kalman filter shared by the two estimators, run at its
+    steady-state gain.
+
+    F, H, Q and R never change, so P converges to the solution of the Riccati equation
+    within a fraction of a second whatever it starts from; a dsPIC would store that K and
+    skip the covariance update, and so does this (filterpy's `predict_steadystate` and
+    `update_steadystate`): x⁻ = F x, x = x⁻ + K (z − H x⁻), K = P Hᵀ R⁻¹ with P the
+    converged a-posteriori covariance.
+    """
 
     def __init__(self, owner: str, dt: float, q: float, r: float) -> None:
         self.dt, self.q, self.r = dt, q, r
         self._owner = owner
-        self._kf = _cv_filter(owner, dt, q, r)
+        self._kf = kf = _cv_filter(owner, dt, q, r)
+        kf.P = steady_state_covariance(kf.F, kf.H, kf.Q, kf.R)
+        kf.K = kf.P @ kf.H.T @ np.linalg.inv(kf.R)
         self._started = False
 
     def reset(self, value: float = 0.0, rate: float = 0.0) -> None:
-        """Start at the given value with a covariance wide enough to follow the first samples."""
+        """Start at the given value and rate."""
         self._kf.x = np.array([[float(value)], [float(rate)]])
-        # y is known to the measurement's own variance; the rate is unknown up to ~1 rad/s
-        # (a boot while turning), so the filter learns it from its first few samples.
-        self._kf.P = np.diag([self.r, INITIAL_RATE_VARIANCE])
         self._started = True
 
     def _step(self, z: float) -> tuple[float, float]:
@@ -122,9 +129,14 @@ class _CVFilter:
             # transient when the master boots with the handlebar turned or the wheels moved.
             self.reset(z)
             return z, 0.0
-        self._kf.predict()
-        self._kf.update(np.array([[z]]))
+        self._kf.predict_steadystate()
+        self._kf.update_steadystate(np.array([[z]]))
         return float(self._kf.x[0, 0]), float(self._kf.x[1, 0])
+
+    @property
+    def K(self) -> np.ndarray:
+        """The steady-state Kalman gain [[K_y], [K_ẏ]]."""
+        return self._kf.K.copy()
 
     @property
     def P(self) -> np.ndarray:

@@ -18,7 +18,6 @@ rider's lean, the bearings' damping and the tyres' rolling resistance.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import NamedTuple, Protocol
 
 import numpy as np
@@ -34,9 +33,9 @@ STATE_SIZE = 6
 ROLLING_SMOOTHING_SPEED_MPS = 0.05
 
 
-@dataclass(frozen=True)
-class Inputs:
-    """What acts on the plant, held constant over one physics step.
+class Inputs(NamedTuple):
+    """What acts on the plant, held constant over one physics step (a NamedTuple: one is
+    built every physics step, and a frozen dataclass costs three times as much to build).
 
     torque_*_nm: motor torque on each wheel, + drives the wheel forward (its reaction on
     the stator pitches the body back). push_force_n: horizontal, + forward, on the body at

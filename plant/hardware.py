@@ -16,7 +16,7 @@ import numpy as np
 
 from firmware.board_config import BoardConfig
 from firmware.samples import ImuSample
-from plant.dynamics import DELTA_DOT, THETA, THETA_DOT, X, X_DOT, Inputs, make_model
+from plant.dynamics import DELTA_DOT, THETA, THETA_DOT, X_DOT, Inputs, X, make_model
 from plant.integrator import rk4_step, solve_ivp_step
 from plant.motor import WheelMotor
 from plant.params import PlantParams
@@ -47,6 +47,7 @@ class Plant:
         params: PlantParams | None = None,
         board: BoardConfig | None = None,
         integrator: str = "rk4",
+        hold_s: float = 0.0,
     ) -> None:
         if integrator not in INTEGRATORS:
             raise ValueError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
@@ -83,13 +84,20 @@ class Plant:
         self.state = np.zeros(6)
         self.state[THETA] = math.radians(scenario.initial_tilt_deg)
         self.tick = 0
+        # Before t = 0 the rider holds the scooter still (the master calibrates meanwhile).
+        self.hold_ticks = round(hold_s / self.dt_control)
         self.inputs = Inputs(0.0, 0.0)
         self.fell = False
         self._encoder_zero = (self._wheel_angles()[0], self._wheel_angles()[1])
 
     @property
     def t(self) -> float:
-        return self.tick * self.dt_control
+        """Scenario time: negative while the scooter is held at power-up."""
+        return (self.tick - self.hold_ticks) * self.dt_control
+
+    @property
+    def held(self) -> bool:
+        return self.tick < self.hold_ticks
 
     def _wheel_angles(self) -> tuple[float, float]:
         """Each wheel's angle against the platform (φ − θ), what its encoder measures."""
@@ -106,7 +114,10 @@ class Plant:
         return (xd + half) / v.wheel_radius_m - thd, (xd - half) / v.wheel_radius_m - thd
 
     def sample(self) -> PlantSamples:
-        state_dot = self.model.derivatives(self.state, self.inputs)
+        if self.held:
+            state_dot = np.zeros_like(self.state)
+        else:
+            state_dot = self.model.derivatives(self.state, self.inputs)
         left, right = self._wheel_angles()
         return PlantSamples(
             tick=self.tick,
@@ -118,6 +129,9 @@ class Plant:
 
     def advance(self, demand_left_nm: float, demand_right_nm: float) -> None:
         """Integrate one control period with the wheel drivers' demands held (zero-order hold)."""
+        if self.held:
+            self.tick += 1
+            return
         sc = self.scenario
         t0 = self.t
         h = 0.5 * self.dt_control
@@ -148,4 +162,3 @@ class Plant:
         self.tick += 1
         if not np.all(np.isfinite(self.state)) or abs(self.state[THETA]) > FALL_TILT_RAD:
             self.fell = True
-

@@ -17,20 +17,20 @@ from firmware.board_config import BoardConfig
 from firmware.master import MasterConfig, MasterController, MasterOutput
 from firmware.samples import STANDSTILL
 from firmware.wheel_driver import WheelDriver, WheelDriverConfig
-from plant.dynamics import DELTA, DELTA_DOT, THETA, THETA_DOT, X, X_DOT
-from plant.params import PlantParams
+from plant.dynamics import DELTA, DELTA_DOT, THETA, THETA_DOT, X_DOT, X
 from plant.hardware import Plant
+from plant.params import PlantParams
 from plant.scenario import Scenario
 from plant.trajectory import Trajectory
 
 
-def master_config(scenario: Scenario, plant_params: PlantParams) -> MasterConfig:
+def master_config(scenario: Scenario, plant_params: PlantParams | None = None) -> MasterConfig:
     c = scenario.controller
     return MasterConfig(
         controller=c.kind,
         rate_hz=c.rate_hz,
         delay_periods=c.delay_periods,
-        torque_limit_nm=plant_params.motor.peak_torque_nm,
+        torque_limit_nm=(plant_params or PlantParams()).motor.peak_torque_nm,
     )
 
 
@@ -40,12 +40,20 @@ class ClosedLoop:
     def __init__(self, scenario: Scenario, integrator: str = "rk4") -> None:
         self.scenario = scenario
         rate = scenario.controller.rate_hz
-        self.plant = Plant(scenario, rate, board=BoardConfig(), integrator=integrator)
-        self.config = master_config(scenario, self.plant.params)
+        self.config = master_config(scenario)
+        self.plant = Plant(
+            scenario,
+            rate,
+            board=BoardConfig(),
+            integrator=integrator,
+            hold_s=self.config.calibration_s,
+        )
         self.master = MasterController(self.config)
         self.wheels = [
             WheelDriver(
-                WheelDriverConfig(side=side, rate_hz=rate, torque_limit_nm=self.config.torque_limit_nm)
+                WheelDriverConfig(
+                    side=side, rate_hz=rate, torque_limit_nm=self.config.torque_limit_nm
+                )
             )
             for side in ("left", "right")
         ]
@@ -72,6 +80,8 @@ class ClosedLoop:
         y = plant.state
         push_force, _ = scenario.push_at(t)
         plant.advance(demand_left, demand_right)
+        if t < 0.0:
+            return  # held at power-up: not part of the scenario
         self.trajectory.append(
             t=t,
             x=y[X],
@@ -113,7 +123,7 @@ def run_scenario(
     loop = ClosedLoop(scenario, integrator)
     rate = scenario.controller.rate_hz
     report_every = max(1, round(rate))
-    for k in range(round(scenario.duration_s * rate)):
+    for k in range(loop.plant.hold_ticks + round(scenario.duration_s * rate)):
         loop.step()
         if loop.plant.fell:
             break

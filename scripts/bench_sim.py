@@ -11,6 +11,7 @@ scipy's `solve_ivp` (RK45, rtol 1e-9) as the baseline. Prints both rates and the
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import time
 
@@ -34,14 +35,14 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3, help="best of N runs (default 3)")
     args = ap.parse_args()
     scenario = load(args.scenario)
-    try:
+    with contextlib.suppress(AttributeError, OSError):  # not every OS pins processes
         os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})  # one core, as the target says
-    except (AttributeError, OSError):
-        pass
     rk4 = measure(scenario, "rk4", args.repeat)
     ivp = measure(scenario, "solve_ivp", 1)
-    print(f"scenario {scenario.name}: {scenario.duration_s:g} s simulated, model {scenario.model}, "
-          f"{scenario.controller.rate_hz:g} Hz control, 1 kHz physics, one core")
+    print(
+        f"scenario {scenario.name}: {scenario.duration_s:g} s simulated, model {scenario.model}, "
+        f"{scenario.controller.rate_hz:g} Hz control, 1 kHz physics, one core"
+    )
     print(f"  RK4 (project)        {rk4:8.1f} x real time")
     print(f"  solve_ivp (baseline) {ivp:8.1f} x real time")
     print(f"  ratio RK4 / solve_ivp {rk4 / ivp:7.1f}")
