@@ -17,6 +17,7 @@ One call of `MasterController.step` is one control period of the master dsPIC:
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field
 from enum import IntEnum
 
@@ -66,7 +67,10 @@ class MasterConfig:
     # the gyro (its bias) and the accelerometer (the starting tilt): started from a
     # moving accelerometer the filter would believe a tilt that is not there.
     calibration_s: float = 1.0
-    odometry_accel_tau_s: float = 0.02  # low-pass on d/dt of the wheel speed
+    # d/dt of the wheel speed is taken over a fixed time, not one period: the encoder's
+    # quantisation divided by a short period would look like a hard acceleration.
+    odometry_accel_window_s: float = 0.02
+    odometry_accel_tau_s: float = 0.02  # then low-passed
     # The odometry's acceleration lags the accelerometer, so the compensation is only good
     # for slow accelerations. While the vehicle accelerates hard (a push, a catch) the
     # accelerometer's R grows as 1 + (a / accel_trust_mps2)² and the gyro carries the tilt.
@@ -83,6 +87,7 @@ class MasterConfig:
             rate_hz=self.rate_hz,
             torque_limit_nm=self.torque_limit_nm,
             tilt_cutoff_rad=self.tilt_cutoff_rad,
+            odometry_accel_window_s=self.odometry_accel_window_s,
             odometry_accel_tau_s=self.odometry_accel_tau_s,
             accel_trust_mps2=self.accel_trust_mps2,
             max_yaw_error_rad=self.max_yaw_error_rad,
@@ -143,7 +148,8 @@ class MasterController:
         self._gyro_sum = 0.0
         self._tilt_sum = 0.0
         self._calibration_n = 0
-        self._speed_prev = 0.0
+        window = max(1, round(config.odometry_accel_window_s * config.rate_hz))
+        self._speeds: deque[float] = deque(maxlen=window + 1)
         self._accel = 0.0
         self._delta_ref = 0.0
         self._saturated = False
@@ -194,9 +200,11 @@ class MasterController:
             return self._calibrate(gyro_pitch, accel_tilt(f_x, f_z))
 
         speed = R * (0.5 * (left.speed_rad_s + right.speed_rad_s) + self.pitch_filter.rate)
-        a = (speed - self._speed_prev) / dt
-        self._accel += (a - self._accel) * dt / (cfg.odometry_accel_tau_s + dt)
-        self._speed_prev = speed
+        speeds = self._speeds
+        speeds.append(speed)
+        if len(speeds) > 1:
+            a = (speeds[-1] - speeds[0]) / ((len(speeds) - 1) * dt)
+            self._accel += (a - self._accel) * dt / (cfg.odometry_accel_tau_s + dt)
         # Hard acceleration shows as the odometry's a, or as a specific force whose size
         # is not 1 g; either way the accelerometer's angle is not the tilt.
         surprise = max(abs(self._accel), abs(math.hypot(f_x, f_z) - STANDARD_GRAVITY))

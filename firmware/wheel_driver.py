@@ -32,7 +32,7 @@ class WheelDriverConfig:
     rate_hz: float = 200.0
     torque_limit_nm: float = 80.0
     encoder: EncoderScale = field(default_factory=EncoderScale)
-    speed_window: int = 4  # periods over which the speed is measured (encoder quantisation)
+    speed_window_s: float = 0.02  # the speed is counts over this long (encoder quantisation)
 
     def __post_init__(self) -> None:
         if self.side not in SIDES:
@@ -41,7 +41,7 @@ class WheelDriverConfig:
             "wheel",
             rate_hz=self.rate_hz,
             torque_limit_nm=self.torque_limit_nm,
-            speed_window=self.speed_window,
+            speed_window_s=self.speed_window_s,
         )
 
 
@@ -51,6 +51,7 @@ class WheelDriver:
         self.torque_nm = 0.0
         self.fault = Fault.NONE
         self._counts: list[int] = []
+        self._window = max(1, round(config.speed_window_s * config.rate_hz))
 
     def command(self, torque_nm: float) -> float:
         """Accept a torque command; returns the demand handed to the motor."""
@@ -68,7 +69,7 @@ class WheelDriver:
         """One control period's encoder reading → the status the master gets."""
         cfg = self.config
         self._counts.append(counts)
-        if len(self._counts) > cfg.speed_window + 1:
+        if len(self._counts) > self._window + 1:
             self._counts.pop(0)
         per_rad = cfg.encoder.counts_per_rad
         span = len(self._counts) - 1

@@ -41,7 +41,6 @@ POT_ADC_NOISE_COUNTS = 1.5
 DEFAULT_DT = 0.005  # the 200 Hz control period the bandwidths below are quoted at
 
 
-
 def encoder_yaw_variance(counts_per_rev: int, wheel_radius_m: float, track_m: float) -> float:
     """Variance of δ = (x_L − x_R)/D (eq. 6) from the encoders' quantisation [rad²].
 

@@ -14,7 +14,7 @@ import pytest
 
 from plant.metrics import compute_metrics
 from plant.params import VehicleParams
-from plant.scenario import builtin, with_overrides
+from plant.scenario import Push, builtin, with_overrides
 from plant.sim import ClosedLoop, run_scenario
 
 
@@ -64,6 +64,17 @@ def test_push_recovers_within_one_second(push):
     assert m["settle_time_s"] <= 1.0
 
 
+@pytest.mark.parametrize(("force_n", "height_m"), [(500.0, 1.6), (600.0, 1.8)])
+def test_hard_push_at_shoulder_height_recovers_within_one_second(force_n, height_m):
+    """The default push acts near the centre of gravity and barely tilts the scooter; a push
+    high on the rider's body does, and must be caught as quickly."""
+    s = replace(builtin("push"), pushes=(Push(2.0, force_n, 0.2, height_m),))
+    traj, m = run(s)
+    assert not m["fell"]
+    assert m["max_tilt_deg"] > 0.5  # it did leave the band...
+    assert m["settled"] and m["settle_time_s"] <= 1.0  # ...and came back in time
+
+
 def test_ride_follows_speed_and_turns(ride):
     traj, m = ride
     assert not m["fell"]
@@ -89,12 +100,19 @@ def test_tilt_estimate_stays_close_while_accelerating(ride):
     assert np.max(err_deg[hard]) < 0.5
 
 
-def test_pitch_filter_finds_the_true_gyro_bias():
-    loop = ClosedLoop(builtin("balance"))
-    for _ in range(int(8 * loop.scenario.controller.rate_hz)):
+def test_pitch_filter_finds_the_true_gyro_bias_while_balancing():
+    """Forget the bias the calibration measured: the filter alone must find it in the loop."""
+    loop = ClosedLoop(with_overrides(builtin("balance"), duration_s=10.0))
+    rate = loop.scenario.controller.rate_hz
+    for _ in range(loop.plant.hold_ticks + 1):
         loop.step()
+    pitch_filter = loop.master.pitch_filter
+    pitch_filter.reset(pitch_filter.angle, 0.0)
+    for _ in range(int(8 * rate)):
+        loop.step()
+    assert not loop.plant.fell
     true_bias = math.radians(loop.plant.params.sensors.gyro_bias_dps[1])
-    assert loop.master.pitch_filter.bias == pytest.approx(true_bias, abs=math.radians(0.05))
+    assert pitch_filter.bias == pytest.approx(true_bias, abs=math.radians(0.05))
 
 
 @pytest.mark.slow

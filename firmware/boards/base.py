@@ -1,0 +1,99 @@
+"""What every board is to the runtime: decoded frames and time in, frames to send out.
+
+A board never encodes bytes, opens a bus or reads a clock. The runtime decodes each frame
+with the bus's DBC (`can_db.codec.Codec`), checks its CRC, range and rolling counter, and
+hands it over as a `Received`; it encodes what the board returns, filling in the rolling
+counter of a protected message when the board leaves it out, and the CRC always.
+
+Time `now` is in seconds: the wall clock in real time, the plant's tick in lock-step.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from enum import IntEnum
+
+VEHICLE = "vehicle"  # the scooter's own CAN bus: escooter.dbc
+IO = "io"  # the emulated wiring between plant and boards: plant_io.dbc
+
+
+class NmtState(IntEnum):
+    """CANopen NMT states, as the heartbeat's NMT_STATE carries them (CiA 301)."""
+
+    BOOT = 0
+    STOPPED = 4
+    OPERATIONAL = 5
+    PRE_OPERATIONAL = 127
+
+
+class Mode(IntEnum):
+    """How the boards are clocked."""
+
+    REALTIME = 0
+    LOCKSTEP = 1
+
+
+@dataclass(frozen=True)
+class Frame:
+    """A frame by name, with physical signal values (enumerations as their numbers)."""
+
+    bus: str
+    name: str
+    signals: Mapping[str, float] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Received:
+    frame: Frame
+    # None for a good frame, else why it is bad: the codec's check reason ("crc", "range",
+    # "length", "choice") or "repeated" (the same rolling counter twice in a row).
+    fault: str | None = None
+    lost: int = 0  # frames missing before this one, by its rolling counter
+
+
+class Board:
+    """Base class: override what the board uses. Every handler returns frames to send."""
+
+    node: str = ""  # the DBC node name: MASTER, WHEEL_L, WHEEL_R, HMI, PLANT
+
+    def __init__(self) -> None:
+        self.nmt = NmtState.BOOT
+
+    def tasks(self) -> Mapping[str, float]:
+        """Periodic tasks: name → period [s]; the runtime calls `on_task` for each."""
+        return {}
+
+    def watches(self) -> Mapping[str, float]:
+        """Command watchdogs: frame name → timeout [s]. The runtime calls `on_timeout`
+        once when no good frame of that name has come for that long, and again only
+        after a fresh one has come and lapsed."""
+        return {}
+
+    def heartbeats(self) -> Mapping[str, float]:
+        """Heartbeat consumer: node → timeout [s]; see `on_node_lost`/`on_node_back`."""
+        return {}
+
+    def start(self, now: float) -> list[Frame]:
+        return []
+
+    def on_frame(self, rx: Received, now: float) -> list[Frame]:
+        return []
+
+    def on_task(self, task: str, now: float) -> list[Frame]:
+        return []
+
+    def on_timeout(self, watched: str, now: float) -> list[Frame]:
+        return []
+
+    def on_node_lost(self, node: str, now: float) -> list[Frame]:
+        return []
+
+    def on_node_back(self, node: str, now: float) -> list[Frame]:
+        return []
+
+    def stop(self, now: float) -> list[Frame]:
+        """SIGINT/SIGTERM: the last frames (zero torque); the runtime then sends a last
+        heartbeat saying STOPPED."""
+        self.nmt = NmtState.STOPPED
+        return []
