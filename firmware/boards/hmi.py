@@ -1,0 +1,336 @@
+"""The HMI board (slave 3 of the paper): the LCD that shows speed, tilt and state.
+
+It listens to the vehicle bus (wheel and master status, heartbeats, emergencies) and to
+its push button on the io bus, and every HMI_STATUS cycle reports what it shows. It has
+no actuator: nothing it does can move the scooter, so it never needs to fail safe, only to
+show honestly what it knows, and "no data" (None) where it knows nothing.
+
+Faults are shown as ``"<NODE>:<WHAT>"`` strings, in node order then DBC order:
+
+- ``MASTER:LOST``: the node's heartbeat lapsed (`on_node_lost`);
+- ``MASTER:STATUS_TIMEOUT`` / ``WHEEL_L:STATUS_TIMEOUT``: no good status frame for a while
+  (the board's watchdogs), so the values it carried are no longer shown;
+- ``WHEEL_R:STOPPED``: the node's heartbeat says NMT STOPPED;
+- ``MASTER:TILT_CUTOFF``, ``WHEEL_L:CMD_TIMEOUT`` …: the ``FAULT_*`` bits of the latest
+  MASTER_STATUS / WHEEL_STATUS_* frame, named after the DBC signal without ``FAULT_``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import can_db
+from can_db.codec import Codec
+from firmware.boards.base import IO, VEHICLE, Board, Frame, NmtState, Received
+from firmware.design_model import PendulumParams
+
+log = logging.getLogger(__name__)
+
+STATUS = "HMI_STATUS"
+BUTTON_FRAME = "HMI_BUTTON"
+MASTER_STATUS = "MASTER_STATUS"
+WHEEL_STATUS = {"WHEEL_L": "WHEEL_STATUS_L", "WHEEL_R": "WHEEL_STATUS_R"}
+WATCHED_NODES = ("MASTER", "WHEEL_L", "WHEEL_R")  # every vehicle-bus node but the HMI
+FAULT_PREFIX = "FAULT_"
+
+# CANopen practice: a consumer waits a few producer periods before calling a node lost,
+# so one late or dropped heartbeat does not flash a fault on the screen.
+HEARTBEAT_TIMEOUT_CYCLES = 3
+# A status frame is stale after this many of its own periods ...
+STATUS_TIMEOUT_CYCLES = 5
+# ... but never sooner than one display cycle: the screen refreshes no faster, so a
+# shorter watchdog would only make the fault flicker between two refreshes.
+MIN_STATUS_TIMEOUT_CYCLES_OF_HMI = 1
+
+MS_TO_KMH = 3.6
+
+
+@dataclass(frozen=True)
+class HmiView:
+    """What the scooter's LCD shows now. None means "no data" (never received, or stale)."""
+
+    speed_kmh: float | None  # R·mean(ω_L, ω_R) over the fresh wheel status frames
+    tilt_deg: float | None  # MASTER_STATUS.PITCH, + = forward
+    master_state: str | None  # MASTER_STATUS.STATE by its VAL_ name, the last one received
+    faults: list[str] = field(default_factory=list)  # see the module docstring
+    alive: dict[str, bool] = field(default_factory=dict)  # node → heartbeat present
+    last_emcy: dict[str, str] = field(default_factory=dict)  # node → last ERROR_CODE name
+    button_presses: int = 0  # since power-up (not wrapped; HMI_STATUS sends it mod 16)
+    frames_seen: int = 0  # every frame handed to the board, good or bad
+    button_pressed: bool = False  # the button's level now
+    master_lost: bool = False  # HMI_STATUS.FAULT_MASTER_LOST: heartbeat or status missing
+    nmt: dict[str, str] = field(default_factory=dict)  # node → NMT state of its heartbeat
+    bad_frames: int = 0  # frames the runtime flagged (CRC, range, repeated counter …)
+
+
+def _choices(codec: Codec, message: str, signal: str) -> dict[int, str]:
+    """The VAL_ table of `message.signal`: raw number → name."""
+    choices = codec.message(message).get_signal_by_name(signal).choices or {}
+    return {int(raw): str(name) for raw, name in choices.items()}
+
+
+def _choice_value(codec: Codec, message: str, signal: str, name: str) -> int:
+    for raw, text in _choices(codec, message, signal).items():
+        if text == name:
+            return raw
+    raise KeyError(f"{message}.{signal} has no choice {name!r}: the DBC changed")
+
+
+def _cycle_s(codec: Codec, message: str) -> float:
+    cycle = codec.cycle_ms(message)
+    if not cycle:
+        raise ValueError(f"{message} has no GenMsgCycleTime in the DBC; the HMI needs one")
+    return cycle / 1000.0
+
+
+def _clamp_to_signal(codec: Codec, message: str, signal: str, value: float) -> float:
+    """`value` limited to the DBC range: the codec refuses out-of-range values, and a
+    saturated reading (a tilt beyond 180°) is still the right thing to show."""
+    sig = codec.message(message).get_signal_by_name(signal)
+    if sig.minimum is not None:
+        value = max(value, float(sig.minimum))
+    if sig.maximum is not None:
+        value = min(value, float(sig.maximum))
+    return value
+
+
+@dataclass
+class _StatusFeed:
+    """One watched status frame: its latest good signals, and whether it went stale."""
+
+    signals: Mapping[str, float] | None = None
+    stale: bool = False
+
+    def fresh(self) -> Mapping[str, float] | None:
+        return None if self.stale else self.signals
+
+
+class HmiBoard(Board):
+    """The HMI: wheel and master status in, HMI_STATUS out (see the module docstring)."""
+
+    node = "HMI"
+
+    def __init__(
+        self,
+        params: PendulumParams | None = None,
+        vehicle: Codec | None = None,
+        io: Codec | None = None,
+    ) -> None:
+        super().__init__()
+        self._R = (params or PendulumParams()).R
+        self._vehicle = vehicle or Codec(can_db.load_vehicle())
+        io = io or Codec(can_db.load_io())
+        v = self._vehicle
+
+        self._status_period = _cycle_s(v, STATUS)
+        self._heartbeat_timeout = {
+            n: HEARTBEAT_TIMEOUT_CYCLES * _cycle_s(v, can_db.heartbeat_name(n))
+            for n in WATCHED_NODES
+        }
+        min_timeout = MIN_STATUS_TIMEOUT_CYCLES_OF_HMI * self._status_period
+        self._watch_timeout = {
+            name: max(STATUS_TIMEOUT_CYCLES * _cycle_s(v, name), min_timeout)
+            for name in (MASTER_STATUS, *WHEEL_STATUS.values())
+        }
+
+        # Names from the DBC, so a renamed or added fault bit shows without a code change.
+        self._master_fault_bits = self._fault_bits(MASTER_STATUS)
+        self._wheel_fault_bits = {n: self._fault_bits(m) for n, m in WHEEL_STATUS.items()}
+        self._state_names = _choices(v, MASTER_STATUS, "STATE")
+        self._display_states = {
+            name: raw for raw, name in _choices(v, STATUS, "DISPLAY_STATE").items()
+        }
+        unshown = set(self._state_names.values()) - set(self._display_states)
+        if unshown:
+            log.warning("HMI_STATUS.DISPLAY_STATE cannot show master state(s) %s", unshown)
+        self._emcy_names = {
+            n: _choices(v, can_db.emcy_name(n), "ERROR_CODE") for n in WATCHED_NODES
+        }
+        self._nmt_names = {
+            n: _choices(v, can_db.heartbeat_name(n), "NMT_STATE") for n in WATCHED_NODES
+        }
+        self._emcy_by_frame = {can_db.emcy_name(n): n for n in WATCHED_NODES}
+        self._heartbeat_by_frame = {can_db.heartbeat_name(n): n for n in WATCHED_NODES}
+        self._wheel_by_frame = {m: n for n, m in WHEEL_STATUS.items()}
+        self._pressed_raw = _choice_value(io, BUTTON_FRAME, "BUTTON", "PRESSED")
+        self._button_on = {
+            name: _choice_value(v, STATUS, "BUTTON", name) for name in ("RELEASED", "PRESSED")
+        }
+        self._presses_modulus = 1 << v.message(STATUS).get_signal_by_name("BUTTON_PRESSES").length
+
+        self._master = _StatusFeed()
+        self._wheels = {n: _StatusFeed() for n in WHEEL_STATUS}
+        # Not alive until a heartbeat is seen: at power-up the screen knows nothing yet.
+        self._alive = dict.fromkeys(WATCHED_NODES, False)
+        self._lost = dict.fromkeys(WATCHED_NODES, False)
+        self._nmt: dict[str, str] = {}
+        self._last_emcy: dict[str, str] = {}
+        self._button = False
+        self._presses = 0
+        self._frames_seen = 0
+        self._bad_frames = 0
+
+    def _fault_bits(self, message: str) -> list[str]:
+        return [
+            s.name
+            for s in self._vehicle.message(message).signals
+            if s.name.startswith(FAULT_PREFIX)
+        ]
+
+    # -- the Board contract -------------------------------------------------------------
+
+    def tasks(self) -> Mapping[str, float]:
+        return {STATUS: self._status_period}
+
+    def watches(self) -> Mapping[str, float]:
+        return dict(self._watch_timeout)
+
+    def heartbeats(self) -> Mapping[str, float]:
+        return dict(self._heartbeat_timeout)
+
+    def start(self, now: float) -> list[Frame]:
+        self.nmt = NmtState.OPERATIONAL
+        return []
+
+    def on_frame(self, rx: Received, now: float) -> list[Frame]:
+        self._frames_seen += 1
+        if rx.fault is not None:
+            # A bad frame's values may be garbage (or absent): count it, show nothing of it.
+            self._bad_frames += 1
+            log.debug("HMI: ignoring bad %s (%s)", rx.frame.name, rx.fault)
+            return []
+        frame = rx.frame
+        name, signals = frame.name, frame.signals
+        if frame.bus == IO:
+            if name == BUTTON_FRAME:
+                self._on_button(int(signals["BUTTON"]) == self._pressed_raw)
+            return []
+        if name == MASTER_STATUS:
+            self._master.signals, self._master.stale = dict(signals), False
+        elif name in self._wheel_by_frame:
+            feed = self._wheels[self._wheel_by_frame[name]]
+            feed.signals, feed.stale = dict(signals), False
+        elif name in self._heartbeat_by_frame:
+            node = self._heartbeat_by_frame[name]
+            # The runtime calls on_node_back only after a lapse; the first heartbeat of a
+            # node seen in time shows up here only.
+            self._alive[node], self._lost[node] = True, False
+            state = int(signals["NMT_STATE"])
+            self._nmt[node] = self._nmt_names[node].get(state, str(state))
+        elif name in self._emcy_by_frame:
+            node = self._emcy_by_frame[name]
+            code = int(signals["ERROR_CODE"])
+            self._last_emcy[node] = self._emcy_names[node].get(code, f"0x{code:04X}")
+        return []
+
+    def _on_button(self, pressed: bool) -> None:
+        if pressed and not self._button:
+            self._presses += 1
+        self._button = pressed
+
+    def on_timeout(self, watched: str, now: float) -> list[Frame]:
+        if watched == MASTER_STATUS:
+            self._master.stale = True
+        elif watched in self._wheel_by_frame:
+            self._wheels[self._wheel_by_frame[watched]].stale = True
+        return []
+
+    def on_node_lost(self, node: str, now: float) -> list[Frame]:
+        if node in self._alive:
+            self._alive[node], self._lost[node] = False, True
+        return []
+
+    def on_node_back(self, node: str, now: float) -> list[Frame]:
+        if node in self._alive:
+            self._alive[node], self._lost[node] = True, False
+        return []
+
+    def on_task(self, task: str, now: float) -> list[Frame]:
+        # CANopen: process data only in OPERATIONAL (not before start, not after stop).
+        if task != STATUS or self.nmt is not NmtState.OPERATIONAL:
+            return []
+        return [self.status_frame()]
+
+    # -- what it shows ------------------------------------------------------------------
+
+    def _speed_kmh(self) -> float | None:
+        # Speed over ground of the axle ≈ R·ω: WHEEL_SPEED is relative to the stator, so
+        # the platform's pitch rate is neglected; good enough for a display. With one wheel
+        # stale the other alone still gives the speed (exact when going straight).
+        fresh = [feed.fresh() for feed in self._wheels.values()]
+        speeds = [float(s["WHEEL_SPEED"]) for s in fresh if s is not None]
+        if not speeds:
+            return None
+        return self._R * sum(speeds) / len(speeds) * MS_TO_KMH
+
+    def _tilt_deg(self) -> float | None:
+        status = self._master.fresh()
+        return None if status is None else math.degrees(float(status["PITCH"]))
+
+    def _master_state(self) -> str | None:
+        if self._master.signals is None:
+            return None
+        state = int(self._master.signals["STATE"])
+        return self._state_names.get(state, str(state))
+
+    def _master_lost(self) -> bool:
+        # The DBC: "The master's heartbeat or status is missing".
+        return self._lost["MASTER"] or self._master.stale
+
+    def _faults(self) -> list[str]:
+        faults: list[str] = []
+        feeds = {"MASTER": self._master, **self._wheels}
+        bits = {"MASTER": self._master_fault_bits, **self._wheel_fault_bits}
+        for node in WATCHED_NODES:
+            if self._lost[node]:
+                faults.append(f"{node}:LOST")
+            feed = feeds[node]
+            if feed.stale:
+                faults.append(f"{node}:STATUS_TIMEOUT")
+            if self._nmt.get(node) == NmtState.STOPPED.name:
+                faults.append(f"{node}:STOPPED")
+            signals = feed.fresh()
+            if signals is not None:
+                faults.extend(
+                    f"{node}:{bit.removeprefix(FAULT_PREFIX)}"
+                    for bit in bits[node]
+                    if int(signals.get(bit, 0))
+                )
+        return faults
+
+    def view(self) -> HmiView:
+        """A snapshot of the screen; its dicts and list are copies, free to keep."""
+        return HmiView(
+            speed_kmh=self._speed_kmh(),
+            tilt_deg=self._tilt_deg(),
+            master_state=self._master_state(),
+            faults=self._faults(),
+            alive=dict(self._alive),
+            last_emcy=dict(self._last_emcy),
+            button_presses=self._presses,
+            frames_seen=self._frames_seen,
+            button_pressed=self._button,
+            master_lost=self._master_lost(),
+            nmt=dict(self._nmt),
+            bad_frames=self._bad_frames,
+        )
+
+    def status_frame(self) -> Frame:
+        """HMI_STATUS with what the screen shows now (0 where it shows "no data")."""
+        v = self._vehicle
+        speed = self._speed_kmh()
+        tilt = self._tilt_deg()
+        state = self._master_state()
+        signals = {
+            "SPEED_KMH": _clamp_to_signal(v, STATUS, "SPEED_KMH", speed or 0.0),
+            "TILT_DEG": _clamp_to_signal(v, STATUS, "TILT_DEG", tilt or 0.0),
+            # Before the first MASTER_STATUS the master is, as far as anyone knows, in INIT.
+            "DISPLAY_STATE": self._display_states.get(state or "INIT", 0),
+            "BUTTON": self._button_on["PRESSED" if self._button else "RELEASED"],
+            "FAULT_MASTER_LOST": int(self._master_lost()),
+            "BUTTON_PRESSES": self._presses % self._presses_modulus,
+        }
+        return Frame(VEHICLE, STATUS, signals)

@@ -1,0 +1,221 @@
+"""The master board: IMU and potentiometer samples (its ADC, over the I/O bus) and the
+wheels' status frames in, TORQUE_CMD out every control period. Wraps
+`firmware.master.MasterController`, whose states it reports in MASTER_STATUS
+(calibrating → balancing → fault).
+
+One control period runs when the three samples of a tick are in (IMU_ACCEL, IMU_GYRO,
+POT_SAMPLE with the same TICK_LOW). In lock-step it also needs both wheels' status of the
+previous tick (rolling counter k − 1 mod 16: they were sent before the plant could start
+tick k, so they are already queued — waiting for them only makes the order of reading the
+two buses irrelevant). If the plant re-sends a tick because a frame was lost, the master
+answers from its cache, or, still missing a status, runs with the latest it has.
+
+Safety: a wheel's heartbeat missing for 300 ms, or a tilt beyond 45°, and the master goes
+to FAULT: zero torque, MODE FAULT_STOP, an emergency frame.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+from can_db import emcy_name
+from firmware.boards.base import VEHICLE, Board, Frame, Mode, NmtState, Received
+from firmware.master import MasterConfig, MasterController, MasterOutput, MasterState
+from firmware.samples import STANDSTILL, ImuSample, WheelStatus
+
+COUNTER_MODULO = 16
+WHEEL_HEARTBEAT_TIMEOUT_S = 0.3
+STATUS_PERIOD_S = 0.02  # MASTER_STATUS and MASTER_ADAPT (their GenMsgCycleTime)
+MODE_OFF, MODE_BALANCE, MODE_FAULT_STOP = 0, 1, 2
+SAMPLES = ("IMU_ACCEL", "IMU_GYRO", "POT_SAMPLE")
+SIDES = ("L", "R")
+
+
+@dataclass(frozen=True)
+class MasterBoardConfig:
+    controller: MasterConfig
+    mode: Mode = Mode.LOCKSTEP
+
+
+class MasterBoard(Board):
+    node = "MASTER"
+
+    def __init__(self, config: MasterBoardConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.controller = MasterController(config.controller)
+        self.output: MasterOutput | None = None  # of the last control period
+        self._samples: dict[str, Mapping[str, float]] = {}
+        self._sample_tick: int | None = None
+        self._status: dict[str, WheelStatus] = {side: STANDSTILL for side in SIDES}
+        # Rolling counters of the last WHEEL_STATUS_x and WHEEL_POS_x, per side.
+        self._counters: dict[str, int | None] = {
+            f"{kind}_{side}": None for kind in ("WHEEL_STATUS", "WHEEL_POS") for side in SIDES
+        }
+        self._tilt_reported = False
+        self._angle: dict[str, float] = {side: 0.0 for side in SIDES}
+        self._done_tick: int | None = None
+        self._command: Frame | None = None
+        self._first_tick: int | None = None
+        self.faults: set[str] = set()
+        self.waits = 0  # control periods run without a wheel status of the previous tick
+
+    def heartbeats(self) -> Mapping[str, float]:
+        return {"WHEEL_L": WHEEL_HEARTBEAT_TIMEOUT_S, "WHEEL_R": WHEEL_HEARTBEAT_TIMEOUT_S}
+
+    def tasks(self) -> Mapping[str, float]:
+        return {"MASTER_STATUS": STATUS_PERIOD_S}
+
+    def start(self, now: float) -> list[Frame]:
+        self.nmt = NmtState.OPERATIONAL
+        return []
+
+    def on_frame(self, rx: Received, now: float) -> list[Frame]:
+        frame = rx.frame
+        name = frame.name
+        if rx.fault not in (None, "repeated"):
+            return []
+        if name in SAMPLES:
+            return self._on_sample(name, frame.signals)
+        if name.startswith("WHEEL_STATUS_"):
+            side = name[-1]
+            s = frame.signals
+            self._status[side] = WheelStatus(
+                speed_rad_s=float(s["WHEEL_SPEED"]),
+                angle_rad=self._angle[side],
+                torque_nm=float(s["WHEEL_TORQUE"]),
+            )
+            self._counters[name] = int(s["WHEEL_STATUS_COUNTER"])
+        elif name.startswith("WHEEL_POS_"):
+            side = name[-1]
+            self._angle[side] = float(frame.signals["WHEEL_ANGLE"])
+            self._counters[name] = int(frame.signals["WHEEL_POS_COUNTER"])
+            status = self._status[side]
+            self._status[side] = WheelStatus(
+                status.speed_rad_s, self._angle[side], status.torque_nm, status.fault
+            )
+        return self._maybe_control()
+
+    def _on_sample(self, name: str, signals: Mapping[str, float]) -> list[Frame]:
+        tick = int(signals["TICK_LOW"])
+        if tick == self._done_tick:
+            # The plant re-sent this tick: answer it again, run nothing twice.
+            return [self._command] if self._command is not None else []
+        if tick != self._sample_tick:
+            self._sample_tick = tick
+            self._samples = {}
+        elif name in self._samples and self.config.mode is Mode.LOCKSTEP:
+            # A repeated sample of a tick still waiting: a wheel status was lost. Run with
+            # the latest one rather than hang.
+            self._samples[name] = signals
+            if len(self._samples) == len(SAMPLES):
+                self.waits += 1
+                return self._control(tick)
+            return []
+        self._samples[name] = signals
+        return self._maybe_control()
+
+    def _maybe_control(self) -> list[Frame]:
+        tick = self._sample_tick
+        if tick is None or tick == self._done_tick or len(self._samples) < len(SAMPLES):
+            return []
+        if self.config.mode is Mode.LOCKSTEP:
+            if self._first_tick is None:
+                self._first_tick = tick
+            if tick != self._first_tick:
+                want = (tick - 1) % COUNTER_MODULO
+                if any(counter != want for counter in self._counters.values()):
+                    return []
+        return self._control(tick)
+
+    def _control(self, tick: int) -> list[Frame]:
+        accel, gyro = self._samples["IMU_ACCEL"], self._samples["IMU_GYRO"]
+        pot = self._samples.get("POT_SAMPLE", {"POT_COUNTS": 2048})
+        imu = ImuSample(
+            int(accel["ACCEL_X"]),
+            int(accel["ACCEL_Y"]),
+            int(accel["ACCEL_Z"]),
+            int(gyro["GYRO_X"]),
+            int(gyro["GYRO_Y"]),
+            int(gyro["GYRO_Z"]),
+        )
+        out = self.controller.step(
+            imu, int(pot["POT_COUNTS"]), self._status["L"], self._status["R"]
+        )
+        self.output = out
+        if out.state is MasterState.FAULT and "TILT_CUTOFF" not in self.faults:
+            self.faults.add("TILT_CUTOFF")
+        tripped = bool(self.faults)
+        signals: dict[str, float] = {
+            "TORQUE_L": 0.0 if tripped else out.torque_left_nm,
+            "TORQUE_R": 0.0 if tripped else out.torque_right_nm,
+            "MODE": MODE_FAULT_STOP if tripped else MODE_BALANCE,
+        }
+        if self.config.mode is Mode.LOCKSTEP:
+            signals["TORQUE_CMD_COUNTER"] = tick % COUNTER_MODULO
+        self._command = Frame(VEHICLE, "TORQUE_CMD", signals)
+        self._done_tick = tick
+        out_frames = [self._command]
+        if "TILT_CUTOFF" in self.faults and not self._tilt_reported:
+            self._tilt_reported = True
+            out_frames.append(self._emergency("TILT_CUTOFF"))
+        return out_frames
+
+    def on_task(self, task: str, now: float) -> list[Frame]:
+        out = self.output
+        if out is None:
+            return []
+        state = MasterState.FAULT if self.faults else out.state
+        yaw = math.remainder(out.delta, 2.0 * math.pi)
+        return [
+            Frame(
+                VEHICLE,
+                "MASTER_STATUS",
+                {
+                    "PITCH": out.theta,
+                    "PITCH_RATE": out.theta_dot,
+                    "YAW": yaw,
+                    "STATE": int(state),
+                    "FAULT_TILT_CUTOFF": int("TILT_CUTOFF" in self.faults),
+                    "FAULT_IMU_TIMEOUT": 0,
+                    "FAULT_WHEEL_L": int("WHEEL_L" in self.faults),
+                    "FAULT_WHEEL_R": int("WHEEL_R" in self.faults),
+                    "FAULT_HMI_LOST": 0,
+                    "FAULT_BAD_FRAME": 0,
+                    "FAULT_BUS_ERROR": 0,
+                    "TORQUE_SATURATED": int(out.saturated),
+                },
+            ),
+            Frame(
+                VEHICLE,
+                "MASTER_ADAPT",
+                {
+                    "GHAT": out.ghat,
+                    "TAUHAT": out.tauhat,
+                    "YAW_RATE": out.delta_dot,
+                    "YAW_RATE_REF": out.delta_dot_ref,
+                },
+            ),
+        ]
+
+    def on_node_lost(self, node: str, now: float) -> list[Frame]:
+        """A wheel driver silent for 300 ms: the scooter cannot balance on one motor."""
+        self.faults.add(node)
+        return [_zero_torque(MODE_FAULT_STOP), self._emergency("HEARTBEAT_LOST")]
+
+    def stop(self, now: float) -> list[Frame]:
+        super().stop(now)
+        return [_zero_torque(MODE_OFF)]
+
+    def _emergency(self, code: str) -> Frame:
+        return Frame(
+            VEHICLE,
+            emcy_name(self.node),
+            {"ERROR_CODE": code, "ERROR_REGISTER": 1, "FAULT_NODE": 0, "FAULT_DETAIL": 0},
+        )
+
+
+def _zero_torque(mode: int) -> Frame:
+    return Frame(VEHICLE, "TORQUE_CMD", {"TORQUE_L": 0.0, "TORQUE_R": 0.0, "MODE": mode})

@@ -1,0 +1,174 @@
+"""The wheel driver board (slave 1 or 2): TORQUE_CMD in, motor drive out, encoder in,
+WHEEL_STATUS and WHEEL_POS out. Wraps `firmware.wheel_driver.WheelDriver`.
+
+Lock-step protocol (the plant is the clock): the plant sends ENCODER_x(k); the board
+answers WHEEL_STATUS_x and WHEEL_POS_x with rolling counter k mod 16, then waits for the
+master's TORQUE_CMD of the same tick (counter k mod 16) before it hands MOTOR_DRIVE_x(k) to
+the plant. The torque it drives with is the command of `delay_periods` ticks before (the bus
+latency the closed loop is specified with). A repeated tick is answered from the cache.
+
+Real time: the board drives with the latest valid command whenever an encoder sample
+comes, as real firmware does.
+
+Safety: no valid TORQUE_CMD for 50 ms → the torque ramps to zero, FAULT_CMD_TIMEOUT is set
+and an emergency frame goes out; a bad TORQUE_CMD (CRC, range, counter) is counted and
+ignored.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+from can_db import emcy_name
+from firmware.boards.base import IO, VEHICLE, Board, Frame, Mode, NmtState, Received
+from firmware.wheel_driver import Fault, WheelDriver, WheelDriverConfig
+
+COUNTER_MODULO = 16
+TICK_LOW_MODULO = 1 << 16
+COMMAND_TIMEOUT_S = 0.05
+MASTER_HEARTBEAT_TIMEOUT_S = 0.3
+RAMP_NM_PER_S = 800.0  # zero from the full 80 N·m in 0.1 s
+MODE_BALANCE = 1
+
+
+@dataclass(frozen=True)
+class WheelBoardConfig:
+    driver: WheelDriverConfig
+    mode: Mode = Mode.LOCKSTEP
+    delay_periods: int = 1  # lock-step only: ticks between a command and its drive
+
+
+class WheelBoard(Board):
+    def __init__(self, config: WheelBoardConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.driver = WheelDriver(config.driver)
+        self.suffix = "L" if config.driver.side == "left" else "R"
+        self.node = f"WHEEL_{self.suffix}"
+        self._in_flight: deque[float] = deque([0.0] * config.delay_periods)
+        self._tick: int | None = None  # tick of the last encoder sample
+        self._status: list[Frame] = []
+        self._drive: Frame | None = None  # MOTOR_DRIVE of self._tick, once sent
+        self._command = 0.0  # latest valid command [N·m]
+        self._timed_out = False
+        self.bad_commands = 0
+        self.lost_commands = 0
+
+    def watches(self) -> Mapping[str, float]:
+        return {"TORQUE_CMD": COMMAND_TIMEOUT_S}
+
+    def heartbeats(self) -> Mapping[str, float]:
+        return {"MASTER": MASTER_HEARTBEAT_TIMEOUT_S}
+
+    def start(self, now: float) -> list[Frame]:
+        self.nmt = NmtState.OPERATIONAL
+        return []
+
+    def on_frame(self, rx: Received, now: float) -> list[Frame]:
+        name = rx.frame.name
+        if name == f"ENCODER_{self.suffix}":
+            return self._on_encoder(rx.frame.signals)
+        if name == "TORQUE_CMD":
+            return self._on_command(rx)
+        return []
+
+    def _on_encoder(self, signals: Mapping[str, float]) -> list[Frame]:
+        tick = int(signals["TICK_LOW"])
+        if tick == self._tick:  # the plant re-sent a tick: answer it again, change nothing
+            return self._status + ([self._drive] if self._drive else [])
+        self._tick = tick
+        status = self.driver.read_encoder(int(signals["ENCODER_COUNT"]))
+        counter = tick % COUNTER_MODULO
+        fault = self.driver.fault
+        self._status = [
+            Frame(
+                VEHICLE,
+                f"WHEEL_STATUS_{self.suffix}",
+                {
+                    "WHEEL_SPEED": status.speed_rad_s,
+                    "WHEEL_TORQUE": status.torque_nm,
+                    "FAULT_CMD_TIMEOUT": int(bool(fault & Fault.COMMAND_TIMEOUT)),
+                    "FAULT_CMD_BAD": int(bool(fault & Fault.BAD_COMMAND)),
+                    "FAULT_MASTER_LOST": 0,
+                    "FAULT_ENCODER": 0,
+                    "FAULT_OVERSPEED": 0,
+                    "FAULT_BUS_ERROR": 0,
+                    "TORQUE_LIMITED": int(bool(fault & Fault.OVER_RANGE)),
+                    "WHEEL_STATUS_COUNTER": counter,
+                    "DRIVE_MODE": MODE_BALANCE if not self._timed_out else 0,
+                },
+            ),
+            Frame(
+                VEHICLE,
+                f"WHEEL_POS_{self.suffix}",
+                {"WHEEL_ANGLE": status.angle_rad, "WHEEL_POS_COUNTER": counter},
+            ),
+        ]
+        self._drive = None
+        out = list(self._status)
+        if self.config.mode is Mode.REALTIME:
+            if self._timed_out:
+                self._ramp_to_zero(1.0 / self.config.driver.rate_hz)
+            out.append(self._drive_frame(self._command))
+        return out
+
+    def _on_command(self, rx: Received) -> list[Frame]:
+        if rx.fault not in (None, "repeated"):
+            self.bad_commands += 1
+            self.driver.fault |= Fault.BAD_COMMAND
+            return []
+        self.lost_commands += rx.lost
+        signals = rx.frame.signals
+        side = f"TORQUE_{self.suffix}"
+        command = float(signals[side]) if int(signals["MODE"]) == MODE_BALANCE else 0.0
+        if self.config.mode is Mode.REALTIME:
+            if rx.fault is None:
+                self._command = command
+                self._timed_out = False
+            return []
+        # Lock-step: the command of this tick releases the drive of this tick.
+        if self._tick is None or self._drive is not None:
+            return [self._drive] if self._drive else []
+        if int(signals["TORQUE_CMD_COUNTER"]) != self._tick % COUNTER_MODULO:
+            return []  # a stale command: the plant will re-send the tick
+        self._timed_out = False
+        self._in_flight.append(command)
+        return [self._drive_frame(self._in_flight.popleft())]
+
+    def _drive_frame(self, command: float) -> Frame:
+        demand = self.driver.command(command)
+        self._drive = Frame(
+            IO,
+            f"MOTOR_DRIVE_{self.suffix}",
+            {"DRIVE_TORQUE": demand, "TICK_LOW": self._tick or 0},
+        )
+        return self._drive
+
+    def on_timeout(self, watched: str, now: float) -> list[Frame]:
+        """No valid TORQUE_CMD for 50 ms: ramp to zero and say so."""
+        self._timed_out = True
+        self.driver.fault |= Fault.COMMAND_TIMEOUT
+        return [self._emergency("TORQUE_CMD_TIMEOUT")]
+
+    def _ramp_to_zero(self, dt: float) -> None:
+        """Walk the held command toward zero by one period's worth of ramp."""
+        step = RAMP_NM_PER_S * dt
+        self._command -= max(-step, min(step, self._command))
+
+    def on_node_lost(self, node: str, now: float) -> list[Frame]:
+        return [self._emergency("HEARTBEAT_LOST")]
+
+    def stop(self, now: float) -> list[Frame]:
+        super().stop(now)
+        self._command = 0.0
+        self._in_flight = deque([0.0] * self.config.delay_periods)
+        return [self._drive_frame(0.0)]
+
+    def _emergency(self, code: str) -> Frame:
+        return Frame(
+            VEHICLE,
+            emcy_name(self.node),
+            {"ERROR_CODE": code, "ERROR_REGISTER": 1, "FAULT_NODE": 0, "FAULT_DETAIL": 0},
+        )

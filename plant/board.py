@@ -1,0 +1,180 @@
+"""The plant as a node on the I/O bus: it publishes what the sensors read and applies the
+torque the wheel drivers' motors produce. In lock-step it is the clock.
+
+Per tick k it sends PLANT_TICK(k) first (the boards' lock-step clock), then ENCODER_L/R,
+IMU_ACCEL, IMU_GYRO, POT_SAMPLE (and HMI_BUTTON at its own cycle), all with TICK_LOW = k.
+
+- Lock-step: it integrates [t_k, t_k+1] once it holds MOTOR_DRIVE_L and MOTOR_DRIVE_R of
+  tick k, then publishes k + 1. If they do not come (a frame lost on the multicast
+  fallback), whoever runs the node calls `resend()` and the boards answer the repeated
+  tick from their caches.
+- Real time: the runner calls `on_task("TICK")` every control period of wall time; the plant
+  integrates with the last torque each motor got (a real motor keeps its last command) and
+  counts a miss for each drive that did not arrive in time.
+
+It also listens to the vehicle bus, as a bench does, to record what the master reports
+(its estimates, ĝ, τ̂, commands) beside the true state.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+from firmware.boards.base import IO, Board, Frame, Mode, NmtState, Received
+from plant.dynamics import DELTA, DELTA_DOT, THETA, THETA_DOT, X_DOT, X
+from plant.hardware import Plant, PlantSamples
+from plant.scenario import Scenario
+from plant.trajectory import Trajectory
+
+TICK_LOW_MODULO = 1 << 16
+BUTTON_EVERY_TICKS = 4  # HMI_BUTTON's 20 ms at 200 Hz
+SATURATION_TOLERANCE_NM = 0.01  # TORQUE_CMD's resolution
+PLANT_MODE = {Mode.LOCKSTEP: 0, Mode.REALTIME: 1}
+
+
+class PlantBoard(Board):
+    node = "PLANT"
+
+    def __init__(self, plant: Plant, mode: Mode, torque_limit_nm: float) -> None:
+        super().__init__()
+        self.plant = plant
+        self.scenario: Scenario = plant.scenario
+        self.mode = mode
+        self.trajectory = Trajectory(torque_limit_nm=torque_limit_nm)
+        self.total_ticks = plant.hold_ticks + round(
+            self.scenario.duration_s * self.scenario.controller.rate_hz
+        )
+        self._drives: dict[str, float] = {}
+        self._held = {"L": 0.0, "R": 0.0}  # the motors' last command (real time)
+        self._frames: list[Frame] = []
+        self._master: dict[str, float] = {}  # the latest of what the master says on the bus
+        self.finished = False
+        self.resends = 0
+        self.drive_misses = 0  # real time: ticks integrated without a fresh drive frame
+
+    def tasks(self) -> Mapping[str, float]:
+        return {"TICK": self.plant.dt_control} if self.mode is Mode.REALTIME else {}
+
+    @property
+    def tick(self) -> int:
+        return self.plant.tick
+
+    def start(self, now: float) -> list[Frame]:
+        self.nmt = NmtState.OPERATIONAL
+        return self._publish()
+
+    def resend(self) -> list[Frame]:
+        """The current tick's frames again (lock-step, after a timeout)."""
+        self.resends += 1
+        return list(self._frames)
+
+    def _publish(self) -> list[Frame]:
+        s: PlantSamples = self.plant.sample()
+        k = s.tick % TICK_LOW_MODULO
+        imu = s.imu
+        frames = [
+            Frame(
+                IO,
+                "PLANT_TICK",
+                {
+                    "TICK": s.tick,
+                    "TICK_PERIOD_US": round(self.plant.dt_control * 1e6),
+                    "PLANT_MODE": PLANT_MODE[self.mode],
+                },
+            ),
+            Frame(IO, "ENCODER_L", {"ENCODER_COUNT": s.encoder_left, "TICK_LOW": k}),
+            Frame(IO, "ENCODER_R", {"ENCODER_COUNT": s.encoder_right, "TICK_LOW": k}),
+            Frame(
+                IO,
+                "IMU_ACCEL",
+                {
+                    "ACCEL_X": imu.accel_x,
+                    "ACCEL_Y": imu.accel_y,
+                    "ACCEL_Z": imu.accel_z,
+                    "TICK_LOW": k,
+                },
+            ),
+            Frame(
+                IO,
+                "IMU_GYRO",
+                {"GYRO_X": imu.gyro_x, "GYRO_Y": imu.gyro_y, "GYRO_Z": imu.gyro_z, "TICK_LOW": k},
+            ),
+            Frame(IO, "POT_SAMPLE", {"POT_COUNTS": s.pot_counts, "TICK_LOW": k}),
+        ]
+        if s.tick % BUTTON_EVERY_TICKS == 0:
+            frames.append(Frame(IO, "HMI_BUTTON", {"BUTTON": 0, "TICK_LOW": k}))
+        self._frames = frames
+        self._drives = {}
+        return list(frames)
+
+    def on_frame(self, rx: Received, now: float) -> list[Frame]:
+        name = rx.frame.name
+        signals = rx.frame.signals
+        if name.startswith("MOTOR_DRIVE_"):
+            if rx.fault is not None and rx.fault != "repeated":
+                return []
+            side = name[-1]
+            if int(signals["TICK_LOW"]) == self.tick % TICK_LOW_MODULO:
+                self._drives[side] = float(signals["DRIVE_TORQUE"])
+            self._held[side] = float(signals["DRIVE_TORQUE"])
+            if self.mode is Mode.LOCKSTEP and len(self._drives) == 2 and not self.finished:
+                return self._advance(self._drives["L"], self._drives["R"])
+        elif name in ("MASTER_STATUS", "MASTER_ADAPT", "TORQUE_CMD"):
+            self._master.update({f"{name}.{k}": float(v) for k, v in signals.items()})
+        return []
+
+    def on_task(self, task: str, now: float) -> list[Frame]:
+        if self.finished:
+            return []
+        self.drive_misses += 2 - len(self._drives)
+        return self._advance(self._held["L"], self._held["R"])
+
+    def _advance(self, left_nm: float, right_nm: float) -> list[Frame]:
+        plant = self.plant
+        t, y = plant.t, plant.state
+        push_force, _ = self.scenario.push_at(t)
+        plant.advance(left_nm, right_nm)
+        if t >= 0.0:
+            self._record(t, y, push_force)
+        if plant.fell or plant.tick >= self.total_ticks:
+            self.finished = True
+            return []
+        return self._publish()
+
+    def _record(self, t: float, y, push_force: float) -> None:
+        m = self._master.get
+        plant, sc = self.plant, self.scenario
+        ghat, tauhat = m("MASTER_ADAPT.GHAT", 0.0), m("MASTER_ADAPT.TAUHAT", 0.0)
+        self.trajectory.append(
+            t=t,
+            x=y[X],
+            v=y[X_DOT],
+            theta=y[THETA],
+            theta_dot=y[THETA_DOT],
+            delta=y[DELTA],
+            delta_dot=y[DELTA_DOT],
+            theta_est=m("MASTER_STATUS.PITCH", 0.0),
+            theta_dot_est=m("MASTER_STATUS.PITCH_RATE", 0.0),
+            delta_est=m("MASTER_STATUS.YAW", 0.0),
+            delta_dot_est=m("MASTER_ADAPT.YAW_RATE", 0.0),
+            delta_ref=0.0,
+            delta_dot_ref=m("MASTER_ADAPT.YAW_RATE_REF", 0.0),
+            speed_ref=sc.speed.at(t),
+            yaw_rate_ref=sc.steer.at(t),
+            C_theta=m("TORQUE_CMD.TORQUE_L", 0.0) + m("TORQUE_CMD.TORQUE_R", 0.0),
+            C_delta=m("TORQUE_CMD.TORQUE_L", 0.0) - m("TORQUE_CMD.TORQUE_R", 0.0),
+            C_L_cmd=m("TORQUE_CMD.TORQUE_L", 0.0),
+            C_R_cmd=m("TORQUE_CMD.TORQUE_R", 0.0),
+            C_L=plant.inputs.torque_left_nm,
+            C_R=plant.inputs.torque_right_nm,
+            saturated=float(
+                max(abs(m("TORQUE_CMD.TORQUE_L", 0.0)), abs(m("TORQUE_CMD.TORQUE_R", 0.0)))
+                >= self.trajectory.torque_limit_nm - SATURATION_TOLERANCE_NM
+            ),
+            ghat=ghat,
+            tauhat=tauhat,
+            hhat=ghat * tauhat,
+            lean=plant.rider.lean_rad,
+            handlebar=plant.rider.handlebar_rad,
+            push_force=push_force,
+        )
