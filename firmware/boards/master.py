@@ -101,8 +101,11 @@ class MasterBoard(Board):
     def _on_sample(self, name: str, signals: Mapping[str, float]) -> list[Frame]:
         tick = int(signals["TICK_LOW"])
         if tick == self._done_tick:
-            # The plant re-sent this tick: answer it again, run nothing twice.
-            return [self._command] if self._command is not None else []
+            # The plant re-sent this tick: answer it again (once, not once per sample frame),
+            # run nothing twice.
+            if name == SAMPLES[0] and self._command is not None:
+                return [self._command]
+            return []
         if tick != self._sample_tick:
             self._sample_tick = tick
             self._samples = {}

@@ -12,8 +12,9 @@ Receive path
     back by mistake), are counted and dropped. Every other frame reaches `Board.on_frame`
     as a `Received`: ``fault`` is the codec's check reason ("length", "crc", "range",
     "choice") or "repeated" (same rolling counter twice), ``lost`` the frames missing
-    before it by its rolling counter. A bad frame comes with no signals at all, so that
-    its values cannot be used by mistake. Every message with a ``*_COUNTER`` signal is
+    before it by its rolling counter. A frame that fails the codec's check comes with no
+    signals at all, so that corrupt values cannot be used by mistake; a "repeated" one
+    keeps its (intact but stale) values. Every message with a ``*_COUNTER`` signal is
     counter-checked, not only the CRC-protected ones: a counter without CRC (MASTER_STATUS)
     still tells stale from fresh.
 
@@ -63,8 +64,9 @@ TICK_FRAME = "PLANT_TICK"
 PLANT_NODE = "PLANT"
 NMT_SIGNAL = "NMT_STATE"
 REASON_REPEATED = "repeated"
-ROLE_ORDER: tuple[str, ...] = (IO, VEHICLE)  # io first: a tick must advance time before
-# the vehicle frames queued with it are handled (see LockstepScheduler)
+# Buses are read io first: a tick must advance time before the vehicle frames queued with
+# it are handled (this fixes the order in `Node.drain`, hence in the LockstepScheduler).
+ROLE_ORDER: tuple[str, ...] = (IO, VEHICLE)
 
 JITTER_HISTORY = 100_000
 # Deadlines are anchor + n·T while plant time is TICK·TICK_PERIOD_US·1e-6: the two roundings
@@ -239,6 +241,12 @@ class Node:
         self._codecs: dict[str, Codec] = {
             role: given[role] if role in given else _default_codec(role) for role in self._buses
         }
+        known_nodes = {n.name for codec in self._codecs.values() for n in codec.db.nodes}
+        if board.node not in known_nodes:
+            raise ValueError(
+                f"{type(board).__name__}.node = {board.node!r} is no node of its buses' "
+                f"databases ({sorted(known_nodes)}): its own frames would not be recognised"
+            )
         self._routes = self._build_routes()
         self._info: dict[tuple[str, str], _MessageInfo] = {
             (role, name): self._message_info(codec, name)
@@ -248,7 +256,7 @@ class Node:
         self._tx_counters: dict[tuple[str, str], RollingCounter] = {}
         self._rx_counters: dict[tuple[str, str], CounterCheck] = {}
         self._send_failing: dict[str, bool] = dict.fromkeys(self._buses, False)
-        self._encode_failed: set[str] = set()
+        self._encode_failed: set[tuple[str, str]] = set()
 
         if self.mode is Mode.LOCKSTEP and IO not in self._buses:
             raise ValueError(
@@ -458,11 +466,13 @@ class Node:
 
     # -- send path ----------------------------------------------------------------------
 
-    def _encode_error(self, frame: Frame, problem: str) -> None:
+    def _encode_error(self, frame: Frame, kind: str, problem: str) -> None:
         self.stats.encode_errors[frame.name] += 1
-        # Once per message: a board bug repeats every period and would flood the log.
-        level = logging.DEBUG if frame.name in self._encode_failed else logging.ERROR
-        self._encode_failed.add(frame.name)
+        # Once per message and kind of problem: a board bug repeats every period and
+        # would flood the log, but a second, different bug must still be seen.
+        key = (frame.name, kind)
+        level = logging.DEBUG if key in self._encode_failed else logging.ERROR
+        self._encode_failed.add(key)
         log.log(level, "%s: frame not sent: %s", self, problem)
 
     def _encode(self, frame: Frame) -> can.Message | None:
@@ -470,6 +480,7 @@ class Node:
         if bus is None:
             self._encode_error(
                 frame,
+                "bus",
                 f"{frame.name} is for bus {frame.bus!r} but this node has only "
                 f"{sorted(self._buses)}: give the node that bus or fix Frame.bus",
             )
@@ -479,6 +490,7 @@ class Node:
         if info is None:
             self._encode_error(
                 frame,
+                "name",
                 f"{frame.name} is not a message of the {frame.bus} database; "
                 "check the name against the DBC",
             )
@@ -490,6 +502,7 @@ class Node:
         if extra or missing:
             self._encode_error(
                 frame,
+                "signals",
                 f"{frame.name} from {self.board.node}: "
                 + (f"unknown signal(s) {sorted(extra)} " if extra else "")
                 + (f"missing signal(s) {sorted(missing)} " if missing else "")
@@ -505,7 +518,7 @@ class Node:
         try:
             msg = self._codecs[frame.bus].encode(frame.name, signals)
         except (ValueError, TypeError) as error:
-            self._encode_error(frame, str(error))
+            self._encode_error(frame, "value", str(error))
             return None
         if counter is not None:
             counter.next()  # only now: a frame that failed to encode must not leave a gap
@@ -554,6 +567,12 @@ class Node:
     def _tick_time(signals: Mapping[str, Any]) -> float:
         return int(signals["TICK"]) * int(signals["TICK_PERIOD_US"]) * 1e-6
 
+    def send(self, frames: Iterable[Frame]) -> None:
+        """Send frames from outside a board handler, exactly as if a handler had returned
+        them (e.g. the plant's runner re-sending a tick after a lock-step timeout)."""
+        self._require_running("send")
+        self._emit(list(frames))
+
     # -- receive path -------------------------------------------------------------------
 
     def _on_message(self, msg: can.Message, route: _Route) -> None:
@@ -593,9 +612,11 @@ class Node:
                 self.stats.lost[name] += lost
         if fault is not None:
             self.stats.bad[name][fault] += 1
-            # A bad frame's values must not be used: without them a careless board fails
-            # loudly (KeyError) instead of acting on corrupt or stale data.
-            signals = {}
+            if fault != REASON_REPEATED:
+                # Corrupt values must not be used: without them a careless board fails
+                # loudly (KeyError) instead of acting on them. A repeated frame is intact
+                # (a re-sent lock-step tick), so it keeps its values for the board to judge.
+                signals = {}
             now = self.now
         else:
             if self.mode is Mode.LOCKSTEP and name == TICK_FRAME and role == IO:

@@ -1,0 +1,171 @@
+"""The boards as pure logic (frames in, frames out), and all of them on virtual buses."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from firmware.boards.base import IO, VEHICLE, Frame, Mode, Received
+from firmware.boards.master import MasterBoard, MasterBoardConfig
+from firmware.boards.wheel import WheelBoard, WheelBoardConfig
+from firmware.master import MasterConfig, MasterState
+from firmware.wheel_driver import WheelDriverConfig
+from plant.bench import run_lockstep
+from plant.scenario import builtin
+from plant.sim import run_scenario
+
+
+def wheel(mode: Mode, delay: int = 1) -> WheelBoard:
+    return WheelBoard(WheelBoardConfig(WheelDriverConfig(side="left"), mode, delay))
+
+
+def rx(bus: str, name: str, fault: str | None = None, **signals: float) -> Received:
+    return Received(Frame(bus, name, signals), fault=fault)
+
+
+def encoder(tick: int, count: int = 0) -> Received:
+    return rx(IO, "ENCODER_L", ENCODER_COUNT=count, TICK_LOW=tick)
+
+
+def command(counter: int, torque: float, mode: int = 1, fault: str | None = None) -> Received:
+    return rx(
+        VEHICLE,
+        "TORQUE_CMD",
+        fault,
+        TORQUE_L=torque,
+        TORQUE_R=-torque,
+        MODE=mode,
+        TORQUE_CMD_COUNTER=counter,
+    )
+
+
+def names(frames: list[Frame]) -> list[str]:
+    return [f.name for f in frames]
+
+
+def test_wheel_lockstep_answers_status_then_drives_with_the_delayed_command():
+    w = wheel(Mode.LOCKSTEP, delay=1)
+    out = w.on_frame(encoder(0), 0.0)
+    assert names(out) == ["WHEEL_STATUS_L", "WHEEL_POS_L"]
+    assert out[0].signals["WHEEL_STATUS_COUNTER"] == 0
+    drive = w.on_frame(command(0, 12.5), 0.0)
+    assert names(drive) == ["MOTOR_DRIVE_L"]
+    assert drive[0].signals["DRIVE_TORQUE"] == 0.0  # one period of bus delay
+    w.on_frame(encoder(1, 10), 0.005)
+    drive = w.on_frame(command(1, -3.0), 0.005)
+    assert drive[0].signals == {"DRIVE_TORQUE": 12.5, "TICK_LOW": 1}
+
+
+def test_wheel_answers_a_repeated_tick_from_its_cache():
+    w = wheel(Mode.LOCKSTEP, delay=0)
+    first = w.on_frame(encoder(0, 5), 0.0) + w.on_frame(command(0, 7.0), 0.0)
+    again = w.on_frame(encoder(0, 5), 0.0)
+    assert again == first
+    assert w.on_frame(command(0, 7.0, fault="repeated"), 0.0) == [first[-1]]
+
+
+def test_wheel_ignores_and_counts_a_bad_command():
+    w = wheel(Mode.LOCKSTEP, delay=0)
+    w.on_frame(encoder(0), 0.0)
+    assert w.on_frame(command(0, 50.0, fault="crc"), 0.0) == []
+    assert w.bad_commands == 1
+    assert w.on_frame(command(0, 5.0), 0.0)[0].signals["DRIVE_TORQUE"] == 5.0
+
+
+def test_wheel_ramps_to_zero_after_the_command_watchdog():
+    w = wheel(Mode.REALTIME)
+    w.on_frame(encoder(0), 0.0)
+    w.on_frame(command(0, 60.0), 0.0)
+    assert w.on_frame(encoder(1), 0.005)[-1].signals["DRIVE_TORQUE"] == 60.0
+    emcy = w.on_timeout("TORQUE_CMD", 0.055)
+    assert emcy[0].name == "EMCY_WHEEL_L"
+    assert emcy[0].signals["ERROR_CODE"] == "TORQUE_CMD_TIMEOUT"
+    drives = [w.on_frame(encoder(k), 0.005 * k)[-1] for k in range(2, 40)]
+    torques = [d.signals["DRIVE_TORQUE"] for d in drives]
+    assert all(a >= b for a, b in zip(torques, torques[1:], strict=False))  # a ramp...
+    assert torques[0] > 0.0
+    assert torques[19] == 0.0  # ...to zero within 0.1 s
+    status = w.on_frame(encoder(41), 0.3)[0]
+    assert status.signals["FAULT_CMD_TIMEOUT"] == 1
+
+
+def master() -> MasterBoard:
+    return MasterBoard(MasterBoardConfig(MasterConfig(calibration_s=0.005), Mode.REALTIME))
+
+
+def feed_tick(m: MasterBoard, tick: int, accel_x: int = 0, gyro_y: int = 0) -> list[Frame]:
+    out = m.on_frame(rx(IO, "IMU_ACCEL", ACCEL_X=accel_x, ACCEL_Y=0, ACCEL_Z=8192, TICK_LOW=tick), 0)
+    out += m.on_frame(rx(IO, "IMU_GYRO", GYRO_X=0, GYRO_Y=gyro_y, GYRO_Z=0, TICK_LOW=tick), 0)
+    return out + m.on_frame(rx(IO, "POT_SAMPLE", POT_COUNTS=2048, TICK_LOW=tick), 0)
+
+
+def test_master_commands_once_per_tick_and_balances_after_calibration():
+    m = master()
+    assert names(feed_tick(m, 0)) == ["TORQUE_CMD"]
+    assert m.output.state is MasterState.CALIBRATING  # its one calibration sample
+    out = feed_tick(m, 1)
+    assert m.output.state is MasterState.BALANCING
+    assert feed_tick(m, 1) == out  # a repeated tick is answered, not re-run
+
+
+def test_master_faults_to_zero_torque_when_a_wheel_goes_silent():
+    m = master()
+    feed_tick(m, 0)
+    out = m.on_node_lost("WHEEL_L", 0.3)
+    assert names(out) == ["TORQUE_CMD", "EMCY_MASTER"]
+    assert out[0].signals["MODE"] == 2 and out[0].signals["TORQUE_L"] == 0.0
+    assert out[1].signals["ERROR_CODE"] == "HEARTBEAT_LOST"
+    later = feed_tick(m, 1, accel_x=-2000)  # a tilt the balance loop would answer
+    assert later[0].signals["TORQUE_L"] == 0.0 and later[0].signals["MODE"] == 2
+    status = m.on_task("MASTER_STATUS", 0.32)[0]
+    assert status.signals["STATE"] == int(MasterState.FAULT)
+    assert status.signals["FAULT_WHEEL_L"] == 1
+
+
+def test_master_switches_the_motors_off_beyond_45_degrees():
+    m = master()
+    feed_tick(m, 0)
+    m.controller.pitch_filter.reset(math.radians(50.0))
+    out = feed_tick(m, 1)
+    assert names(out) == ["TORQUE_CMD", "EMCY_MASTER"]
+    assert out[0].signals["TORQUE_L"] == 0.0 and out[0].signals["TORQUE_R"] == 0.0
+    assert out[1].signals["ERROR_CODE"] == "TILT_CUTOFF"
+
+
+def test_master_stop_commands_zero_torque():
+    m = master()
+    feed_tick(m, 0)
+    out = m.stop(1.0)
+    assert out[0].signals == {"TORQUE_L": 0.0, "TORQUE_R": 0.0, "MODE": 0}
+
+
+@pytest.fixture(scope="module")
+def lockstep_push():
+    scenario = replace(builtin("push"), duration_s=3.0)
+    return scenario, run_lockstep(scenario)
+
+
+def test_boards_on_virtual_buses_run_clean(lockstep_push):
+    _, (traj, boards, nodes) = lockstep_push
+    assert boards.plant.finished and not boards.plant.plant.fell
+    assert boards.plant.resends == 0 and boards.master.waits == 0
+    for node in nodes:
+        stats = node.stats
+        assert not stats.bad_by_reason(), (node.board.node, stats.bad)
+        assert sum(stats.lost.values()) == 0
+        assert sum(stats.encode_errors.values()) == 0
+    sent = nodes[1].stats.frames_tx
+    # One per tick, calibration included, and the zero-torque one of the clean stop.
+    assert sent["TORQUE_CMD"] == boards.plant.plant.hold_ticks + len(traj) + 1
+
+
+def test_boards_on_the_bus_match_the_direct_loop(lockstep_push):
+    """The same logic either way; only the DBC's quantisation of each signal differs."""
+    scenario, (traj, _, _) = lockstep_push
+    direct = run_scenario(scenario)
+    assert len(traj) == len(direct)
+    assert np.max(np.abs(np.degrees(traj["theta"] - direct["theta"]))) < 0.05
+    assert np.max(np.abs(traj["x"] - direct["x"])) < 0.01

@@ -1,0 +1,339 @@
+"""The HMI board (what the LCD shows, HMI_STATUS) and its terminal display."""
+
+from __future__ import annotations
+
+import io
+import math
+
+import pytest
+
+from can_db import load_io, load_vehicle
+from can_db.codec import Codec
+from firmware.boards.base import IO, VEHICLE, Frame, NmtState, Received
+from firmware.boards.hmi import HmiBoard, HmiView
+from firmware.design_model import PendulumParams
+from firmware.runtime.hmi_display import HIDE_CURSOR, SHOW_CURSOR, TTY_LINES, HmiDisplay
+
+ESC = "\x1b"
+
+
+@pytest.fixture(scope="module")
+def vehicle() -> Codec:
+    return Codec(load_vehicle())
+
+
+@pytest.fixture(scope="module")
+def io_codec() -> Codec:
+    return Codec(load_io())
+
+
+def rx(codec: Codec, name: str, bus: str = VEHICLE, fault: str | None = None, **signals: object):
+    """A frame as the runtime hands it over: encoded and decoded by the real codec, so the
+    values are quantised and enumerations are numbers, as on the bus."""
+    msg = codec.encode(name, {**codec.defaults(name), **signals})
+    decoded = codec.decode(msg)
+    assert decoded is not None
+    return Received(Frame(bus, name, decoded[1]), fault=fault)
+
+
+@pytest.fixture
+def board() -> HmiBoard:
+    b = HmiBoard()
+    b.start(0.0)
+    return b
+
+
+def test_contract_periods_come_from_the_dbc(vehicle: Codec) -> None:
+    b = HmiBoard()
+    assert b.node == "HMI"
+    assert b.nmt is NmtState.BOOT
+    assert b.tasks() == {"HMI_STATUS": vehicle.cycle_ms("HMI_STATUS") / 1000.0}
+    assert b.heartbeats() == pytest.approx({"MASTER": 0.3, "WHEEL_L": 0.3, "WHEEL_R": 0.3})
+    assert set(b.watches()) == {"MASTER_STATUS", "WHEEL_STATUS_L", "WHEEL_STATUS_R"}
+    assert all(t >= 0.1 for t in b.watches().values())
+    b.start(0.0)
+    assert b.nmt is NmtState.OPERATIONAL
+
+
+def test_fresh_board_shows_no_data(board: HmiBoard) -> None:
+    v = board.view()
+    assert v.speed_kmh is None and v.tilt_deg is None and v.master_state is None
+    assert v.faults == []
+    assert v.alive == {"MASTER": False, "WHEEL_L": False, "WHEEL_R": False}
+    assert v.last_emcy == {} and v.button_presses == 0 and v.frames_seen == 0
+
+
+def test_speed_is_radius_times_mean_wheel_speed(board: HmiBoard, vehicle: Codec) -> None:
+    board.on_frame(rx(vehicle, "WHEEL_STATUS_L", WHEEL_SPEED=10.0), 0.0)
+    board.on_frame(rx(vehicle, "WHEEL_STATUS_R", WHEEL_SPEED=12.0), 0.0)
+    R = PendulumParams().R
+    assert board.view().speed_kmh == pytest.approx(R * 11.0 * 3.6, abs=1e-3)  # 7.92 km/h
+    board.on_frame(rx(vehicle, "WHEEL_STATUS_L", WHEEL_SPEED=-5.0), 0.0)
+    board.on_frame(rx(vehicle, "WHEEL_STATUS_R", WHEEL_SPEED=-5.0), 0.0)
+    assert board.view().speed_kmh == pytest.approx(-R * 5.0 * 3.6, abs=1e-3)
+
+
+def test_wheel_radius_is_a_parameter(vehicle: Codec) -> None:
+    b = HmiBoard(PendulumParams(R=0.1))
+    b.on_frame(rx(vehicle, "WHEEL_STATUS_L", WHEEL_SPEED=10.0), 0.0)
+    b.on_frame(rx(vehicle, "WHEEL_STATUS_R", WHEEL_SPEED=10.0), 0.0)
+    assert b.view().speed_kmh == pytest.approx(3.6, abs=1e-3)
+
+
+def test_stale_wheel_status_is_dropped_from_speed(board: HmiBoard, vehicle: Codec) -> None:
+    board.on_frame(rx(vehicle, "WHEEL_STATUS_L", WHEEL_SPEED=10.0), 0.0)
+    board.on_frame(rx(vehicle, "WHEEL_STATUS_R", WHEEL_SPEED=20.0), 0.0)
+    board.on_timeout("WHEEL_STATUS_R", 0.2)
+    v = board.view()
+    assert v.speed_kmh == pytest.approx(0.2 * 10.0 * 3.6, abs=1e-3)
+    assert "WHEEL_R:STATUS_TIMEOUT" in v.faults
+    board.on_timeout("WHEEL_STATUS_L", 0.2)
+    assert board.view().speed_kmh is None
+    board.on_frame(rx(vehicle, "WHEEL_STATUS_R", WHEEL_SPEED=20.0), 0.3)
+    v = board.view()
+    assert v.speed_kmh == pytest.approx(0.2 * 20.0 * 3.6, abs=1e-3)
+    assert "WHEEL_R:STATUS_TIMEOUT" not in v.faults and "WHEEL_L:STATUS_TIMEOUT" in v.faults
+
+
+def test_master_status_tilt_state_and_fault_bits(board: HmiBoard, vehicle: Codec) -> None:
+    board.on_frame(
+        rx(vehicle, "MASTER_STATUS", PITCH=0.1, STATE=3, FAULT_TILT_CUTOFF=1, FAULT_WHEEL_L=1),
+        0.0,
+    )
+    v = board.view()
+    assert v.tilt_deg == pytest.approx(math.degrees(0.1), abs=0.01)
+    assert v.master_state == "FAULT"
+    assert v.faults == ["MASTER:TILT_CUTOFF", "MASTER:WHEEL_L"]
+    # TORQUE_SATURATED is a flag, not a fault.
+    board.on_frame(rx(vehicle, "MASTER_STATUS", STATE=2, TORQUE_SATURATED=1), 0.02)
+    v = board.view()
+    assert v.master_state == "BALANCING" and v.faults == []
+
+
+def test_wheel_fault_bits_are_shown(board: HmiBoard, vehicle: Codec) -> None:
+    board.on_frame(rx(vehicle, "WHEEL_STATUS_R", FAULT_ENCODER=1, TORQUE_LIMITED=1), 0.0)
+    assert board.view().faults == ["WHEEL_R:ENCODER"]
+
+
+def test_master_status_timeout_sets_master_lost(board: HmiBoard, vehicle: Codec) -> None:
+    board.on_frame(rx(vehicle, "MASTER_STATUS", PITCH=0.05, STATE=2, FAULT_IMU_TIMEOUT=1), 0.0)
+    board.on_timeout("MASTER_STATUS", 0.1)
+    v = board.view()
+    assert v.master_lost and v.tilt_deg is None
+    assert v.master_state == "BALANCING"  # the last known state, with the fault beside it
+    assert v.faults == ["MASTER:STATUS_TIMEOUT"]  # stale fault bits are not shown
+    assert board.status_frame().signals["FAULT_MASTER_LOST"] == 1
+    board.on_frame(rx(vehicle, "MASTER_STATUS", STATE=2), 0.2)
+    assert not board.view().master_lost
+
+
+def test_alive_follows_heartbeats_and_node_lost_back(board: HmiBoard, vehicle: Codec) -> None:
+    for node in ("MASTER", "WHEEL_L", "WHEEL_R"):
+        board.on_frame(rx(vehicle, f"HEARTBEAT_{node}", NMT_STATE=5), 0.0)
+    v = board.view()
+    assert v.alive == {"MASTER": True, "WHEEL_L": True, "WHEEL_R": True}
+    assert v.nmt["WHEEL_L"] == "OPERATIONAL" and v.faults == []
+    board.on_node_lost("WHEEL_L", 0.3)
+    v = board.view()
+    assert v.alive == {"MASTER": True, "WHEEL_L": False, "WHEEL_R": True}
+    assert v.faults == ["WHEEL_L:LOST"] and not v.master_lost
+    board.on_node_lost("MASTER", 0.3)
+    assert board.view().master_lost
+    assert board.status_frame().signals["FAULT_MASTER_LOST"] == 1
+    board.on_node_back("WHEEL_L", 0.4)
+    board.on_node_back("MASTER", 0.4)
+    v = board.view()
+    assert all(v.alive.values()) and v.faults == [] and not v.master_lost
+
+
+def test_stopped_heartbeat_is_a_fault(board: HmiBoard, vehicle: Codec) -> None:
+    board.on_frame(rx(vehicle, "HEARTBEAT_WHEEL_R", NMT_STATE=4), 0.0)
+    v = board.view()
+    assert v.alive["WHEEL_R"] and v.nmt["WHEEL_R"] == "STOPPED"
+    assert v.faults == ["WHEEL_R:STOPPED"]
+
+
+def test_emcy_code_by_name_per_node(board: HmiBoard, vehicle: Codec) -> None:
+    board.on_frame(rx(vehicle, "EMCY_WHEEL_L", ERROR_CODE="TORQUE_CMD_TIMEOUT"), 0.0)
+    board.on_frame(rx(vehicle, "EMCY_MASTER", ERROR_CODE="HEARTBEAT_LOST", FAULT_NODE=2), 0.0)
+    assert board.view().last_emcy == {"WHEEL_L": "TORQUE_CMD_TIMEOUT", "MASTER": "HEARTBEAT_LOST"}
+    board.on_frame(rx(vehicle, "EMCY_WHEEL_L", ERROR_CODE="NO_ERROR"), 0.1)
+    assert board.view().last_emcy["WHEEL_L"] == "NO_ERROR"
+
+
+def test_button_presses_counted_on_rising_edges(board: HmiBoard, io_codec: Codec) -> None:
+    levels = [0, 1, 1, 1, 0, 0, 1, 0, 1, 1]  # three presses, one held over several frames
+    for level in levels:
+        board.on_frame(rx(io_codec, "HMI_BUTTON", bus=IO, BUTTON=level), 0.0)
+    v = board.view()
+    assert v.button_presses == 3 and v.button_pressed
+    assert v.frames_seen == len(levels)
+
+
+def test_bad_frames_are_counted_not_shown(board: HmiBoard, vehicle: Codec) -> None:
+    board.on_frame(rx(vehicle, "WHEEL_STATUS_L", fault="crc", WHEEL_SPEED=30.0), 0.0)
+    board.on_frame(Received(Frame(VEHICLE, "MASTER_STATUS", {}), fault="length"), 0.0)
+    v = board.view()
+    assert v.speed_kmh is None and v.master_state is None
+    assert v.frames_seen == 2 and v.bad_frames == 2
+
+
+def test_hmi_status_signals_and_encoding(board: HmiBoard, vehicle: Codec, io_codec: Codec) -> None:
+    board.on_frame(rx(vehicle, "WHEEL_STATUS_L", WHEEL_SPEED=10.0), 0.0)
+    board.on_frame(rx(vehicle, "WHEEL_STATUS_R", WHEEL_SPEED=10.0), 0.0)
+    board.on_frame(rx(vehicle, "MASTER_STATUS", PITCH=-0.05, STATE=2), 0.0)
+    for _ in range(17):  # 17 presses: the frame carries 17 mod 16 = 1
+        board.on_frame(rx(io_codec, "HMI_BUTTON", bus=IO, BUTTON=1), 0.0)
+        board.on_frame(rx(io_codec, "HMI_BUTTON", bus=IO, BUTTON=0), 0.0)
+    board.on_frame(rx(io_codec, "HMI_BUTTON", bus=IO, BUTTON=1), 0.0)  # the 18th, held
+    frames = board.on_task("HMI_STATUS", 0.1)
+    assert len(frames) == 1
+    frame = frames[0]
+    assert (frame.bus, frame.name) == (VEHICLE, "HMI_STATUS")
+    assert set(frame.signals) == {s.name for s in vehicle.message("HMI_STATUS").signals}
+    name, decoded = vehicle.decode(vehicle.encode("HMI_STATUS", frame.signals))
+    msg = vehicle.encode("HMI_STATUS", frame.signals)
+    assert vehicle.check("HMI_STATUS", bytes(msg.data)) is None
+    assert name == "HMI_STATUS"
+    assert decoded["SPEED_KMH"] == pytest.approx(7.2, abs=0.051)
+    assert decoded["TILT_DEG"] == pytest.approx(math.degrees(-0.05), abs=0.051)
+    assert decoded["DISPLAY_STATE"] == 2  # BALANCING
+    assert decoded["BUTTON"] == 1 and decoded["FAULT_MASTER_LOST"] == 0
+    assert decoded["BUTTON_PRESSES"] == 18 % 16
+    assert board.view().button_presses == 18
+
+
+def test_hmi_status_before_any_data_and_out_of_range(vehicle: Codec) -> None:
+    b = HmiBoard()
+    assert b.on_task("HMI_STATUS", 0.1) == []  # BOOT: no process data before start
+    b.start(0.0)
+    signals = b.on_task("HMI_STATUS", 0.1)[0].signals
+    assert signals["SPEED_KMH"] == 0 and signals["DISPLAY_STATE"] == 0  # INIT
+    vehicle.encode("HMI_STATUS", signals)
+    # A pitch of 3.2 rad is 183°: beyond TILT_DEG's ±180, saturated rather than unsendable.
+    b.on_frame(rx(vehicle, "MASTER_STATUS", PITCH=3.2, STATE=3), 0.2)
+    signals = b.on_task("HMI_STATUS", 0.2)[0].signals
+    assert signals["TILT_DEG"] == 180.0
+    vehicle.encode("HMI_STATUS", signals)
+    b.stop(0.3)
+    assert b.on_task("HMI_STATUS", 0.3) == []
+
+
+# -- display ---------------------------------------------------------------------------
+
+
+class FakeTty(io.StringIO):
+    encoding = "utf-8"
+
+    def isatty(self) -> bool:
+        return True
+
+
+def sample_view(**changes: object) -> HmiView:
+    base = {
+        "speed_kmh": 12.3,
+        "tilt_deg": 1.5,
+        "master_state": "BALANCING",
+        "faults": [],
+        "alive": {"MASTER": True, "WHEEL_L": True, "WHEEL_R": False},
+        "last_emcy": {"WHEEL_R": "HEARTBEAT_LOST"},
+        "button_presses": 2,
+        "frames_seen": 100,
+    }
+    return HmiView(**{**base, **changes})
+
+
+def test_tty_redraws_in_place_within_the_block() -> None:
+    stream = FakeTty()
+    display = HmiDisplay(stream, min_interval_s=0.0)
+    assert display.is_tty
+    for i in range(100):
+        display.show(sample_view(speed_kmh=i * 0.3, faults=["X"] * (i % 3)), now=i * 0.1)
+    out = stream.getvalue()
+    assert out.startswith(HIDE_CURSOR)
+    up = f"{ESC}[{TTY_LINES}A"
+    assert out.count(up) == 99
+    assert TTY_LINES <= 8
+    # Every draw writes TTY_LINES newlines and every redraw first moves up as many: the
+    # block never grows, so the screen never scrolls.
+    assert out.count("\n") == 100 * TTY_LINES
+    assert out.count("\n") - TTY_LINES * out.count(up) == TTY_LINES
+    last = out.rsplit(up, 1)[1]
+    assert "●" in last and "○" in last and "BALANCING" in last and "km/h" in last
+
+
+def test_tty_close_restores_cursor_and_keeps_last_frame() -> None:
+    stream = FakeTty()
+    display = HmiDisplay(stream, min_interval_s=0.1)
+    display.show(sample_view(master_state="BALANCING"), now=0.0)
+    display.show(sample_view(master_state="FAULT"), now=0.05)  # too soon: kept pending
+    assert "FAULT" not in stream.getvalue()
+    display.close()
+    out = stream.getvalue()
+    assert out.endswith(SHOW_CURSOR)
+    assert "FAULT" in out.rsplit(f"{ESC}[{TTY_LINES}A", 1)[1]
+    display.close()  # idempotent
+    assert stream.getvalue() == out
+
+
+def test_tty_rate_limited() -> None:
+    stream = FakeTty()
+    display = HmiDisplay(stream, min_interval_s=0.1)
+    for i in range(100):
+        display.show(sample_view(), now=i * 0.01)  # 1 s at 100 Hz
+    assert stream.getvalue().count(HIDE_CURSOR) == 1
+    assert stream.getvalue().count(f"{ESC}[{TTY_LINES}A") == 9  # draws at 0, 0.1, … 0.9
+
+
+def test_tty_lines_cut_to_terminal_width(monkeypatch: pytest.MonkeyPatch) -> None:
+    stream = FakeTty()
+    display = HmiDisplay(stream, min_interval_s=0.0)
+    monkeypatch.setattr(display, "_columns", lambda: 30)
+    display.show(sample_view(faults=["MASTER:TILT_CUTOFF"] * 10), now=0.0)
+    for line in stream.getvalue().split("\n")[:-1]:
+        text = line.rsplit(f"{ESC}[2K", 1)[1]
+        assert len(text) <= 29
+
+
+def test_plain_mode_no_escapes_and_rate_limited() -> None:
+    stream = io.StringIO()
+    display = HmiDisplay(stream)
+    assert not display.is_tty  # StringIO is no terminal
+    for i in range(100):  # 10 s at 10 Hz, nothing changing
+        display.show(sample_view(speed_kmh=i * 0.1), now=i * 0.1)
+    display.close()
+    out = stream.getvalue()
+    assert ESC not in out
+    lines = out.splitlines()
+    assert 10 <= len(lines) <= 11  # one a second, plus the last one at close
+    assert "state=BALANCING" in lines[0] and "speed=+0.0km/h" in lines[0]
+
+
+def test_plain_mode_writes_changes_at_once() -> None:
+    stream = io.StringIO()
+    display = HmiDisplay(stream, is_tty=False)
+    display.show(sample_view(), now=0.0)
+    display.show(sample_view(), now=0.2)  # unchanged: waits for the second
+    display.show(sample_view(faults=["MASTER:TILT_CUTOFF"]), now=0.3)
+    display.show(sample_view(faults=["MASTER:TILT_CUTOFF"], master_state="FAULT"), now=0.4)
+    lines = stream.getvalue().splitlines()
+    assert len(lines) == 3
+    assert "faults=MASTER:TILT_CUTOFF" in lines[1] and "state=FAULT" in lines[2]
+
+
+def test_forced_plain_on_a_tty_and_no_data_view() -> None:
+    stream = FakeTty()
+    display = HmiDisplay(stream, is_tty=False)
+    display.show(HmiView(speed_kmh=None, tilt_deg=None, master_state=None), now=0.0)
+    display.close()
+    out = stream.getvalue()
+    assert ESC not in out and "speed=--" in out and "state=--" in out
+
+
+def test_ascii_stream_gets_ascii_markers() -> None:
+    stream = io.StringIO()  # no encoding: assume ASCII
+    display = HmiDisplay(stream, is_tty=True, min_interval_s=0.0)
+    display.show(sample_view(speed_kmh=-3.04), now=0.0)
+    out = stream.getvalue()
+    assert "●" not in out and "MASTER *" in out and "WHEEL_R -" in out
+    out.encode("ascii")
