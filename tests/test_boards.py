@@ -97,7 +97,9 @@ def master() -> MasterBoard:
 
 
 def feed_tick(m: MasterBoard, tick: int, accel_x: int = 0, gyro_y: int = 0) -> list[Frame]:
-    out = m.on_frame(rx(IO, "IMU_ACCEL", ACCEL_X=accel_x, ACCEL_Y=0, ACCEL_Z=8192, TICK_LOW=tick), 0)
+    out = m.on_frame(
+        rx(IO, "IMU_ACCEL", ACCEL_X=accel_x, ACCEL_Y=0, ACCEL_Z=8192, TICK_LOW=tick), 0
+    )
     out += m.on_frame(rx(IO, "IMU_GYRO", GYRO_X=0, GYRO_Y=gyro_y, GYRO_Z=0, TICK_LOW=tick), 0)
     return out + m.on_frame(rx(IO, "POT_SAMPLE", POT_COUNTS=2048, TICK_LOW=tick), 0)
 

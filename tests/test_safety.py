@@ -1,0 +1,148 @@
+"""Safety behaviour in real time, boards as nodes on virtual buses (one thread each).
+
+A scripted plant feeds the wheel's encoder and the master's ADC at 200 Hz of wall time; a
+recorder listens to the vehicle bus. Then a node is silenced mid-run and the others must
+react within the times the firmware promises: a wheel driver without a valid TORQUE_CMD
+for 50 ms ramps to zero and sends an emergency frame; the master without a wheel's
+heartbeat for 300 ms goes to FAULT and commands zero torque.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import pytest
+
+import can_db
+from can_db.codec import Codec
+from firmware.boards.base import Mode
+from firmware.boards.master import MasterBoard, MasterBoardConfig
+from firmware.boards.wheel import WheelBoard, WheelBoardConfig
+from firmware.master import MasterConfig, MasterState
+from firmware.runtime.node import Node
+from firmware.runtime.scheduler import virtual_buses
+from firmware.wheel_driver import WheelDriverConfig
+
+PERIOD_S = 0.005
+
+
+class Rig:
+    """Master and both wheel drivers in real time, a scripted plant, a vehicle-bus recorder."""
+
+    def __init__(self) -> None:
+        self.buses = virtual_buses()
+        self.master = MasterBoard(
+            MasterBoardConfig(MasterConfig(calibration_s=0.05), Mode.REALTIME)
+        )
+        self.wheels = [
+            WheelBoard(WheelBoardConfig(WheelDriverConfig(side=side), Mode.REALTIME, 0))
+            for side in ("left", "right")
+        ]
+        self.nodes = [Node(b, self.buses(), Mode.REALTIME) for b in (self.master, *self.wheels)]
+        self.stops = {node.board.node: threading.Event() for node in self.nodes}
+        self.io = Codec(can_db.load_io())
+        self.vehicle = Codec(can_db.load_vehicle())
+        self.plant_bus = self.buses(["io"])["io"]
+        self.sniffer = self.buses(["vehicle"])["vehicle"]
+        self.seen: list[tuple[float, str, dict]] = []
+        self._done = threading.Event()
+        self.t0 = time.monotonic()
+
+    def _plant(self) -> None:
+        tick = 0
+        next_t = time.monotonic()
+        while not self._done.is_set():
+            low = tick % 65536
+            for name, signals in (
+                ("ENCODER_L", {"ENCODER_COUNT": 0, "TICK_LOW": low}),
+                ("ENCODER_R", {"ENCODER_COUNT": 0, "TICK_LOW": low}),
+                ("IMU_ACCEL", {"ACCEL_X": 0, "ACCEL_Y": 0, "ACCEL_Z": 8192, "TICK_LOW": low}),
+                ("IMU_GYRO", {"GYRO_X": 0, "GYRO_Y": 0, "GYRO_Z": 0, "TICK_LOW": low}),
+                ("POT_SAMPLE", {"POT_COUNTS": 2048, "TICK_LOW": low}),
+            ):
+                self.plant_bus.send(self.io.encode(name, signals))
+            tick += 1
+            next_t += PERIOD_S
+            time.sleep(max(0.0, next_t - time.monotonic()))
+
+    def _record(self) -> None:
+        while not self._done.is_set():
+            msg = self.sniffer.recv(0.01)
+            if msg is None:
+                continue
+            decoded = self.vehicle.decode(msg)
+            if decoded is not None:
+                self.seen.append((time.monotonic() - self.t0, *decoded))
+
+    def __enter__(self) -> Rig:
+        self.threads = [threading.Thread(target=self._plant), threading.Thread(target=self._record)]
+        for node in self.nodes:
+            node.start()
+            self.threads.append(
+                threading.Thread(target=node.run, args=(self.stops[node.board.node],))
+            )
+        for t in self.threads:
+            t.start()
+        return self
+
+    def silence(self, node_name: str) -> float:
+        """Kill a node the hard way: it stops mid-run without its clean shutdown."""
+        node = next(n for n in self.nodes if n.board.node == node_name)
+        node.stop_node = lambda: None  # no last frames: it just goes quiet
+        self.stops[node_name].set()
+        return time.monotonic() - self.t0
+
+    def __exit__(self, *exc: object) -> None:
+        for event in self.stops.values():
+            event.set()
+        self._done.set()
+        for t in self.threads:
+            t.join(5.0)
+
+    def first(self, name: str, after: float, **match: object) -> float | None:
+        for t, n, signals in list(self.seen):
+            if n == name and t >= after and all(signals.get(k) == v for k, v in match.items()):
+                return t
+        return None
+
+
+def wait_for(predicate, timeout: float = 3.0) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if predicate():
+            return True
+        time.sleep(0.01)
+    return False
+
+
+@pytest.mark.slow
+def test_wheel_watchdog_fires_when_the_master_goes_silent():
+    with Rig() as rig:
+        assert wait_for(lambda: rig.first("TORQUE_CMD", 0.0) is not None)
+        time.sleep(0.3)
+        killed = rig.silence("MASTER")
+        assert wait_for(lambda: rig.first("EMCY_WHEEL_L", killed) is not None)
+        emcy = rig.first("EMCY_WHEEL_L", killed)
+        # 50 ms of watchdog, plus one 20 ms poll slice of the virtual bus and thread jitter.
+        assert emcy - killed < 0.05 + 0.08
+        code = next(s for t, n, s in rig.seen if n == "EMCY_WHEEL_L" and t >= killed)
+        choices = rig.vehicle.message("EMCY_WHEEL_L").get_signal_by_name("ERROR_CODE").choices
+        assert str(choices[int(code["ERROR_CODE"])]) == "TORQUE_CMD_TIMEOUT"
+        assert wait_for(
+            lambda: rig.first("WHEEL_STATUS_L", emcy + 0.02, FAULT_CMD_TIMEOUT=1) is not None
+        )
+
+
+@pytest.mark.slow
+def test_master_faults_when_a_wheel_heartbeat_is_missing():
+    with Rig() as rig:
+        assert wait_for(lambda: rig.master.output is not None)
+        assert wait_for(lambda: rig.master.output.state is MasterState.BALANCING)
+        time.sleep(0.3)
+        killed = rig.silence("WHEEL_R")
+        assert wait_for(lambda: rig.first("EMCY_MASTER", killed) is not None)
+        fault_at = rig.first("EMCY_MASTER", killed)
+        assert 0.3 - 0.11 <= fault_at - killed < 0.3 + 0.1  # heartbeats are 100 ms apart
+        assert wait_for(lambda: rig.first("TORQUE_CMD", fault_at, MODE=2) is not None)
+        assert "WHEEL_R" in rig.master.faults
