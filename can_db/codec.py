@@ -27,10 +27,12 @@ interframe space, which are never stuffed. An 8-byte standard frame is 135 bits.
 
 from __future__ import annotations
 
+import copy
 import enum
 import logging
 import math
 from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
 
 import can
 from cantools.database.can import Database, Message, Signal
@@ -51,17 +53,79 @@ REASON_RANGE = "range"
 REASON_CHOICE = "choice"
 
 
+def _crc8_j1850_table() -> tuple[int, ...]:
+    table = []
+    for byte in range(256):
+        crc = byte
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x1D) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+        table.append(crc)
+    return tuple(table)
+
+
+_CRC8_TABLE = _crc8_j1850_table()
+
+
 def crc8_j1850(data: bytes) -> int:
     """CRC-8 SAE J1850: poly 0x1D, init 0xFF, not reflected, xor-out 0xFF.
 
-    Check value: crc8_j1850(b"123456789") == 0x4B.
+    Check value: crc8_j1850(b"123456789") == 0x4B. Table-driven (one lookup per byte).
     """
     crc = 0xFF
+    table = _CRC8_TABLE
     for byte in data:
-        crc ^= byte
-        for _ in range(8):
-            crc = ((crc << 1) ^ 0x1D) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+        crc = table[crc ^ byte]
     return crc ^ 0xFF
+
+
+class EncodedMessage(can.Message):
+    """The `can.Message` that `Codec.encode` returns: the same frame, with a cheap deep copy.
+
+    python-can's ``virtual`` bus deep-copies every frame it sends once per receiving queue;
+    the generic `can.Message.__deepcopy__` copies the data through `copy`'s reduce protocol,
+    which costs more than decoding the frame. This copies the fields directly, with a fresh
+    ``data`` bytearray, so the copy is as independent as the generic one.
+    """
+
+    __slots__ = ()
+
+    @classmethod
+    def standard(cls, arbitration_id: int, data: bytes | bytearray) -> EncodedMessage:
+        """``EncodedMessage(arbitration_id=…, data=…, is_extended_id=False)``, every other
+        field at `can.Message`'s default, without the keyword-argument constructor."""
+        msg = cls.__new__(cls)
+        msg.timestamp = 0.0
+        msg.arbitration_id = arbitration_id
+        msg.is_extended_id = False
+        msg.is_remote_frame = False
+        msg.is_error_frame = False
+        msg.channel = None
+        msg.data = data if isinstance(data, bytearray) else bytearray(data)
+        msg.dlc = len(msg.data)
+        msg.is_fd = False
+        msg.is_rx = True
+        msg.bitrate_switch = False
+        msg.error_state_indicator = False
+        return msg
+
+    def __deepcopy__(self, memo: dict[int, object] | None) -> EncodedMessage:
+        channel = self.channel
+        if not (channel is None or isinstance(channel, (str, int))):
+            channel = copy.deepcopy(channel, memo)
+        twin = EncodedMessage.__new__(EncodedMessage)
+        twin.timestamp = self.timestamp
+        twin.arbitration_id = self.arbitration_id
+        twin.is_extended_id = self.is_extended_id
+        twin.is_remote_frame = self.is_remote_frame
+        twin.is_error_frame = self.is_error_frame
+        twin.channel = channel
+        twin.dlc = self.dlc
+        twin.data = bytearray(self.data)
+        twin.is_fd = self.is_fd
+        twin.is_rx = self.is_rx
+        twin.bitrate_switch = self.bitrate_switch
+        twin.error_state_indicator = self.error_state_indicator
+        return twin
 
 
 class FrameError(ValueError):
@@ -94,11 +158,174 @@ def _is_integral(signal: Signal) -> bool:
     )
 
 
+# Integers up to this magnitude are exact as floats: an integral signal whose physical
+# values stay below it gives back its raw value as (physical − offset) / scale exactly.
+_EXACT_FLOAT_INT = 1 << 53
+
+
+@dataclass(frozen=True, slots=True)
+class _TxSignal:
+    """What `encode` needs of one signal it is given (every one but the CRC)."""
+
+    signal: Signal
+    name: str
+    # Both DBC limits are finite numbers, low and high: a number inside them needs no
+    # further check (otherwise every value goes through `Codec._physical`).
+    bounded: bool
+    low: float
+    high: float
+
+
+@dataclass(frozen=True, slots=True)
+class _Spec:
+    """Per-message tables, built once in `Codec.__init__` so no call walks the DBC again."""
+
+    message: Message
+    name: str
+    frame_id: int
+    length: int
+    known: frozenset[str]  # every signal
+    required: frozenset[str]  # every signal but the CRC
+    crc_name: str | None
+    crc_byte: int  # meaningful only with crc_name
+    crc_inner: bool  # bytes follow the CRC byte (in the vehicle DBC it is always the last)
+    # The CRC signal is raw = physical (scale 1, offset 0): encode patches its byte in place
+    # of a second encode.
+    crc_patch: bool
+    tx: tuple[_TxSignal, ...]  # every signal but the CRC, in DBC order
+    # (name, integral) of every signal, in DBC order: integral ones decode to int, the
+    # others to float.
+    rx: tuple[tuple[str, bool], ...]
+    # cantools' decoded dict already has the DBC's order and every value the type of `rx`
+    # (int or float), so it is the result as it is; otherwise it is rebuilt from `rx`.
+    as_decoded: bool
+    # (name, min − slack, max + slack) of the signals that can decode to a value outside
+    # their DBC limits (a 4-bit [0|15] counter cannot); ∓inf where the DBC gives none.
+    ranges: tuple[tuple[str, float, float], ...]
+    # (name, raw values named, scale, offset) of the enumerated signals that can hold an
+    # unnamed raw value, where raw = (physical − offset) / scale exactly (integral ones).
+    choices: tuple[tuple[str, frozenset[int], int, int], ...]
+    # Enumerated signals whose raw value must come from a raw decode (non-integral ones).
+    raw_choices: tuple[tuple[str, frozenset[int]], ...]
+
+
+def _raw_extremes(signal: Signal) -> tuple[int, int] | None:
+    """The smallest and largest raw value of an integer signal; None for a float one."""
+    if signal.is_float:
+        return None
+    if signal.is_signed:
+        return -(1 << (signal.length - 1)), (1 << (signal.length - 1)) - 1
+    return 0, (1 << signal.length) - 1
+
+
+def _decoded_value(signal: Signal, raw: int) -> int | float:
+    """What `Codec.decode` gives for `raw`: cantools' scaling, then int or float."""
+    value = signal.conversion.raw_to_scaled(raw, False)
+    assert isinstance(value, (int, float))
+    return int(round(value)) if _is_integral(signal) else float(value)
+
+
+def _scaled_type(signal: Signal) -> type:
+    """The type cantools' scaled decode of `signal` has: raw·scale + offset (or raw) with an
+    int raw for integer signals, so int exactly when scale and offset are ints too."""
+    conversion = signal.conversion
+    integer = type(conversion.scale) is int and type(conversion.offset) is int
+    return int if not signal.is_float and integer else float
+
+
+def _in_order(message: Message) -> bool:
+    """True when cantools decodes `message` to a dict in DBC signal order."""
+    try:
+        decoded = message.decode(bytes(message.length), decode_choices=False, scaling=True)
+    except Exception:  # noqa: BLE001 - a multiplexed or odd message: rebuild the dict
+        return False
+    return list(decoded) == [s.name for s in message.signals]
+
+
+def _build_spec(message: Message, crc: tuple[str, int] | None) -> _Spec:
+    crc_name, crc_byte = crc if crc is not None else (None, 0)
+    crc_signal = message.get_signal_by_name(crc_name) if crc_name is not None else None
+    tx = []
+    ranges = []
+    choices = []
+    raw_choices = []
+    for signal in message.signals:
+        low, high = signal.minimum, signal.maximum
+        if signal.name != crc_name:
+            if low is not None and high is not None and math.isfinite(low) and math.isfinite(high):
+                tx.append(_TxSignal(signal, signal.name, True, float(low), float(high)))
+            else:
+                tx.append(_TxSignal(signal, signal.name, False, 0.0, 0.0))
+        extremes = _raw_extremes(signal)
+        if low is not None or high is not None:
+            # Half a step of slack: the DBC limits are decimal, the raw grid is binary.
+            slack = abs(signal.scale) / 2
+            limits = (
+                None if low is None else low - slack,
+                None if high is None else high + slack,
+            )
+
+            def inside(value: float, limits: tuple[float | None, float | None] = limits) -> bool:
+                return not (
+                    (limits[0] is not None and value < limits[0])
+                    or (limits[1] is not None and value > limits[1])
+                )
+
+            # Scaling is monotonic (in floating point too), so when both extreme raw values
+            # decode inside the limits every raw value does.
+            if extremes is None or not all(inside(_decoded_value(signal, r)) for r in extremes):
+                ranges.append(
+                    (
+                        signal.name,
+                        -math.inf if limits[0] is None else limits[0],
+                        math.inf if limits[1] is None else limits[1],
+                    )
+                )
+        if signal.choices:
+            named = frozenset(int(raw) for raw in signal.choices)
+            raws = range(extremes[0], extremes[1] + 1) if extremes is not None else None
+            if raws is not None and len(named) >= len(raws) and all(r in named for r in raws):
+                continue  # every raw value has a name: none can fail the choice check
+            exact = (
+                extremes is not None
+                and max(map(abs, extremes)) * abs(signal.scale) + abs(signal.offset)
+                < _EXACT_FLOAT_INT
+            )
+            if _is_integral(signal) and exact and signal.scale != 0:
+                choices.append((signal.name, named, int(signal.scale), int(signal.offset)))
+            else:
+                raw_choices.append((signal.name, named))
+    rx = tuple((s.name, _is_integral(s)) for s in message.signals)
+    typed = all(
+        _scaled_type(s) is (int if integral else float)
+        for s, (_, integral) in zip(message.signals, rx, strict=True)
+    )
+    return _Spec(
+        message=message,
+        name=message.name,
+        frame_id=message.frame_id,
+        length=message.length,
+        known=frozenset(s.name for s in message.signals),
+        required=frozenset(s.name for s in message.signals if s.name != crc_name),
+        crc_name=crc_name,
+        crc_byte=crc_byte,
+        crc_inner=crc_byte < message.length - 1,
+        crc_patch=crc_signal is not None and crc_signal.scale == 1 and crc_signal.offset == 0,
+        tx=tuple(tx),
+        rx=rx,
+        as_decoded=typed and _in_order(message),
+        ranges=tuple(ranges),
+        choices=tuple(choices),
+        raw_choices=tuple(raw_choices),
+    )
+
+
 class Codec:
     """Encode and decode the frames of one database (`can_db.load_vehicle()` or `load_io()`).
 
-    Stateless apart from lookup tables built once here, so one instance may serve any number
-    of boards; rolling counters live with the sender (`RollingCounter`).
+    Stateless apart from lookup tables built once here (and `decode_checked`'s cache of the
+    latest payload of each message, a pure function of it), so one instance may serve any
+    number of boards; rolling counters live with the sender (`RollingCounter`).
     """
 
     def __init__(self, db: Database) -> None:
@@ -122,6 +349,14 @@ class Codec:
                 self._crc[message.name] = (crcs[0].name, _crc_byte_index(message, crcs[0]))
             if counters:
                 self._counter[message.name] = counters[0].name
+        self._specs: dict[str, _Spec] = {
+            m.name: _build_spec(m, self._crc.get(m.name)) for m in db.messages
+        }
+        self._specs_by_id: dict[int, _Spec] = {
+            frame_id: self._specs[m.name] for frame_id, m in self._by_id.items()
+        }
+        # decode_checked's cache: frame ID → (payload, values, fault) of its latest call.
+        self._last_checked: dict[int, tuple[bytes, SignalValues, str | None]] = {}
 
     @property
     def db(self) -> Database:
@@ -139,6 +374,13 @@ class Codec:
                 f"no message {name!r} in database {self._db_name()}; "
                 f"its messages are {sorted(self._by_name)}"
             ) from None
+
+    def _spec(self, name: str) -> _Spec:
+        spec = self._specs.get(name)
+        if spec is None:
+            self.message(name)  # raises the KeyError that lists the messages
+            raise AssertionError(name)  # pragma: no cover - message() raised
+        return spec
 
     def _db_name(self) -> str:
         attribute = self._db.dbc.attributes.get("DBName") if self._db.dbc else None
@@ -214,31 +456,53 @@ class Codec:
         replaced). Out-of-range values raise unless `clamp` is set, which saturates them to
         the DBC limits (for diagnostic values such as ĝ that may drift).
         """
-        message = self.message(name)
-        crc_name, crc_byte = self._crc.get(name, (None, 0))
-        known = {s.name for s in message.signals}
-        unknown = set(signals) - known
-        if unknown:
-            raise ValueError(
-                f"{name} has no signal(s) {sorted(unknown)}; its signals are {sorted(known)}"
-            )
-        missing = known - set(signals) - {crc_name}
-        if missing:
-            raise ValueError(
-                f"{name} needs signal(s) {sorted(missing)}; start from "
-                f"codec.defaults({name!r}) to fill the ones you do not set"
-            )
-        values: dict[str, float] = {
-            s.name: self._physical(message, s, signals[s.name], clamp)
-            for s in message.signals
-            if s.name != crc_name
-        }
-        if crc_name is not None:
+        spec = self._specs.get(name) or self._spec(name)
+        known = spec.known
+        given = signals.keys()
+        if given != spec.required and given != known:
+            unknown = given - known
+            if unknown:
+                raise ValueError(
+                    f"{name} has no signal(s) {sorted(unknown)}; its signals are {sorted(known)}"
+                )
+            missing = spec.required - given
+            if missing:
+                raise ValueError(
+                    f"{name} needs signal(s) {sorted(missing)}; start from "
+                    f"codec.defaults({name!r}) to fill the ones you do not set"
+                )
+        message = spec.message
+        values: dict[str, float] = {}
+        for tx in spec.tx:
+            value = signals[tx.name]
+            if tx.bounded and isinstance(value, (int, float)):
+                number = float(value)
+                # NaN and ±inf fail this and get _physical's message.
+                if tx.low <= number <= tx.high:
+                    values[tx.name] = number
+                    continue
+            values[tx.name] = self._physical(message, tx.signal, value, clamp)
+        # The ranges are checked above (the codec's own, stricter than cantools' strict
+        # mode) and the signal set too: cantools need not check them again.
+        crc_name = spec.crc_name
+        if crc_name is None:
+            data: bytes | bytearray = message.encode(values, strict=False)
+        else:
             values[crc_name] = 0
-            first = message.encode(values, strict=True)
-            values[crc_name] = crc8_j1850(first[:crc_byte] + first[crc_byte + 1 :])
-        data = message.encode(values, strict=True)
-        return can.Message(arbitration_id=message.frame_id, data=data, is_extended_id=False)
+            first = message.encode(values, strict=False)
+            crc_byte = spec.crc_byte
+            crc = crc8_j1850(
+                first[:crc_byte] + first[crc_byte + 1 :] if spec.crc_inner else first[:crc_byte]
+            )
+            if spec.crc_patch:
+                # The CRC owns its whole byte with raw = physical: a second encode would only
+                # OR the CRC into that byte (cantools ORs the packed signals together).
+                data = bytearray(first)
+                data[crc_byte] |= crc
+            else:
+                values[crc_name] = crc
+                data = message.encode(values, strict=False)
+        return EncodedMessage.standard(spec.frame_id, data)
 
     def name_of(self, msg: can.Message) -> str | None:
         """The message name for `msg`'s ID, None if this database does not define it."""
@@ -247,35 +511,102 @@ class Codec:
         message = self._by_id.get(msg.arbitration_id)
         return message.name if message is not None else None
 
+    def _spec_of(self, msg: can.Message) -> _Spec | None:
+        if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
+            return None
+        return self._specs_by_id.get(msg.arbitration_id)
+
     def decode(self, msg: can.Message) -> tuple[str, SignalValues] | None:
         """(name, physical values as plain ints and floats), or None for a foreign ID.
 
         Enumerated signals come back as their numbers. Raises `FrameError` when the length
-        does not match the DBC; call `check` to verify the CRC and ranges.
+        does not match the DBC; call `check` to verify the CRC and ranges (or
+        `decode_checked` to do both with one decode).
         """
-        name = self.name_of(msg)
-        if name is None:
+        spec = self._spec_of(msg)
+        if spec is None:
             return None
-        message = self._by_name[name]
         data = bytes(msg.data)
-        if len(data) != message.length:
+        if len(data) != spec.length:
             raise FrameError(
                 REASON_LENGTH,
-                f"{name} (0x{message.frame_id:03X}) must have {message.length} data bytes, "
+                f"{spec.name} (0x{spec.frame_id:03X}) must have {spec.length} data bytes, "
                 f"got {len(data)}: the sender uses another version of the DBC",
             )
-        return name, self._decode(message, data)
+        return spec.name, self._values(spec, data)
+
+    def decode_checked(self, msg: can.Message) -> tuple[str, SignalValues, str | None] | None:
+        """(name, values, fault) with a single decode, or None for a foreign ID.
+
+        ``fault`` is what `check` would return for the payload; the values are those
+        `decode` would return when the frame is good, and empty when it is not, so that
+        corrupt values cannot be used by mistake.
+        """
+        if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
+            return None
+        spec = self._specs_by_id.get(msg.arbitration_id)
+        if spec is None:
+            return None
+        data = bytes(msg.data)
+        # One frame on a bus reaches several receivers, which often share this codec: the
+        # latest payload of each message is decoded once for all of them.
+        last = self._last_checked.get(spec.frame_id)
+        if last is not None and last[0] == data:
+            return spec.name, dict(last[1]), last[2]
+        fault = self._frame_fault(spec, data)
+        if fault is None:
+            values = self._values(spec, data)
+            fault = self._value_fault(spec, data, values)
+            if fault is not None:
+                values = {}
+        else:
+            values = {}
+        # A fresh copy for each caller: a board may keep or change the dict it was given.
+        self._last_checked[spec.frame_id] = (data, dict(values), fault)
+        return spec.name, values, fault
 
     @staticmethod
-    def _decode(message: Message, data: bytes) -> SignalValues:
+    def _values(spec: _Spec, data: bytes) -> SignalValues:
+        message = spec.message
         decoded = message.decode(data, decode_choices=False, scaling=True, allow_excess=False)
+        if spec.as_decoded:
+            return decoded  # type: ignore[return-value]  # numbers only, see _Spec
         out: SignalValues = {}
-        for signal in message.signals:
-            value = decoded[signal.name]
+        for name, integral in spec.rx:
+            value = decoded[name]
             if not isinstance(value, (int, float)):  # decode_choices=False gives numbers only
-                raise TypeError(f"{message.name}.{signal.name} decoded to {value!r}")
-            out[signal.name] = int(round(value)) if _is_integral(signal) else float(value)
+                raise TypeError(f"{message.name}.{name} decoded to {value!r}")
+            out[name] = int(round(value)) if integral else float(value)
         return out
+
+    @staticmethod
+    def _frame_fault(spec: _Spec, data: bytes) -> str | None:
+        """The length or CRC fault of the raw bytes ("length", "crc"), or None."""
+        if len(data) != spec.length:
+            return REASON_LENGTH
+        if spec.crc_name is not None:
+            crc_byte = spec.crc_byte
+            covered = data[:crc_byte] + data[crc_byte + 1 :] if spec.crc_inner else data[:crc_byte]
+            if data[crc_byte] != crc8_j1850(covered):
+                return REASON_CRC
+        return None
+
+    @staticmethod
+    def _value_fault(spec: _Spec, data: bytes, values: SignalValues) -> str | None:
+        """The range or choice fault of the decoded values ("range", "choice"), or None."""
+        for name, low, high in spec.ranges:
+            value = values[name]
+            if value < low or value > high:  # NaN is in range, as it always was
+                return REASON_RANGE
+        for name, named, scale, offset in spec.choices:
+            if (int(values[name]) - offset) // scale not in named:
+                return REASON_CHOICE
+        if spec.raw_choices:
+            raw = spec.message.decode(data, decode_choices=False, scaling=False)
+            for name, named in spec.raw_choices:
+                if int(raw[name]) not in named:
+                    return REASON_CHOICE
+        return None
 
     def check(self, name: str, data: bytes) -> str | None:
         """Why the payload `data` of `name` is bad, or None when it is good.
@@ -284,28 +615,12 @@ class Codec:
         byte does not match), "range" (a value outside its DBC [min, max]), "choice" (an
         enumerated signal holds a number its VAL_ table does not name).
         """
-        message = self.message(name)
+        spec = self._spec(name)
         data = bytes(data)
-        if len(data) != message.length:
-            return REASON_LENGTH
-        if name in self._crc:
-            _, crc_byte = self._crc[name]
-            if data[crc_byte] != crc8_j1850(data[:crc_byte] + data[crc_byte + 1 :]):
-                return REASON_CRC
-        physical = self._decode(message, data)
-        raw = message.decode(data, decode_choices=False, scaling=False)
-        for signal in message.signals:
-            value = physical[signal.name]
-            # Half a step of slack: the DBC limits are decimal, the raw grid is binary.
-            slack = abs(signal.scale) / 2
-            if (signal.minimum is not None and value < signal.minimum - slack) or (
-                signal.maximum is not None and value > signal.maximum + slack
-            ):
-                return REASON_RANGE
-        for signal in message.signals:
-            if signal.choices and int(raw[signal.name]) not in signal.choices:
-                return REASON_CHOICE
-        return None
+        fault = self._frame_fault(spec, data)
+        if fault is not None:
+            return fault
+        return self._value_fault(spec, data, self._values(spec, data))
 
 
 class RollingCounter:

@@ -27,7 +27,10 @@ from plant.scenario import Scenario
 from plant.trajectory import Trajectory
 
 TICK_LOW_MODULO = 1 << 16
-BUTTON_EVERY_TICKS = 4  # HMI_BUTTON's 20 ms at 200 Hz
+BUTTON_EVERY_TICKS = 4
+PUBLISHED_KEPT = (
+    32  # ticks of publication times kept for the latency  # HMI_BUTTON's 20 ms at 200 Hz
+)
 SATURATION_TOLERANCE_NM = 0.01  # TORQUE_CMD's resolution
 PLANT_MODE = {Mode.LOCKSTEP: 0, Mode.REALTIME: 1}
 
@@ -49,11 +52,20 @@ class PlantBoard(Board):
         self._frames: list[Frame] = []
         self._master: dict[str, float] = {}  # the latest of what the master says on the bus
         self.finished = False
+        # Real time: when each tick was published, and which drives answered it so far.
+        self._now = 0.0
+        self._published: dict[int, float] = {}
+        self._answered: dict[int, set[str]] = {}
+        self.latencies_s: list[float] = []
         self.resends = 0
         self.drive_misses = 0  # real time: ticks integrated without a fresh drive frame
 
     def tasks(self) -> Mapping[str, float]:
         return {"TICK": self.plant.dt_control} if self.mode is Mode.REALTIME else {}
+
+    def listens(self) -> frozenset[str]:
+        # The PLANT is no node of the vehicle DBC: what it records, it asks for.
+        return frozenset({"MASTER_STATUS", "MASTER_ADAPT", "TORQUE_CMD"})
 
     @property
     def tick(self) -> int:
@@ -61,6 +73,7 @@ class PlantBoard(Board):
 
     def start(self, now: float) -> list[Frame]:
         self.nmt = NmtState.OPERATIONAL
+        self._now = now
         return self._publish()
 
     def resend(self) -> list[Frame]:
@@ -105,6 +118,8 @@ class PlantBoard(Board):
             frames.append(Frame(IO, "HMI_BUTTON", {"BUTTON": 0, "TICK_LOW": k}))
         self._frames = frames
         self._drives = {}
+        self._published[k] = self._now
+        self._published.pop((k - PUBLISHED_KEPT) % TICK_LOW_MODULO, None)
         return list(frames)
 
     def on_frame(self, rx: Received, now: float) -> list[Frame]:
@@ -114,8 +129,11 @@ class PlantBoard(Board):
             if rx.fault is not None and rx.fault != "repeated":
                 return []
             side = name[-1]
-            if int(signals["TICK_LOW"]) == self.tick % TICK_LOW_MODULO:
+            tick = int(signals["TICK_LOW"])
+            if tick == self.tick % TICK_LOW_MODULO:
                 self._drives[side] = float(signals["DRIVE_TORQUE"])
+            if self.mode is Mode.REALTIME:
+                self._time_drive(tick, side, now)
             self._held[side] = float(signals["DRIVE_TORQUE"])
             if self.mode is Mode.LOCKSTEP and len(self._drives) == 2 and not self.finished:
                 return self._advance(self._drives["L"], self._drives["R"])
@@ -123,7 +141,17 @@ class PlantBoard(Board):
             self._master.update({f"{name}.{k}": float(v) for k, v in signals.items()})
         return []
 
+    def _time_drive(self, tick: int, side: str, now: float) -> None:
+        """Real time: once both wheels' drives answering tick k are in, the latency of k."""
+        sides = self._answered.setdefault(tick, set())
+        sides.add(side)
+        if len(sides) == 2 and tick in self._published:
+            self.latencies_s.append(now - self._published[tick])
+            del self._answered[tick]
+        self._answered.pop((tick - PUBLISHED_KEPT) % TICK_LOW_MODULO, None)
+
     def on_task(self, task: str, now: float) -> list[Frame]:
+        self._now = now
         if self.finished:
             return []
         self.drive_misses += 2 - len(self._drives)

@@ -223,17 +223,14 @@ def _summary(m: dict[str, Any], files: list[Path], out_dir: Path) -> str:
     return "\n".join(lines)
 
 
-def _cmd_sim(args: argparse.Namespace) -> int:
-    # Imported here so `escooter --help` stays quick (matplotlib is slow to import).
-    from plant.figures import write_figures
-    from plant.metrics import compute_metrics
-
+def _load_scenario(args: argparse.Namespace) -> Scenario:
+    """The scenario `--scenario` names, with whichever overrides the subcommand has."""
     scenario = load(args.scenario)
     overrides = (
-        ("--model", "model", args.model),
-        ("--controller", "controller_kind", args.controller),
-        ("--duration", "duration_s", args.duration),
-        ("--seed", "seed", args.seed),
+        ("--model", "model", getattr(args, "model", None)),
+        ("--controller", "controller_kind", getattr(args, "controller", None)),
+        ("--duration", "duration_s", getattr(args, "duration", None)),
+        ("--seed", "seed", getattr(args, "seed", None)),
     )
     for flag, key, value in overrides:
         if value is None:
@@ -242,6 +239,15 @@ def _cmd_sim(args: argparse.Namespace) -> int:
             scenario = with_overrides(scenario, **{key: value})
         except ScenarioError as e:
             raise ScenarioError(f"{flag} {value}: {e}") from e
+    return scenario
+
+
+def _cmd_sim(args: argparse.Namespace) -> int:
+    # Imported here so `escooter --help` stays quick (matplotlib is slow to import).
+    from plant.figures import write_figures
+    from plant.metrics import compute_metrics
+
+    scenario = _load_scenario(args)
     out_dir: Path = (
         args.out if args.out is not None else Path("out") / _safe_dir_name(scenario.name)
     )
@@ -270,6 +276,230 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+# --- node -----------------------------------------------------------------------------------
+
+
+def _bus_epilog() -> str:
+    from firmware.runtime.bus import ROLES, BusSpec, sniff_hint
+
+    def hints(role: str) -> str:
+        channel = ROLES[role].socketcan_channel
+        socketcan = sniff_hint(BusSpec("socketcan", channel))
+        return f"`{socketcan}`, or on the loopback fallback `{sniff_hint(ROLES[role].fallback)}`"
+
+    return (
+        "buses: every node is on both. The vehicle bus (--vehicle, default vcan0 else the "
+        "loopback fallback; can_db/escooter.dbc) carries the scooter's own frames between "
+        "master, wheels and HMI (torque commands, wheel status, heartbeats); the plant "
+        "listens there as a bench does. The io bus (--io, default vcan1 else the fallback; "
+        "can_db/plant_io.dbc) is the emulated wiring: plant -> master (IMU, handlebar pot), "
+        "plant <-> wheels (encoder counts, motor drive), plant -> HMI (button), and the "
+        "lock-step clock (PLANT_TICK). "
+        f"Sniff the vehicle bus with {hints('vehicle')}; the io bus with {hints('io')} "
+        "(with --vehicle/--io SPECs, use that SPEC's channel and port). "
+        "In lock-step start the plant first: it waits up to 30 s for the boot-up heartbeat "
+        "of each --expect board, and a board sends that only once."
+    )
+
+
+def _add_bus_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--vehicle",
+        metavar="SPEC",
+        help="vehicle bus, INTERFACE[:CHANNEL][@BITRATE][,key=value...] "
+        "(default: python-can config context 'vehicle', else socketcan:vcan0, "
+        "else loopback:239.74.67.1,port=43110)",
+    )
+    p.add_argument(
+        "--io",
+        metavar="SPEC",
+        help="io bus SPEC (default: config context 'io', else socketcan:vcan1, "
+        "else loopback:239.74.67.2,port=43111)",
+    )
+
+
+def _add_scenario_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--mode",
+        choices=("lockstep", "realtime"),
+        default="lockstep",
+        help="clock: the plant's tick (lockstep, default) or the wall clock (realtime)",
+    )
+    p.add_argument(
+        "--scenario",
+        default="push",
+        metavar="NAME|FILE.toml",
+        help=f"a built-in ({', '.join(BUILTIN_NAMES)}) or a scenario file (default: push); "
+        "every node needs it, for its configuration",
+    )
+    p.add_argument("--duration", type=float, metavar="S", help="simulated seconds")
+    p.add_argument("--seed", type=int, metavar="N", help="noise seed")
+
+
+def _add_node(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "node",
+        help="run one board (or the plant) in this process, on CAN buses",
+        description=(
+            "Run one emulated board (master, wheel, hmi) or the plant as its own process on "
+            "the vehicle and io buses. Boards run until SIGINT/SIGTERM, then send zero torque "
+            "and a STOPPED heartbeat; the plant runs the scenario and writes trajectory.csv, "
+            "metrics.json and plant.json into --log-dir."
+        ),
+        epilog=_bus_epilog(),
+    )
+    p.add_argument("kind", choices=("master", "wheel", "hmi", "plant"), help="which node")
+    p.add_argument("--side", choices=("left", "right"), help="the wheel's side (wheel only)")
+    _add_bus_args(p)
+    _add_scenario_args(p)
+    p.add_argument("--log-dir", type=Path, metavar="DIR", help="where to write <node>.json")
+    p.add_argument(
+        "--expect",
+        metavar="NODES",
+        help="plant only: the boards to wait for, comma-separated DBC names "
+        "(default MASTER,WHEEL_L,WHEEL_R,HMI; '' for none)",
+    )
+    p.add_argument("--ready-file", type=Path, metavar="FILE", help=argparse.SUPPRESS)
+    p.set_defaults(func=_cmd_node)
+
+
+def _mode(name: str):  # -> firmware.boards.base.Mode
+    from firmware.boards.base import Mode
+
+    return Mode.LOCKSTEP if name == "lockstep" else Mode.REALTIME
+
+
+def _cmd_node(args: argparse.Namespace) -> int:
+    from plant.runner import NodeError, run_node
+
+    if args.kind == "wheel" and args.side is None:
+        raise CliError("escooter node wheel needs --side left|right")
+    if args.kind != "wheel" and args.side is not None:
+        raise CliError(f"--side is for wheel nodes, not {args.kind}")
+    scenario = _load_scenario(args)
+    try:
+        return run_node(
+            args.kind,
+            args.side,
+            args.vehicle,
+            args.io,
+            _mode(args.mode),
+            scenario,
+            args.log_dir,
+            args.expect,
+            ready_file=args.ready_file,
+        )
+    except NodeError as e:
+        sys.stderr.write(f"{PROG} node {args.kind}: {' '.join(str(e).split())}\n")
+        return e.status
+
+
+# --- run ------------------------------------------------------------------------------------
+
+
+def _add_run(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "run",
+        help="run the plant and the boards as processes on CAN buses, and record both buses",
+        description=(
+            "Start the plant and the boards (--nodes) as `escooter node` processes, record "
+            "the vehicle and io buses into vehicle.log and io.log (candump -L format, channels "
+            "vcan0 and vcan1: `cantools decode`, `python -m can.player`, canplayer read them), "
+            "stop every node when the plant has run the scenario, and print a summary."
+        ),
+        epilog=(
+            "Boards left out of --nodes may be real hardware on the vehicle bus: the plant "
+            "waits only for the boot-up of the boards launched here. --json prints the "
+            "scenario metrics plus frames (per message, from the recorder), lost_frames, "
+            "bad_frames (CRC/range/length/choice faults; 'repeated' counters, the echo of a "
+            "lock-step resend, are in repeated_frames), deadline_misses, latency_ms (lock-step: "
+            "publication of a tick to both drives in), period_jitter_ms (real time: p99 of "
+            "|TORQUE_CMD interval - control period|), bus_load_percent (vehicle bus, worst-case "
+            "bit stuffing, at the SPEC's bitrate or 1 Mbit/s), realtime_factor and nodes."
+        ),
+    )
+    _add_bus_args(p)
+    _add_scenario_args(p)
+    p.add_argument(
+        "--nodes",
+        metavar="LIST",
+        help="boards to launch, comma-separated: master,wheel_left,wheel_right,hmi (default all)",
+    )
+    p.add_argument(
+        "--log-dir",
+        type=Path,
+        default=Path("out") / "bus",
+        metavar="DIR",
+        help="where the logs, trajectory and metrics go (default: out/bus)",
+    )
+    p.add_argument(
+        "--hmi-terminal",
+        action="store_true",
+        help="let the HMI draw its LCD on this terminal (else into DIR/hmi.out)",
+    )
+    p.add_argument("--json", action="store_true", help="print only the metrics, as JSON, on stdout")
+    p.set_defaults(func=_cmd_run)
+
+
+def _run_summary(m: dict[str, Any], log_dir: Path) -> str:
+    lat = m.get("latency_ms") or {}
+    rtf = m.get("realtime_factor")
+    frames = m.get("frames") or {}
+    verdict = "n/a"
+    if "fell" in m:
+        verdict = "FELL" if m["fell"] else "balanced"
+    nodes = ", ".join(f"{n} pid {v['pid']} exit {v['exit_code']}" for n, v in m["nodes"].items())
+    return "\n".join(
+        [
+            f"run          {m['mode']}, scenario {m.get('scenario', '?')}: {verdict}, "
+            f"max tilt {_fmt(m.get('max_tilt_deg'), '.2f', ' deg')}",
+            f"speed        realtime factor {_fmt(rtf, '.2f')}, tick latency p50 "
+            f"{_fmt(lat.get('p50'), '.2f', ' ms')} p99 {_fmt(lat.get('p99'), '.2f', ' ms')} "
+            f"max {_fmt(lat.get('max'), '.2f', ' ms')}, resends {m.get('resends')}, "
+            f"drive misses {m.get('drive_misses')}",
+            f"bus          {sum(frames.values())} frames, vehicle load "
+            f"{_fmt(m.get('bus_load_percent'), '.1f', ' %')} @ {m['bus_bitrate']} bit/s, "
+            f"TORQUE_CMD jitter p99 {_fmt(m.get('period_jitter_ms'), '.3f', ' ms')}",
+            f"faults       lost {m['lost_frames']}, bad {m['bad_frames']}, repeated "
+            f"{m['repeated_frames']}, deadline misses {m['deadline_misses']}",
+            f"nodes        {nodes}",
+            f"files        {log_dir}/: vehicle.log, io.log, trajectory.csv, metrics.json, "
+            "plant.json, <node>.json, <node>.out",
+        ]
+    )
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from firmware.runtime.bus import sniff_hint
+    from plant.launch import LaunchConfig, LaunchError, launch, parse_nodes
+
+    scenario = _load_scenario(args)  # fails here, once, rather than in every node
+    try:
+        config = LaunchConfig(
+            log_dir=args.log_dir,
+            mode=args.mode,
+            scenario=args.scenario,
+            duration=args.duration,
+            seed=args.seed,
+            vehicle=args.vehicle,
+            io=args.io,
+            nodes=parse_nodes(args.nodes),
+            hmi_on_terminal=args.hmi_terminal,
+        )
+        result = launch(config)
+    except LaunchError as e:
+        raise CliError(f"run: {e}", EXIT_FAILURE) from e
+    if args.json:
+        print(json.dumps(result.metrics, indent=2, allow_nan=False))
+    else:
+        print(_run_summary({"scenario": scenario.name, **result.metrics}, args.log_dir))
+        for role, spec in result.specs.items():
+            print(f"sniff {role:7s}  {sniff_hint(spec)}")
+    if result.error is not None:
+        _error(f"run: {result.error}")
+    return result.status
+
+
 # --- entry point ----------------------------------------------------------------------------
 
 
@@ -283,6 +513,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     _add_sim(subparsers)
+    _add_node(subparsers)
+    _add_run(subparsers)
     return parser
 
 

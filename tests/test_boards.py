@@ -78,8 +78,9 @@ def test_wheel_ignores_and_counts_a_bad_command():
 def test_wheel_ramps_to_zero_after_the_command_watchdog():
     w = wheel(Mode.REALTIME)
     w.on_frame(encoder(0), 0.0)
-    w.on_frame(command(0, 60.0), 0.0)
-    assert w.on_frame(encoder(1), 0.005)[-1].signals["DRIVE_TORQUE"] == 60.0
+    drive = w.on_frame(command(0, 60.0), 0.0)  # real time: straight to the motor
+    assert drive[0].signals == {"DRIVE_TORQUE": 60.0, "TICK_LOW": 0}
+    assert names(w.on_frame(encoder(1), 0.005)) == ["WHEEL_STATUS_L", "WHEEL_POS_L"]
     emcy = w.on_timeout("TORQUE_CMD", 0.055)
     assert emcy[0].name == "EMCY_WHEEL_L"
     assert emcy[0].signals["ERROR_CODE"] == "TORQUE_CMD_TIMEOUT"
@@ -171,3 +172,14 @@ def test_boards_on_the_bus_match_the_direct_loop(lockstep_push):
     assert len(traj) == len(direct)
     assert np.max(np.abs(np.degrees(traj["theta"] - direct["theta"]))) < 0.05
     assert np.max(np.abs(traj["x"] - direct["x"])) < 0.01
+
+
+def test_wheel_keeps_a_command_that_overtakes_its_encoder_sample():
+    """Two buses are two sockets: TORQUE_CMD(k) may be read before ENCODER(k)."""
+    w = wheel(Mode.LOCKSTEP, delay=0)
+    w.on_frame(encoder(0), 0.0)
+    w.on_frame(command(0, 1.0), 0.0)
+    assert w.on_frame(command(1, 4.0), 0.005) == []  # early: held, not dropped
+    out = w.on_frame(encoder(1), 0.005)
+    assert names(out) == ["WHEEL_STATUS_L", "WHEEL_POS_L", "MOTOR_DRIVE_L"]
+    assert out[-1].signals == {"DRIVE_TORQUE": 4.0, "TICK_LOW": 1}

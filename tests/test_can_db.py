@@ -429,3 +429,215 @@ def test_cantools_decode_a_candump_line(vehicle: Codec) -> None:
     assert "TORQUE_CMD(" in out, out
     assert "TORQUE_L: 12.34 N.m" in out and "TORQUE_R: -7.5 N.m" in out, out
     assert "MODE: BALANCE" in out and "TORQUE_CMD_COUNTER: 3" in out, out
+
+
+# --- the codec's fast paths against the plain cantools computation -----------------------
+
+ALL_MESSAGES = [(load, m.name) for load in (load_vehicle, load_io) for m in load().messages]
+
+
+def _reference_values(message: Message, data: bytes) -> dict[str, float | int]:
+    """Decode as the codec always has: cantools, then int for integral signals, else float."""
+    decoded = message.decode(data, decode_choices=False, scaling=True, allow_excess=False)
+    out: dict[str, float | int] = {}
+    for s in message.signals:
+        integral = not s.is_float and float(s.scale).is_integer() and float(s.offset).is_integer()
+        value = decoded[s.name]
+        out[s.name] = int(round(value)) if integral else float(value)
+    return out
+
+
+def _reference_check(message: Message, data: bytes) -> str | None:
+    """The check, signal by signal, with a second (raw) decode for the choices."""
+    if len(data) != message.length:
+        return "length"
+    crc = next((s for s in message.signals if s.name.endswith("_CRC")), None)
+    if crc is not None:
+        i = crc.start // 8
+        if data[i] != crc8_j1850(data[:i] + data[i + 1 :]):
+            return "crc"
+    physical = _reference_values(message, data)
+    raw = message.decode(data, decode_choices=False, scaling=False)
+    for s in message.signals:
+        slack = abs(s.scale) / 2
+        value = physical[s.name]
+        if (s.minimum is not None and value < s.minimum - slack) or (
+            s.maximum is not None and value > s.maximum + slack
+        ):
+            return "range"
+    for s in message.signals:
+        if s.choices and int(raw[s.name]) not in s.choices:
+            return "choice"
+    return None
+
+
+def _typed(values: dict[str, float | int]) -> dict[str, tuple[type, float | int]]:
+    return {k: (type(v), v) for k, v in values.items()}
+
+
+def _payloads(message: Message, rng) -> list[bytes]:
+    """Random payloads, half of them with a correct CRC (so that the value checks run),
+    plus a short and a long one."""
+    crc = next((s for s in message.signals if s.name.endswith("_CRC")), None)
+    out = []
+    for k in range(300):
+        data = bytearray(rng.randbytes(message.length))
+        if crc is not None and k % 2 == 0:
+            i = crc.start // 8
+            data[i] = crc8_j1850(bytes(data[:i] + data[i + 1 :]))
+        out.append(bytes(data))
+    out += [rng.randbytes(message.length - 1), rng.randbytes(message.length + 1)]
+    out += [bytes(message.length), b"\xff" * message.length]
+    return out
+
+
+@pytest.mark.parametrize(("load", "name"), ALL_MESSAGES)
+def test_decode_checked_is_decode_plus_check(load, name: str) -> None:
+    import random
+
+    codec = Codec(load())
+    message = codec.message(name)
+    rng = random.Random(name)
+    faults = set()
+    for data in _payloads(message, rng):
+        msg = can.Message(arbitration_id=message.frame_id, data=data, is_extended_id=False)
+        expected_fault = _reference_check(message, data)
+        faults.add(expected_fault)
+        assert codec.check(name, data) == expected_fault, data.hex()
+        if expected_fault == "length":
+            with pytest.raises(FrameError):
+                codec.decode(msg)
+        else:
+            got_name, values = codec.decode(msg)  # type: ignore[misc]
+            assert got_name == name
+            assert list(values) == [s.name for s in message.signals]
+            assert _typed(values) == _typed(_reference_values(message, data))
+        for _ in range(2):  # the second answer comes from the cache
+            got = codec.decode_checked(msg)
+            assert got is not None
+            expected = {} if expected_fault else _reference_values(message, data)
+            assert (got[0], _typed(got[1]), got[2]) == (name, _typed(expected), expected_fault)
+    assert None in faults and "length" in faults
+
+
+def test_decode_checked_hands_out_independent_dicts(vehicle: Codec) -> None:
+    frame = vehicle.encode("TORQUE_CMD", {**vehicle.defaults("TORQUE_CMD"), "TORQUE_L": 2.5})
+    first = vehicle.decode_checked(frame)
+    assert first is not None and first[2] is None
+    first[1]["TORQUE_L"] = 99.0  # a board scribbling on what it was given
+    second = vehicle.decode_checked(frame)
+    assert second is not None and second[1]["TORQUE_L"] == pytest.approx(2.5)
+    assert second[1] is not first[1]
+    foreign = can.Message(arbitration_id=0x011, data=bytes(8), is_extended_id=False)
+    assert vehicle.decode_checked(foreign) is None
+    extended = can.Message(arbitration_id=frame.arbitration_id, data=frame.data)
+    assert vehicle.decode_checked(extended) is None
+    corrupt = bytearray(frame.data)
+    corrupt[0] ^= 1
+    bad = can.Message(arbitration_id=frame.arbitration_id, data=corrupt, is_extended_id=False)
+    assert vehicle.decode_checked(bad) == ("TORQUE_CMD", {}, "crc")
+
+
+@pytest.mark.parametrize(("load", "name"), ALL_MESSAGES)
+def test_encode_is_the_strict_double_encode(load, name: str) -> None:
+    """One cantools encode with the CRC byte patched in gives the bytes of the strict encode,
+    CRC at 0, CRC computed, strict encode again."""
+    import random
+
+    codec = Codec(load())
+    message = codec.message(name)
+    crc = next((s.name for s in message.signals if s.name.endswith("_CRC")), None)
+    rng = random.Random(name)
+    for _ in range(100):
+        values: dict[str, float] = {}
+        for s in message.signals:
+            if s.name == crc:
+                continue
+            assert s.minimum is not None and s.maximum is not None
+            value = rng.uniform(s.minimum, s.maximum)
+            if s.choices:  # a named value, so that the frame also passes check
+                value = rng.choice(list(s.choices))
+            values[s.name] = round(value) if float(s.scale).is_integer() else value
+        physical = {k: float(v) for k, v in values.items()}
+        if crc is None:
+            expected = message.encode(physical, strict=True)
+        else:
+            first = message.encode({**physical, crc: 0}, strict=True)
+            i = message.get_signal_by_name(crc).start // 8
+            expected = message.encode(
+                {**physical, crc: crc8_j1850(first[:i] + first[i + 1 :])}, strict=True
+            )
+        frame = codec.encode(name, values)
+        assert bytes(frame.data) == expected
+        assert (frame.arbitration_id, frame.is_extended_id, frame.dlc) == (
+            message.frame_id,
+            False,
+            message.length,
+        )
+        assert codec.check(name, frame.data) is None
+
+
+def test_crc8_table_matches_the_bitwise_definition() -> None:
+    import random
+
+    def bitwise(data: bytes) -> int:
+        crc = 0xFF
+        for byte in data:
+            crc ^= byte
+            for _ in range(8):
+                crc = ((crc << 1) ^ 0x1D) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+        return crc ^ 0xFF
+
+    rng = random.Random(8)
+    for n in range(2000):
+        data = rng.randbytes(n % 12)
+        assert crc8_j1850(data) == bitwise(data)
+
+
+def test_encoded_frame_deep_copies_like_a_message(vehicle: Codec) -> None:
+    import copy
+
+    frame = vehicle.encode("TORQUE_CMD", {**vehicle.defaults("TORQUE_CMD"), "TORQUE_R": -1.0})
+    assert isinstance(frame, can.Message)
+    frame.channel = "vcan0"
+    twin = copy.deepcopy(frame)
+    plain = copy.deepcopy(can.Message(**{k: getattr(frame, k) for k in _MESSAGE_FIELDS}))
+    assert twin is not frame and twin.data is not frame.data
+    for field in _MESSAGE_FIELDS:
+        assert getattr(twin, field) == getattr(frame, field) == getattr(plain, field), field
+    twin.data[0] ^= 0xFF  # the copy is independent of the original
+    assert bytes(frame.data) != bytes(twin.data)
+    assert frame.equals(copy.deepcopy(frame))
+
+
+_MESSAGE_FIELDS = (
+    "timestamp",
+    "arbitration_id",
+    "is_extended_id",
+    "is_remote_frame",
+    "is_error_frame",
+    "channel",
+    "dlc",
+    "data",
+    "is_fd",
+    "is_rx",
+    "bitrate_switch",
+    "error_state_indicator",
+)
+
+
+def test_encode_with_values_outside_the_fast_path(vehicle: Codec) -> None:
+    """Choice names, clamping and bad values still go through the full validation."""
+    base = {**vehicle.defaults("TORQUE_CMD"), "TORQUE_CMD_COUNTER": 2}
+    by_name = vehicle.encode("TORQUE_CMD", {**base, "MODE": "FAULT_STOP"})
+    by_number = vehicle.encode("TORQUE_CMD", {**base, "MODE": 2})
+    assert bytes(by_name.data) == bytes(by_number.data)
+    clamped = vehicle.encode("TORQUE_CMD", {**base, "TORQUE_L": 1e9}, clamp=True)
+    assert vehicle.decode(clamped)[1]["TORQUE_L"] == pytest.approx(100.0)  # type: ignore[index]
+    with pytest.raises(ValueError, match="finite"):
+        vehicle.encode("TORQUE_CMD", {**base, "TORQUE_L": math.inf})
+    with pytest.raises(TypeError, match="must be a number"):
+        vehicle.encode("TORQUE_CMD", {**base, "TORQUE_L": None})
+    # A CRC handed in is allowed and replaced.
+    with_crc = vehicle.encode("TORQUE_CMD", {**base, "TORQUE_CMD_CRC": 17})
+    assert bytes(with_crc.data) == bytes(vehicle.encode("TORQUE_CMD", base).data)

@@ -285,6 +285,126 @@ class FailingBus(VirtualBus):
         super().send(msg, timeout)
 
 
+def test_frames_for_other_boards_are_foreign_and_never_decoded(
+    channel: str, raw: VirtualBus
+) -> None:
+    board = Probe(node="WHEEL_L")
+    node = vehicle_node(board, channel)
+    node.start()
+    # WHEEL_STATUS_R and WHEEL_POS_R are for the master (and HMI), not for a wheel.
+    inject(raw, VEH, "WHEEL_STATUS_R", WHEEL_SPEED=1.0)
+    inject(raw, VEH, "WHEEL_POS_R", WHEEL_ANGLE=2.0)
+    bad = bytearray(VEH.encode("HMI_STATUS", VEH.defaults("HMI_STATUS")).data[:2])
+    raw.send(can.Message(arbitration_id=0x300, data=bad, is_extended_id=False))  # short
+    inject(raw, VEH, "TORQUE_CMD", TORQUE_L=1.5)
+    inject(raw, VEH, "HEARTBEAT_MASTER", NMT_STATE=5)  # DBC receivers: wheels and HMI
+    assert node.drain() == 5
+    assert [rx.frame.name for rx in board.received] == ["TORQUE_CMD", "HEARTBEAT_MASTER"]
+    assert node.stats.ignored_foreign == 3
+    assert node.stats.frames_rx == {"TORQUE_CMD": 1, "HEARTBEAT_MASTER": 1}
+    assert not node.stats.bad  # the short HMI_STATUS was never decoded, so never "bad"
+    node.stop_node()
+
+
+@dataclass
+class Listener(Probe):
+    extra: frozenset[str] = frozenset()
+
+    def listens(self) -> frozenset[str]:
+        return self.extra
+
+
+def test_listens_heartbeats_and_watches_widen_what_a_board_receives(
+    channel: str, raw: VirtualBus
+) -> None:
+    assert Board().listens() == frozenset()  # the contract's default: the DBC only
+    clock = FakeClock()
+    board = Listener(
+        node="WHEEL_L",
+        extra=frozenset({"MASTER_STATUS"}),
+        heartbeat_timeouts={"WHEEL_R": 0.05},  # DBC receivers: MASTER, HMI
+        watch_timeouts={"WHEEL_STATUS_R": 0.05},  # DBC receivers: MASTER, HMI
+    )
+    node = vehicle_node(board, channel, clock)
+    node.start()
+    clock.at(0.01)
+    inject(raw, VEH, "MASTER_STATUS", PITCH=0.1)
+    inject(raw, VEH, "HEARTBEAT_WHEEL_R", NMT_STATE=5)
+    inject(raw, VEH, "WHEEL_STATUS_R", WHEEL_SPEED=3.0)
+    inject(raw, VEH, "MASTER_ADAPT", GHAT=1.0)  # still not for this board
+    node.poll(0)
+    assert [rx.frame.name for rx in board.received] == [
+        "MASTER_STATUS",
+        "HEARTBEAT_WHEEL_R",
+        "WHEEL_STATUS_R",
+    ]
+    assert board.received[0].frame.signals["PITCH"] == pytest.approx(0.1)
+    assert node.stats.ignored_foreign == 1
+    clock.at(0.055)  # the heartbeat and the watched frame came at 0.01: nothing lapsed
+    node.poll(0)
+    assert board.of("lost") == [] and board.of("timeout") == []
+    clock.at(0.061)
+    node.poll(0)
+    assert board.of("lost") == [("lost", "WHEEL_R", pytest.approx(0.061))]
+    assert board.of("timeout") == [("timeout", "WHEEL_STATUS_R", pytest.approx(0.061))]
+    node.stop_node()
+
+
+def test_listens_names_must_be_on_the_nodes_buses(channel: str) -> None:
+    with pytest.raises(ValueError, match=r"listens to \['MASTER_STATUSX'\]"):
+        vehicle_node(Listener(extra=frozenset({"MASTER_STATUSX"})), channel)
+    with pytest.raises(ValueError, match="PLANT_TICK"):  # an io message, no io bus
+        vehicle_node(Listener(extra=frozenset({"PLANT_TICK"})), channel)
+    with pytest.raises(TypeError, match="set of message names"):
+        vehicle_node(Listener(extra="MASTER_STATUS"), channel)  # type: ignore[arg-type]
+
+
+def test_plant_board_listens_to_what_it_records() -> None:
+    from plant.bench import make_boards
+    from plant.scenario import builtin
+
+    plant = make_boards(builtin("push"), Mode.LOCKSTEP).plant
+    assert plant.listens() == {"MASTER_STATUS", "MASTER_ADAPT", "TORQUE_CMD"}
+    buses = virtual_buses()()
+    node = Node(plant, buses, Mode.LOCKSTEP)
+    try:
+        # The PLANT is no receiver in escooter.dbc: only listens() brings these in.
+        received = {e.name for r in node._routes for e in r.rx.values() if not e.own}
+        assert {"MASTER_STATUS", "MASTER_ADAPT", "TORQUE_CMD"} <= received
+        assert received >= {"MOTOR_DRIVE_L", "MOTOR_DRIVE_R"}
+        assert "HMI_STATUS" not in received and "PLANT_TICK" not in received
+    finally:
+        node.stop_node()
+
+
+def test_virtual_bus_fast_receive_takes_what_recv_would(channel: str, raw: VirtualBus) -> None:
+    from firmware.runtime.node import _nonblocking_receiver
+
+    plain = VirtualBus(channel=channel)
+    fast = _nonblocking_receiver(plain)
+    filtered = VirtualBus(channel=channel, can_filters=[{"can_id": 0x110, "can_mask": 0x7FF}])
+    slow = _nonblocking_receiver(filtered)  # a filter: python-can's recv applies it
+    subclass = FailingBus(channel=channel)
+    by_recv = _nonblocking_receiver(subclass)
+    try:
+        assert fast() is None and slow() is None and by_recv() is None
+        sent = [
+            inject(raw, VEH, "TORQUE_CMD", TORQUE_L=float(k), TORQUE_CMD_COUNTER=k)
+            for k in range(3)
+        ]
+        inject(raw, VEH, "HEARTBEAT_MASTER", NMT_STATE=5)
+        got = [fast() for _ in range(5)]
+        assert got[-1] is None
+        assert [bytes(m.data) for m in got[:3]] == [bytes(m.data) for m in sent]
+        assert got[3].arbitration_id == 0x701
+        assert all(m.is_rx and m.channel == channel for m in got[:4])
+        assert [slow() for _ in range(4)][-1] is None  # the heartbeat is filtered out
+        assert len([m for m in iter(by_recv, None)]) == 4
+    finally:
+        for bus in (plain, filtered, subclass):
+            bus.shutdown()
+
+
 def test_send_errors_are_counted_and_logged_once_per_burst(
     channel: str, raw: VirtualBus, caplog: pytest.LogCaptureFixture
 ) -> None:

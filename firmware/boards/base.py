@@ -74,6 +74,14 @@ class Board:
         """Heartbeat consumer: node → timeout [s]; see `on_node_lost`/`on_node_back`."""
         return {}
 
+    def listens(self) -> frozenset[str]:
+        """Extra message names this board wants beyond the DBC's receivers, e.g. a bench
+        recorder. The runtime decodes only the frames whose DBC message lists this board's
+        node as a receiver (of the message or of any signal), the heartbeats of
+        `heartbeats`, the frames of `watches` and these; every other frame is counted as
+        foreign and never reaches `on_frame`."""
+        return frozenset()
+
     def start(self, now: float) -> list[Frame]:
         return []
 

@@ -50,12 +50,11 @@ class MasterBoard(Board):
         self._samples: dict[str, Mapping[str, float]] = {}
         self._sample_tick: int | None = None
         self._status: dict[str, WheelStatus] = {side: STANDSTILL for side in SIDES}
-        # Rolling counters of the last WHEEL_STATUS_x and WHEEL_POS_x, per side.
-        self._counters: dict[str, int | None] = {
-            f"{kind}_{side}": None for kind in ("WHEEL_STATUS", "WHEEL_POS") for side in SIDES
-        }
+        # What each wheel reported, by rolling counter: in lock-step a wheel may answer
+        # tick k before the master has read its samples of tick k, so the status of k − 1
+        # must still be at hand when those come.
+        self._heard: dict[str, dict[int, dict[str, float]]] = {side: {} for side in SIDES}
         self._tilt_reported = False
-        self._angle: dict[str, float] = {side: 0.0 for side in SIDES}
         self._done_tick: int | None = None
         self._command: Frame | None = None
         self._first_tick: int | None = None
@@ -80,23 +79,27 @@ class MasterBoard(Board):
         if name in SAMPLES:
             return self._on_sample(name, frame.signals)
         if name.startswith("WHEEL_STATUS_"):
-            side = name[-1]
             s = frame.signals
-            self._status[side] = WheelStatus(
-                speed_rad_s=float(s["WHEEL_SPEED"]),
-                angle_rad=self._angle[side],
-                torque_nm=float(s["WHEEL_TORQUE"]),
+            self._hear(
+                name[-1],
+                int(s["WHEEL_STATUS_COUNTER"]),
+                speed=s["WHEEL_SPEED"],
+                torque=s["WHEEL_TORQUE"],
             )
-            self._counters[name] = int(s["WHEEL_STATUS_COUNTER"])
         elif name.startswith("WHEEL_POS_"):
-            side = name[-1]
-            self._angle[side] = float(frame.signals["WHEEL_ANGLE"])
-            self._counters[name] = int(frame.signals["WHEEL_POS_COUNTER"])
-            status = self._status[side]
-            self._status[side] = WheelStatus(
-                status.speed_rad_s, self._angle[side], status.torque_nm, status.fault
-            )
+            s = frame.signals
+            self._hear(name[-1], int(s["WHEEL_POS_COUNTER"]), angle=s["WHEEL_ANGLE"])
         return self._maybe_control()
+
+    def _hear(self, side: str, counter: int, **values: float) -> None:
+        heard = self._heard[side]
+        entry = heard.setdefault(counter, {})
+        entry.update(values)
+        if len(entry) == 3:
+            self._status[side] = _wheel_status(entry)
+        # Keep the last few ticks only: the counter wraps every 16.
+        for old in [c for c in heard if (counter - c) % COUNTER_MODULO > 2]:
+            del heard[old]
 
     def _on_sample(self, name: str, signals: Mapping[str, float]) -> list[Frame]:
         tick = int(signals["TICK_LOW"])
@@ -129,11 +132,16 @@ class MasterBoard(Board):
                 self._first_tick = tick
             if tick != self._first_tick:
                 want = (tick - 1) % COUNTER_MODULO
-                if any(counter != want for counter in self._counters.values()):
+                entries = [self._heard[side].get(want, {}) for side in SIDES]
+                if any(len(entry) < 3 for entry in entries):
                     return []
+                return self._control(tick, *(_wheel_status(e) for e in entries))
         return self._control(tick)
 
-    def _control(self, tick: int) -> list[Frame]:
+    def _control(
+        self, tick: int, left: WheelStatus | None = None, right: WheelStatus | None = None
+    ) -> list[Frame]:
+        """One control period; without explicit statuses, the latest complete ones."""
         accel, gyro = self._samples["IMU_ACCEL"], self._samples["IMU_GYRO"]
         pot = self._samples.get("POT_SAMPLE", {"POT_COUNTS": 2048})
         imu = ImuSample(
@@ -145,7 +153,7 @@ class MasterBoard(Board):
             int(gyro["GYRO_Z"]),
         )
         out = self.controller.step(
-            imu, int(pot["POT_COUNTS"]), self._status["L"], self._status["R"]
+            imu, int(pot["POT_COUNTS"]), left or self._status["L"], right or self._status["R"]
         )
         self.output = out
         if out.state is MasterState.FAULT and "TILT_CUTOFF" not in self.faults:
@@ -156,8 +164,9 @@ class MasterBoard(Board):
             "TORQUE_R": 0.0 if tripped else out.torque_right_nm,
             "MODE": MODE_FAULT_STOP if tripped else MODE_BALANCE,
         }
-        if self.config.mode is Mode.LOCKSTEP:
-            signals["TORQUE_CMD_COUNTER"] = tick % COUNTER_MODULO
+        # The counter says which tick's samples the command answers, in either mode: the
+        # wheels tag their drive with it, and the plant measures its latency from that.
+        signals["TORQUE_CMD_COUNTER"] = tick % COUNTER_MODULO
         self._command = Frame(VEHICLE, "TORQUE_CMD", signals)
         self._done_tick = tick
         out_frames = [self._command]
@@ -222,3 +231,11 @@ class MasterBoard(Board):
 
 def _zero_torque(mode: int) -> Frame:
     return Frame(VEHICLE, "TORQUE_CMD", {"TORQUE_L": 0.0, "TORQUE_R": 0.0, "MODE": mode})
+
+
+def _wheel_status(entry: Mapping[str, float]) -> WheelStatus:
+    return WheelStatus(
+        speed_rad_s=float(entry["speed"]),
+        angle_rad=float(entry["angle"]),
+        torque_nm=float(entry["torque"]),
+    )

@@ -53,6 +53,7 @@ class WheelBoard(Board):
         self._drive: Frame | None = None  # MOTOR_DRIVE of self._tick, once sent
         self._command = 0.0  # latest valid command [N·m]
         self._timed_out = False
+        self._early: tuple[int, float] | None = None  # (counter, torque) ahead of its tick
         self.bad_commands = 0
         self.lost_commands = 0
 
@@ -108,9 +109,11 @@ class WheelBoard(Board):
         ]
         self._drive = None
         out = list(self._status)
-        if self.config.mode is Mode.REALTIME:
-            if self._timed_out:
-                self._ramp_to_zero(1.0 / self.config.driver.rate_hz)
+        if self._early is not None and self._early[0] == counter:
+            out += self._release(self._early[1])
+        if self.config.mode is Mode.REALTIME and self._timed_out:
+            # No commands to answer: the ramp to zero is paced by the encoder's samples.
+            self._ramp_to_zero(1.0 / self.config.driver.rate_hz)
             out.append(self._drive_frame(self._command))
         return out
 
@@ -123,28 +126,49 @@ class WheelBoard(Board):
         signals = rx.frame.signals
         side = f"TORQUE_{self.suffix}"
         command = float(signals[side]) if int(signals["MODE"]) == MODE_BALANCE else 0.0
+        counter = int(signals["TORQUE_CMD_COUNTER"])
         if self.config.mode is Mode.REALTIME:
-            if rx.fault is None:
-                self._command = command
-                self._timed_out = False
-            return []
+            if rx.fault is not None:
+                return []  # a repeat changes nothing in real time
+            # A new command goes to the motor at once, tagged with the tick whose samples
+            # it answers, so the plant can measure the whole chain's latency.
+            self._command = command
+            self._timed_out = False
+            return [self._drive_frame(command, self._tick_of(counter))]
         # Lock-step: the command of this tick releases the drive of this tick.
-        if self._tick is None or self._drive is not None:
-            return [self._drive] if self._drive else []
-        if int(signals["TORQUE_CMD_COUNTER"]) != self._tick % COUNTER_MODULO:
-            return []  # a stale command: the plant will re-send the tick
+        if self._tick is not None and counter == self._tick % COUNTER_MODULO:
+            if self._drive is not None:
+                return [self._drive]  # the master answered a re-sent tick again
+            return self._release(command)
+        if self._tick is None or counter == (self._tick + 1) % COUNTER_MODULO:
+            # The master was quicker than this board's own encoder sample of the same tick
+            # (the two buses are two sockets): keep it for that sample.
+            self._early = (counter, command)
+        return []
+
+    def _release(self, command: float) -> list[Frame]:
         self._timed_out = False
+        self._early = None
         self._in_flight.append(command)
         return [self._drive_frame(self._in_flight.popleft())]
 
-    def _drive_frame(self, command: float) -> Frame:
+    def _drive_frame(self, command: float, tick: int | None = None) -> Frame:
         demand = self.driver.command(command)
+        tick = self._tick if tick is None else tick
         self._drive = Frame(
             IO,
             f"MOTOR_DRIVE_{self.suffix}",
-            {"DRIVE_TORQUE": demand, "TICK_LOW": self._tick or 0},
+            {"DRIVE_TORQUE": demand, "TICK_LOW": (tick or 0) % TICK_LOW_MODULO},
         )
         return self._drive
+
+    def _tick_of(self, counter: int) -> int:
+        """The tick (low 16 bits) whose rolling counter this is: the last encoder tick or
+        one before it, or the next one when the command overtook its encoder sample."""
+        if self._tick is None:
+            return counter
+        ahead = (counter - self._tick) % COUNTER_MODULO
+        return self._tick + 1 if ahead == 1 else self._tick - (-ahead % COUNTER_MODULO)
 
     def on_timeout(self, watched: str, now: float) -> list[Frame]:
         """No valid TORQUE_CMD for 50 ms: ramp to zero and say so."""

@@ -65,6 +65,7 @@ class LoopbackStats:
     dropped_own: int = 0  # multicast echo of our own frames, dropped like CAN does
     dropped_foreign: int = 0  # datagrams from outside 127.0.0.0/8 (should never happen)
     malformed: int = 0  # datagrams on our group+port that are not our frames
+    dropped_injected: int = 0  # lost on purpose (`drop_every`)
 
 
 def _check_group(channel: str) -> ipaddress.IPv4Address:
@@ -119,9 +120,16 @@ class LoopbackMulticastBus(BusABC):
         multicast_interface: str = LOOPBACK_ADDRESS,
         ttl: int = 0,
         can_filters: can.typechecking.CanFilters | None = None,
+        drop_every: int = 0,
         **kwargs: Any,
     ) -> None:
+        """`drop_every=N` (N > 0) loses every N-th frame received: fault injection, so that
+        tests can show what a lost frame does (the multicast fallback does lose frames
+        when a receiver falls behind a burst)."""
         ttl = kwargs.pop("hop_limit", ttl)
+        if not isinstance(drop_every, int) or drop_every < 0:
+            raise ValueError(f"loopback bus option drop_every={drop_every!r} must be an int >= 0")
+        self.drop_every = drop_every
         _check_pinned_to_loopback(multicast_interface, ttl)
         group = _check_group(str(channel))
         port = DEFAULT_PORTS.get(str(group), DEFAULT_PORT) if port is None else int(port)
@@ -138,6 +146,7 @@ class LoopbackMulticastBus(BusABC):
         self.channel_info = f"loopback multicast {group}:{port} on lo"
         self.receive_own_messages = receive_own_messages
         self.stats = LoopbackStats()
+        self._received_for_loss = 0
         # Random per instance: two buses in one process (or a restarted process) must not
         # mistake each other's frames for their own echo.
         self.sender_id = int.from_bytes(os.urandom(8), "big")
@@ -219,10 +228,21 @@ class LoopbackMulticastBus(BusABC):
                     datagram = None
                 if datagram is not None:
                     msg = self._decode(datagram, source)
+                    if msg is not None and self._inject_loss():
+                        msg = None
                     if msg is not None:
                         return msg, False
             if deadline is not None and time.monotonic() >= deadline:
                 return None, False
+
+    def _inject_loss(self) -> bool:
+        if not self.drop_every:
+            return False
+        self._received_for_loss += 1
+        if self._received_for_loss % self.drop_every:
+            return False
+        self.stats.dropped_injected += 1
+        return True
 
     def _decode(self, datagram: bytes, source: str) -> Message | None:
         if not source.startswith("127."):

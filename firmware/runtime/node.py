@@ -7,9 +7,14 @@ what the board returns, filling the rolling counter when the board leaves it out
 
 Receive path
     A frame is decoded with the codec of the bus it came on (where one bus object serves
-    both roles, with whichever database defines its ID). Frames with IDs in neither
-    database, and frames whose DBC sender is this board (the multicast echo, a bus looped
-    back by mistake), are counted and dropped. Every other frame reaches `Board.on_frame`
+    both roles, with whichever database defines its ID), but only when this board
+    receives it: its DBC message lists the board's node as a receiver (of the message or
+    of any signal), or it is the heartbeat of a node in `Board.heartbeats`, a frame of
+    `Board.watches` or a name of `Board.listens`. Which IDs those are is worked out once,
+    at construction, so a frame meant for other boards costs a dictionary look-up and is
+    counted as ``ignored_foreign``, as are frames with IDs in neither database. Frames
+    whose DBC sender is this board (the multicast echo, a bus looped back by mistake) are
+    counted as ``ignored_own`` and dropped. Every received frame reaches `Board.on_frame`
     as a `Received`: ``fault`` is the codec's check reason ("length", "crc", "range",
     "choice") or "repeated" (same rolling counter twice), ``lost`` the frames missing
     before it by its rolling counter. A frame that fails the codec's check comes with no
@@ -39,8 +44,10 @@ Deadlines
 from __future__ import annotations
 
 import contextlib
+import functools
 import logging
 import math
+import queue
 import select
 import signal
 import socket
@@ -49,13 +56,15 @@ import time
 from collections import Counter, defaultdict, deque
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
+from functools import partial
 from types import FrameType
 from typing import Any
 
 import can
+from can.interfaces.virtual import VirtualBus
 
 import can_db
-from can_db.codec import CRC_SUFFIX, Codec, CounterCheck, CounterStatus, FrameError, RollingCounter
+from can_db.codec import CRC_SUFFIX, Codec, CounterCheck, CounterStatus, RollingCounter
 from firmware.boards.base import IO, VEHICLE, Board, Frame, Mode, NmtState, Received
 
 log = logging.getLogger(__name__)
@@ -172,6 +181,23 @@ class _MessageInfo:
     counter: str | None
     counter_bits: int
     own: bool  # this board is the DBC sender
+    # required minus the counter: what a board gives when the runtime fills the counter.
+    without_counter: frozenset[str] = frozenset()
+
+
+@dataclass(frozen=True, slots=True)
+class _RxEntry:
+    """How the node handles one arbitration ID of one bus object, decided at construction."""
+
+    role: str
+    name: str
+    codec: Codec
+    info: _MessageInfo
+    key: tuple[str, str]  # (role, name)
+    own: bool  # this board sent it: counted as ignored_own, never decoded
+    tick: bool  # lock-step and the io bus's PLANT_TICK: it sets the node's time
+    watches: tuple[_Lapse, ...] = ()  # the watchdogs a good frame of it feeds
+    consumer: _Lapse | None = None  # the heartbeat consumer entry it feeds
 
 
 @dataclass(frozen=True)
@@ -181,14 +207,55 @@ class _Route:
     bus: can.BusABC
     roles: tuple[tuple[str, Codec], ...]
     selectable: bool
+    # Standard-frame ID → what to do with it: the frames this board sends (to count and
+    # drop) and the ones it receives (to decode). Any other ID is foreign.
+    rx: dict[int, _RxEntry] = field(default_factory=dict)
+    # The next queued frame or None, without waiting: `bus.recv(0)` or its fast path.
+    take: Callable[[], can.Message | None] = field(init=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "take", _nonblocking_receiver(self.bus))
 
 
+@functools.cache
 def _default_codec(role: str) -> Codec:
+    """The project's codec of `role`, one per process: a codec is stateless apart from its
+    tables (and the databases are cached too), so every node may share it."""
     if role == VEHICLE:
         return Codec(can_db.load_vehicle())
     if role == IO:
         return Codec(can_db.load_io())
     raise ValueError(f"unknown bus role {role!r}: use {VEHICLE!r} or {IO!r}, or pass its codec")
+
+
+def _nonblocking_receiver(bus: can.BusABC) -> Callable[[], can.Message | None]:
+    """What `bus.recv(0)` returns, as a function.
+
+    A python-can `VirtualBus` (exactly that class, no filters set, an unbounded receive
+    queue) has every frame sent on its channel already copied into its own `queue.Queue`
+    (see `firmware.runtime.scheduler`); `recv(0)` would take it from there through
+    `BusABC.recv`'s timeout loop, filter check and `Queue.get`'s lock and condition
+    variables, which together cost more than decoding the frame. So the frame is popped
+    straight off the queue's deque: appending (the senders' `Queue.put`, in any thread)
+    and popping from the other end are thread-safe on a deque, nothing waits for room in
+    an unbounded queue, and the node is its bus's only reader (the same thread's `recv`
+    in `Node._wait` does not overlap this). Any other bus is asked with `recv(0)`.
+    """
+    rx_queue = getattr(bus, "queue", None)
+    if (
+        type(bus) is VirtualBus
+        and not bus.filters
+        and isinstance(rx_queue, queue.Queue)
+        and rx_queue.maxsize <= 0
+    ):
+        pending = rx_queue.queue
+        pop = pending.popleft
+
+        def take() -> can.Message | None:
+            return pop() if pending else None
+
+        return take
+    return partial(bus.recv, 0)
 
 
 def _fileno(bus: can.BusABC) -> int:
@@ -269,6 +336,9 @@ class Node:
         self._watches = self._build_watches(board.watches())
         self._consumers = self._build_consumers(board.heartbeats())
         self._heartbeat_by_name = {can_db.heartbeat_name(c.name): c for c in self._consumers}
+        self._listened = self._build_listened(board.listens())
+        for route in self._routes:
+            route.rx.update(self._build_rx(route))
         self._producer: _Periodic | None = None
         if heartbeat_period_s is not None and board.node in can_db.NODE_IDS:
             if VEHICLE in self._buses:
@@ -321,7 +391,74 @@ class Node:
         crc = {s.name for s in message.signals if protected and s.name.endswith(CRC_SUFFIX)}
         counter = codec.counter_signal(name)
         bits = message.get_signal_by_name(counter).length if counter else 0
-        return _MessageInfo(names, names - crc, counter, bits, self.board.node in message.senders)
+        required = names - crc
+        return _MessageInfo(
+            names,
+            required,
+            counter,
+            bits,
+            self.board.node in message.senders,
+            required - {counter},
+        )
+
+    def _build_listened(self, listens: Iterable[str]) -> frozenset[tuple[str, str]]:
+        """The (role, name) this board receives: the messages whose DBC receivers (of the
+        message or of any signal) include it, the heartbeats it consumes, what it watches
+        and what `Board.listens` asks for beyond that."""
+        if isinstance(listens, str):
+            raise TypeError(
+                f"{type(self.board).__name__}.listens() returned the string {listens!r}; "
+                "return a set of message names"
+            )
+        node = self.board.node
+        listened = {
+            (role, message.name)
+            for role, codec in self._codecs.items()
+            for message in codec.db.messages
+            if node in message.receivers or any(node in s.receivers for s in message.signals)
+        }
+        if VEHICLE in self._codecs:
+            listened.update((VEHICLE, name) for name in self._heartbeat_by_name)
+        extra = set(listens)
+        unknown = {n for n in extra if not any((role, n) in self._info for role in self._codecs)}
+        if unknown:
+            raise ValueError(
+                f"node {self.board.node} listens to {sorted(unknown)}, in none of its buses' "
+                f"databases ({sorted(self._buses)}); fix the name in listens() or give the "
+                "node the bus that carries it"
+            )
+        extra.update(watch.name for watch in self._watches)
+        listened.update(
+            (role, n) for n in extra for role in self._codecs if (role, n) in self._info
+        )
+        return frozenset(listened)
+
+    def _build_rx(self, route: _Route) -> dict[int, _RxEntry]:
+        """The receive table of one bus object: an ID goes to the first of its roles (in
+        ROLE_ORDER) whose database defines it, as `Codec.name_of` would find it."""
+        table: dict[int, _RxEntry] = {}
+        claimed: set[int] = set()
+        for role, codec in route.roles:
+            for message in codec.db.messages:
+                if message.is_extended_frame or message.frame_id in claimed:
+                    continue
+                claimed.add(message.frame_id)
+                key = (role, message.name)
+                info = self._info[key]
+                if not info.own and key not in self._listened:
+                    continue  # foreign to this board, though its database defines it
+                table[message.frame_id] = _RxEntry(
+                    role=role,
+                    name=message.name,
+                    codec=codec,
+                    info=info,
+                    key=key,
+                    own=info.own,
+                    tick=self.mode is Mode.LOCKSTEP and role == IO and message.name == TICK_FRAME,
+                    watches=tuple(w for w in self._watches if w.name == message.name),
+                    consumer=self._heartbeat_by_name.get(message.name) if role == VEHICLE else None,
+                )
+        return table
 
     def _build_watches(self, watches: Mapping[str, float]) -> list[_Lapse]:
         known = {name for _, name in self._info}
@@ -476,39 +613,26 @@ class Node:
         log.log(level, "%s: frame not sent: %s", self, problem)
 
     def _encode(self, frame: Frame) -> can.Message | None:
-        bus = self._buses.get(frame.bus)
-        if bus is None:
-            self._encode_error(
-                frame,
-                "bus",
-                f"{frame.name} is for bus {frame.bus!r} but this node has only "
-                f"{sorted(self._buses)}: give the node that bus or fix Frame.bus",
-            )
-            return None
         key = (frame.bus, frame.name)
         info = self._info.get(key)
         if info is None:
-            self._encode_error(
-                frame,
-                "name",
-                f"{frame.name} is not a message of the {frame.bus} database; "
-                "check the name against the DBC",
-            )
+            self._refuse_unknown(frame)
             return None
         signals: Mapping[str, object] = frame.signals
         given = signals.keys()
-        extra = given - info.signals
-        missing = info.required - given - {info.counter}
-        if extra or missing:
-            self._encode_error(
-                frame,
-                "signals",
-                f"{frame.name} from {self.board.node}: "
-                + (f"unknown signal(s) {sorted(extra)} " if extra else "")
-                + (f"missing signal(s) {sorted(missing)} " if missing else "")
-                + "(see codec.defaults(name) for a complete set)",
-            )
-            return None
+        if given != info.without_counter and given != info.required:
+            extra = given - info.signals
+            missing = info.required - given - {info.counter}
+            if extra or missing:
+                self._encode_error(
+                    frame,
+                    "signals",
+                    f"{frame.name} from {self.board.node}: "
+                    + (f"unknown signal(s) {sorted(extra)} " if extra else "")
+                    + (f"missing signal(s) {sorted(missing)} " if missing else "")
+                    + "(see codec.defaults(name) for a complete set)",
+                )
+                return None
         counter = None
         if info.counter is not None and info.counter not in given:
             counter = self._tx_counters.get(key)
@@ -523,6 +647,23 @@ class Node:
         if counter is not None:
             counter.next()  # only now: a frame that failed to encode must not leave a gap
         return msg
+
+    def _refuse_unknown(self, frame: Frame) -> None:
+        """Log a frame for a bus this node lacks, or with a name its bus's database lacks."""
+        if frame.bus not in self._buses:
+            self._encode_error(
+                frame,
+                "bus",
+                f"{frame.name} is for bus {frame.bus!r} but this node has only "
+                f"{sorted(self._buses)}: give the node that bus or fix Frame.bus",
+            )
+        else:
+            self._encode_error(
+                frame,
+                "name",
+                f"{frame.name} is not a message of the {frame.bus} database; "
+                "check the name against the DBC",
+            )
 
     def _transmit(self, role: str, name: str, msg: can.Message) -> None:
         bus = self._buses[role]
@@ -556,7 +697,7 @@ class Node:
             if msg is None:
                 continue
             self._transmit(frame.bus, frame.name, msg)
-            if self.mode is Mode.LOCKSTEP and frame.name == TICK_FRAME and frame.bus == IO:
+            if frame.name == TICK_FRAME and frame.bus == IO and self.mode is Mode.LOCKSTEP:
                 # The PLANT is the clock: its own tick sets its time, once the whole batch
                 # (tick and samples) is out, so its timers never split a tick's frames.
                 own_tick = self._tick_time(frame.signals)
@@ -576,72 +717,72 @@ class Node:
     # -- receive path -------------------------------------------------------------------
 
     def _on_message(self, msg: can.Message, route: _Route) -> None:
+        stats = self.stats
         if msg.is_error_frame:
-            self.stats.error_frames += 1
+            stats.error_frames += 1
             return
-        found = next(((r, c, n) for r, c in route.roles if (n := c.name_of(msg)) is not None), None)
-        if found is None:
-            self.stats.ignored_foreign += 1
+        # Only this board's frames and the ones it receives are in the table, so nothing
+        # else is decoded (an extended or remote frame is never one of the DBC's).
+        entry = (
+            None if msg.is_extended_id or msg.is_remote_frame else route.rx.get(msg.arbitration_id)
+        )
+        if entry is None:
+            stats.ignored_foreign += 1
             return
-        role, codec, name = found
-        key = (role, name)
-        info = self._info[key]
-        if info.own:
-            self.stats.ignored_own += 1
+        if entry.own:
+            stats.ignored_own += 1
             return
-        self.stats.frames_rx[name] += 1
-        signals: dict[str, float | int] = {}
+        name = entry.name
+        stats.frames_rx[name] += 1
+        decoded = entry.codec.decode_checked(msg)
+        assert decoded is not None  # the table holds the codec's own IDs only
+        _, signals, fault = decoded
         lost = 0
-        try:
-            decoded = codec.decode(msg)
-        except FrameError as error:
-            fault: str | None = error.reason
-        else:
-            assert decoded is not None  # name_of found it
-            signals = decoded[1]
-            fault = codec.check(name, bytes(msg.data))
+        info = entry.info
         if fault is None and info.counter is not None:
-            check = self._rx_counters.get(key)
+            check = self._rx_counters.get(entry.key)
             if check is None:
-                check = self._rx_counters[key] = CounterCheck(info.counter_bits)
+                check = self._rx_counters[entry.key] = CounterCheck(info.counter_bits)
             status = check.update(int(signals[info.counter]))
             if status is CounterStatus.REPEATED:
+                # A repeated frame is intact (a re-sent lock-step tick), so it keeps its
+                # values for the board to judge.
                 fault = REASON_REPEATED
             elif status is CounterStatus.LOST:
                 lost = check.last_gap
-                self.stats.lost[name] += lost
+                stats.lost[name] += lost
         if fault is not None:
-            self.stats.bad[name][fault] += 1
-            if fault != REASON_REPEATED:
-                # Corrupt values must not be used: without them a careless board fails
-                # loudly (KeyError) instead of acting on them. A repeated frame is intact
-                # (a re-sent lock-step tick), so it keeps its values for the board to judge.
-                signals = {}
+            # A frame that failed the codec's check comes without values (decode_checked):
+            # without them a careless board fails loudly (KeyError) instead of acting on them.
+            stats.bad[name][fault] += 1
             now = self.now
         else:
-            if self.mode is Mode.LOCKSTEP and name == TICK_FRAME and role == IO:
+            if entry.tick:
                 self._set_lockstep_time(self._tick_time(signals))
             now = self.now
-            for watch in self._watches:
-                if watch.name == name:
-                    watch.last, watch.lapsed = now, False
-            consumer = self._heartbeat_by_name.get(name) if role == VEHICLE else None
+            for watch in entry.watches:
+                watch.last, watch.lapsed = now, False
+            consumer = entry.consumer
             if consumer is not None:
                 consumer.last = now
                 if consumer.lapsed:
                     consumer.lapsed = False
                     log.info("%s: heartbeat of %s is back", self, consumer.name)
                     self._emit(self.board.on_node_back(consumer.name, now))
-        self._emit(self.board.on_frame(Received(Frame(role, name, signals), fault, lost), now))
+        self._emit(
+            self.board.on_frame(Received(Frame(entry.role, name, signals), fault, lost), now)
+        )
 
     def _drain_route(self, route: _Route, limit: int | None) -> int:
         count = 0
+        take = route.take
+        on_message = self._on_message
         while limit is None or count < limit:
-            msg = route.bus.recv(0)
+            msg = take()
             if msg is None:
                 break
             count += 1
-            self._on_message(msg, route)
+            on_message(msg, route)
         return count
 
     def drain(self, limit_per_bus: int | None = None) -> int:
@@ -714,7 +855,7 @@ class Node:
         return 0
 
     def _peek(self, route: _Route) -> int:
-        msg = route.bus.recv(0)
+        msg = route.take()
         if msg is None:
             return 0
         self._on_message(msg, route)

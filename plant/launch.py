@@ -1,0 +1,479 @@
+"""`escooter run`: the plant and the boards as processes, and a recorder of both buses.
+
+`launch` resolves both bus SPECs once (every child gets the same explicit SPEC), starts a
+`Recorder` in this process (a thread per bus, its own bus objects) writing ``vehicle.log``
+and ``io.log`` in candump ``-L`` format, then starts the plant, waits until it listens on
+the vehicle bus (its ``--ready-file``: in lock-step a board sends its boot-up heartbeat only
+once, so the plant must hear it), then starts the boards. When the plant exits the boards
+get SIGTERM (SIGKILL after `KILL_AFTER_S`). A board that dies first, SIGINT or SIGTERM of
+this process, or any error: every child is stopped the same way, none is left behind.
+
+Boards not in ``nodes`` may be real hardware on the vehicle bus: the plant waits only for
+the boot-up heartbeats of the boards launched here (``--expect``), since a board that is
+not launched may never come (real hardware cannot follow a lock-step clock at all).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections import Counter
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import FrameType
+from typing import Any, TextIO
+
+import can
+
+import can_db
+from can_db.codec import frame_bits_worst_case
+from firmware.boards.base import IO, VEHICLE
+from firmware.runtime.bus import BusOpenError, BusSpec, SpecError, open_bus, resolve_spec
+
+log = logging.getLogger(__name__)
+
+BOARDS: dict[str, tuple[tuple[str, ...], str]] = {
+    # launch name → (escooter node arguments, DBC node name)
+    "master": (("master",), "MASTER"),
+    "wheel_left": (("wheel", "--side", "left"), "WHEEL_L"),
+    "wheel_right": (("wheel", "--side", "right"), "WHEEL_R"),
+    "hmi": (("hmi",), "HMI"),
+}
+ALIASES = {dbc.lower(): name for name, (_, dbc) in BOARDS.items()}
+LOG_CHANNELS = {VEHICLE: "vcan0", IO: "vcan1"}
+DEFAULT_BITRATE = 1_000_000
+KILL_AFTER_S = 3.0
+READY_TIMEOUT_S = 60.0
+RECORDER_SETTLE_S = 0.2  # after the last child exited: its last frames are in flight
+POLL_S = 0.05
+
+
+class LaunchError(Exception):
+    """The run could not be done; one line: which node or bus, and what to do."""
+
+
+def parse_nodes(text: str | None) -> tuple[str, ...]:
+    """`--nodes`: comma-separated master, wheel_left, wheel_right, hmi (or DBC names)."""
+    if text is None:
+        return tuple(BOARDS)
+    names: list[str] = []
+    for raw in (part.strip().lower() for part in text.split(",")):
+        if not raw:
+            continue
+        name = ALIASES.get(raw, raw)
+        if name not in BOARDS:
+            raise LaunchError(
+                f"--nodes: unknown node {raw!r}; use a comma-separated subset of {','.join(BOARDS)}"
+            )
+        if name not in names:
+            names.append(name)
+    return tuple(names)
+
+
+@dataclass(frozen=True)
+class LaunchConfig:
+    log_dir: Path
+    mode: str = "lockstep"
+    scenario: str = "push"
+    duration: float | None = None
+    seed: int | None = None
+    vehicle: str | None = None
+    io: str | None = None
+    nodes: tuple[str, ...] = tuple(BOARDS)
+    hmi_on_terminal: bool = False  # the HMI draws on this process's stdout (launch_bus.sh)
+    python: str = sys.executable
+
+
+@dataclass
+class Child:
+    name: str
+    argv: list[str]
+    process: subprocess.Popen[bytes] | None = None
+    output: TextIO | None = None
+
+    @property
+    def pid(self) -> int | None:
+        return None if self.process is None else self.process.pid
+
+    @property
+    def exit_code(self) -> int | None:
+        return None if self.process is None else self.process.poll()
+
+
+# --- the recorder ---------------------------------------------------------------------------
+
+CAN_ERR_FLAG = 0x20000000
+
+
+def candump_line(msg: can.Message, channel: str) -> str:
+    """One frame as ``candump -L`` writes it: ``(1700000000.123456) vcan0 110#0011223344``.
+
+    (python-can's `CanutilsLogWriter` appends a direction flag, `` R``/`` T``, that
+    candump itself never writes; this keeps to candump's own format.)
+    """
+    if msg.is_error_frame:
+        ident = f"{CAN_ERR_FLAG:08X}"
+    elif msg.is_extended_id:
+        ident = f"{msg.arbitration_id:08X}"
+    else:
+        ident = f"{msg.arbitration_id:03X}"
+    if msg.is_remote_frame:
+        payload = "R"
+    elif msg.is_fd:
+        flags = (1 if msg.bitrate_switch else 0) | (2 if msg.error_state_indicator else 0)
+        payload = f"#{flags:X}{msg.data.hex().upper()}"
+    else:
+        payload = msg.data.hex().upper()
+    return f"({msg.timestamp:.6f}) {channel} {ident}#{payload}\n"
+
+
+@dataclass
+class Recording:
+    """What the recorder counted, per bus role."""
+
+    frames: Counter[str] = field(default_factory=Counter)
+    unknown: Counter[str] = field(default_factory=Counter)  # role → frames of no DBC
+    vehicle_bits: int = 0
+    first: dict[str, float] = field(default_factory=dict)
+    last: dict[str, float] = field(default_factory=dict)
+    torque_cmd_times: list[float] = field(default_factory=list)
+
+
+class Recorder:
+    """A thread per bus writing candump ``-L`` logs (channel vcan0 / vcan1) and counting.
+
+    Where one SPEC carries both roles, one thread reads it and files each frame by the
+    database that defines its ID.
+    """
+
+    def __init__(self, specs: Mapping[str, BusSpec], log_dir: Path) -> None:
+        self._dbs = {VEHICLE: can_db.load_vehicle(), IO: can_db.load_io()}
+        self._by_id = {role: {m.frame_id: m for m in db.messages} for role, db in self._dbs.items()}
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self.recording = Recording()
+        self.paths = {role: log_dir / f"{role}.log" for role in (VEHICLE, IO)}
+        self._writers: dict[str, TextIO] = {
+            role: open(path, "w", buffering=1 << 16)  # noqa: SIM115 - closed in close()
+            for role, path in self.paths.items()
+        }
+        self._buses: list[can.BusABC] = []
+        groups: dict[str, list[str]] = {}
+        for role in (VEHICLE, IO):
+            groups.setdefault(str(specs[role]), []).append(role)
+        try:
+            for roles in groups.values():
+                self._buses.append(open_bus(specs[roles[0]], roles[0]))
+        except BusOpenError:
+            self.close()
+            raise
+        self._threads = [
+            threading.Thread(
+                target=self._read, args=(bus, tuple(roles)), name=f"recorder-{'+'.join(roles)}"
+            )
+            for bus, roles in zip(self._buses, groups.values(), strict=True)
+        ]
+
+    def start(self) -> None:
+        for thread in self._threads:
+            thread.start()
+
+    def _role_of(self, msg: can.Message, roles: tuple[str, ...]) -> str:
+        if len(roles) == 1:
+            return roles[0]
+        for role in roles:
+            if msg.arbitration_id in self._by_id[role]:
+                return role
+        return roles[0]
+
+    def _read(self, bus: can.BusABC, roles: tuple[str, ...]) -> None:
+        while not self._stop.is_set():
+            try:
+                msg = bus.recv(POLL_S)
+            except (can.CanError, OSError) as error:
+                log.warning("recorder: reading %s failed: %s", bus.channel_info, error)
+                return
+            if msg is None:
+                continue
+            role = self._role_of(msg, roles)
+            message = self._by_id[role].get(msg.arbitration_id)
+            with self._lock:
+                self._writers[role].write(candump_line(msg, LOG_CHANNELS[role]))
+                rec = self.recording
+                rec.first.setdefault(role, msg.timestamp)
+                rec.last[role] = msg.timestamp
+                if message is None:
+                    rec.unknown[role] += 1
+                    continue
+                rec.frames[message.name] += 1
+                if role == VEHICLE and not msg.is_error_frame:
+                    rec.vehicle_bits += frame_bits_worst_case(msg.dlc, msg.is_extended_id)
+                if message.name == "TORQUE_CMD":
+                    rec.torque_cmd_times.append(msg.timestamp)
+
+    def close(self) -> None:
+        """Stop the threads, shut the buses down, flush the logs; safe to call twice."""
+        self._stop.set()
+        for thread in getattr(self, "_threads", []):
+            if thread.is_alive():
+                thread.join(2.0)
+        for bus in self._buses:
+            with contextlib.suppress(can.CanError, OSError):
+                bus.shutdown()
+        self._buses = []
+        for writer in self._writers.values():
+            writer.close()
+
+
+# --- processes ------------------------------------------------------------------------------
+
+
+class _InterruptedError(Exception):
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+def _node_argv(config: LaunchConfig, specs: Mapping[str, BusSpec]) -> list[str]:
+    argv = [
+        "--vehicle",
+        str(specs[VEHICLE]),
+        "--io",
+        str(specs[IO]),
+        "--mode",
+        config.mode,
+        "--scenario",
+        config.scenario,
+        "--log-dir",
+        str(config.log_dir),
+    ]
+    if config.duration is not None:
+        argv += ["--duration", repr(config.duration)]
+    if config.seed is not None:
+        argv += ["--seed", str(config.seed)]
+    return argv
+
+
+def _spawn(config: LaunchConfig, child: Child, stdout_terminal: bool = False) -> None:
+    child.output = open(config.log_dir / f"{child.name}.out", "w")  # noqa: SIM115
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    child.process = subprocess.Popen(
+        child.argv,
+        stdin=subprocess.DEVNULL,
+        stdout=None if stdout_terminal else child.output,
+        stderr=child.output,
+        env=env,
+        # Its own process group: a Ctrl-C on the terminal reaches this launcher only, which
+        # then stops every node in order (the plant must not die before writing its results).
+        process_group=0,
+    )
+    log.info("started %s (pid %d): %s", child.name, child.process.pid, " ".join(child.argv))
+
+
+def _stop_children(children: Sequence[Child]) -> None:
+    """SIGTERM every child still running, SIGKILL after KILL_AFTER_S, reap all."""
+    running = [c for c in children if c.process is not None and c.process.poll() is None]
+    for child in running:
+        with contextlib.suppress(ProcessLookupError):
+            child.process.send_signal(signal.SIGTERM)  # type: ignore[union-attr]
+    end = time.monotonic() + KILL_AFTER_S
+    for child in running:
+        assert child.process is not None
+        try:
+            child.process.wait(max(0.0, end - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            log.warning("%s (pid %d) ignored SIGTERM: killing it", child.name, child.pid)
+            with contextlib.suppress(ProcessLookupError):
+                child.process.kill()
+            child.process.wait()
+    for child in children:
+        if child.output is not None:
+            child.output.close()
+            child.output = None
+
+
+def _wait_ready(plant: Child, ready: Path, timeout_s: float) -> None:
+    end = time.monotonic() + timeout_s
+    while not ready.exists():
+        assert plant.process is not None
+        if plant.process.poll() is not None:
+            raise LaunchError(
+                f"the plant exited with status {plant.process.returncode} before it was "
+                f"ready: see {ready.parent / 'plant.out'}"
+            )
+        if time.monotonic() > end:
+            raise LaunchError(f"the plant was not ready within {timeout_s:g} s")
+        time.sleep(POLL_S)
+
+
+def _supervise(plant: Child, boards: Sequence[Child]) -> None:
+    """Until the plant exits; a board exiting first is an error."""
+    assert plant.process is not None
+    while plant.process.poll() is None:
+        for board in boards:
+            code = board.exit_code
+            if code is not None:
+                raise LaunchError(
+                    f"node {board.name} (pid {board.pid}) exited early with status {code}: "
+                    f"see its output in {board.output.name if board.output else board.name}"
+                )
+        time.sleep(POLL_S)
+    if plant.process.returncode != 0:
+        raise LaunchError(
+            f"the plant exited with status {plant.process.returncode}: see its output in "
+            f"{plant.output.name if plant.output else 'plant.out'}"
+        )
+
+
+# --- results --------------------------------------------------------------------------------
+
+
+def _read_json(path: Path) -> dict[str, Any] | None:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def _p99(values: Sequence[float]) -> float | None:
+    if not values:
+        return None
+    ordered = sorted(values)
+    return ordered[min(len(ordered) - 1, max(0, math.ceil(0.99 * len(ordered)) - 1))]
+
+
+def run_metrics(
+    config: LaunchConfig,
+    specs: Mapping[str, BusSpec],
+    recording: Recording,
+    children: Sequence[Child],
+) -> dict[str, Any]:
+    """The run's metrics object (see `escooter run --help`)."""
+    plant = _read_json(config.log_dir / "plant.json") or {}
+    metrics: dict[str, Any] = dict(plant.get("metrics") or {})
+    lost = bad = repeated = misses = 0
+    for child in children:
+        stats = (_read_json(config.log_dir / f"{child.name}.json") or {}).get("stats") or {}
+        lost += sum(stats.get("lost", {}).values())
+        for reasons in stats.get("bad", {}).values():
+            for reason, count in reasons.items():
+                if reason == "repeated":
+                    repeated += count
+                else:
+                    bad += count
+        misses += sum(stats.get("deadline_misses", {}).values())
+    jitter = None
+    period = plant.get("control_period_s")
+    if config.mode == "realtime" and period and len(recording.torque_cmd_times) > 1:
+        times = recording.torque_cmd_times
+        jitter_s = _p99([abs(b - a - period) for a, b in zip(times, times[1:], strict=False)])
+        jitter = None if jitter_s is None else 1e3 * jitter_s
+    bus_load = None
+    span = recording.last.get(VEHICLE, 0.0) - recording.first.get(VEHICLE, 0.0)
+    if config.mode == "lockstep" and period:
+        # Lock-step runs faster than the wall clock: load is per second of simulated time.
+        span = recording.frames.get("PLANT_TICK", 0) * period
+    bitrate = specs[VEHICLE].bitrate or DEFAULT_BITRATE
+    if span > 0:
+        bus_load = 100.0 * recording.vehicle_bits / span / bitrate
+    metrics.update(
+        mode=config.mode,
+        frames=dict(sorted(recording.frames.items())),
+        unknown_frames=sum(recording.unknown.values()),
+        lost_frames=lost,
+        bad_frames=bad,
+        repeated_frames=repeated,
+        deadline_misses=misses,
+        resends=plant.get("resends"),
+        drive_misses=plant.get("drive_misses"),
+        latency_ms=plant.get("latency_ms", {"p50": None, "p99": None, "max": None}),
+        period_jitter_ms=jitter,
+        bus_load_percent=bus_load,
+        bus_bitrate=bitrate,
+        realtime_factor=plant.get("realtime_factor"),
+        plant_finished=plant.get("finished"),
+        nodes={c.name: {"pid": c.pid, "exit_code": c.exit_code} for c in children},
+        logs={role: str(config.log_dir / f"{role}.log") for role in (VEHICLE, IO)},
+    )
+    return metrics
+
+
+# --- the run --------------------------------------------------------------------------------
+
+
+@dataclass
+class LaunchResult:
+    status: int
+    metrics: dict[str, Any]
+    specs: dict[str, BusSpec]
+    error: str | None = None
+
+
+def launch(config: LaunchConfig) -> LaunchResult:
+    """Run the plant and `config.nodes` as processes and record both buses.
+
+    SIGINT/SIGTERM of this process stop every child cleanly (boards first get SIGTERM, the
+    plant too: it writes what it has). Never leaves a child behind.
+
+    :raises LaunchError: a bus that cannot be opened (before anything was started).
+    """
+    try:
+        specs = {role: resolve_spec(role, getattr(config, role)) for role in (VEHICLE, IO)}
+    except SpecError as error:
+        raise LaunchError(str(error)) from error
+    config.log_dir.mkdir(parents=True, exist_ok=True)
+    ready = config.log_dir / ".plant.ready"
+    for stale in (ready, config.log_dir / "plant.json"):
+        stale.unlink(missing_ok=True)
+    try:
+        recorder = Recorder(specs, config.log_dir)
+    except BusOpenError as error:
+        raise LaunchError(str(error)) from error
+
+    common = _node_argv(config, specs)
+    base = [config.python, "-m", "plant.cli", "node"]
+    expect = ",".join(BOARDS[name][1] for name in config.nodes)
+    plant = Child(
+        "plant", [*base, "plant", *common, "--expect", expect, "--ready-file", str(ready)]
+    )
+    boards = [Child(name, [*base, *BOARDS[name][0], *common]) for name in config.nodes]
+    children = [plant, *boards]
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        raise _InterruptedError(signum)
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    status, error = 0, None
+    try:
+        recorder.start()
+        _spawn(config, plant)
+        _wait_ready(plant, ready, READY_TIMEOUT_S)
+        for board in boards:
+            _spawn(config, board, stdout_terminal=config.hmi_on_terminal and board.name == "hmi")
+        _supervise(plant, boards)
+    except LaunchError as e:
+        status, error = 1, str(e)
+    except _InterruptedError as e:
+        status, error = 130, f"interrupted by {e}: stopped every node"
+    finally:
+        try:
+            for signum in previous:  # a second Ctrl-C must not cut the clean-up short
+                signal.signal(signum, signal.SIG_IGN)
+            # The plant gets its SIGTERM with the rest: it stops and writes plant.json.
+            _stop_children(children)
+        finally:
+            for signum, handler in previous.items():
+                signal.signal(signum, handler)
+            time.sleep(RECORDER_SETTLE_S)
+            recorder.close()
+    metrics = run_metrics(config, specs, recorder.recording, children)
+    return LaunchResult(status, metrics, specs, error)

@@ -1,0 +1,353 @@
+"""One board in its own process: `escooter node KIND`.
+
+`run_node` builds the board a scenario asks for (`plant.bench.make_boards`, the same
+objects `escooter sim` runs in-process), opens its buses, binds them with a
+`firmware.runtime.node.Node` and runs it:
+
+- master, wheel, hmi: until SIGINT/SIGTERM, then the node's stop path (zero torque, a
+  STOPPED heartbeat). The HMI draws its LCD on stdout (`HmiDisplay`).
+- plant, lock-step: waits until the expected boards have said they are up (a heartbeat of
+  each on the vehicle bus; in lock-step a board sends only its boot-up heartbeat before the
+  first tick, so the plant must be listening before the boards start: `ready_file` tells a
+  launcher when it is), then publishes tick 0 and lets the boards clock it. A tick whose
+  two drive frames do not come within `RESEND_TIMEOUT_S` is sent again (a frame lost on
+  the multicast fallback), and counted.
+- plant, real time: its TICK task paces the plant at the control period.
+
+Every node buses: both. The boards need the io bus (their ADC, encoder and motor wiring,
+and the lock-step clock) and the vehicle bus (the scooter's own CAN); the plant listens on
+the vehicle bus as a bench does (what the master reports) and to see the boards come up.
+
+On exit a node writes ``<log_dir>/<name>.json``; the plant also writes
+``trajectory.csv`` and ``metrics.json`` there.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import sys
+import time
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import can
+
+import can_db
+from can_db.codec import Codec
+from firmware.boards.base import IO, VEHICLE, Board, Mode
+from firmware.boards.hmi import HmiBoard
+from firmware.runtime.bus import BusOpenError, BusSpec, SpecError, open_bus, resolve_spec
+from firmware.runtime.node import Node
+from plant.bench import make_boards
+from plant.board import PlantBoard
+from plant.scenario import Scenario
+
+log = logging.getLogger(__name__)
+
+KINDS = ("master", "wheel", "hmi", "plant")
+SIDES = ("left", "right")
+BOARD_NODES = ("MASTER", "WHEEL_L", "WHEEL_R", "HMI")  # the DBC names; the plant's --expect
+RESEND_TIMEOUT_S = 0.015  # lock-step: wall time without a new tick before it is sent again
+BOOT_TIMEOUT_S = 30.0  # lock-step: how long the plant waits for the boards' boot-up
+LOOP_WAIT_S = 0.005  # the plant's poll slice in lock-step
+HMI_POLL_S = 0.05
+EXIT_OK = 0
+EXIT_FAILURE = 1
+
+
+class NodeError(Exception):
+    """A node that cannot run; the message is one line: what is wrong and what to do."""
+
+    def __init__(self, message: str, status: int = EXIT_FAILURE) -> None:
+        super().__init__(message)
+        self.status = status
+
+
+@dataclass(frozen=True)
+class NodeChoice:
+    """Which board of `make_boards` a node runs, and its file name in the log dir."""
+
+    kind: str
+    side: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.kind not in KINDS:
+            raise NodeError(f"unknown node kind {self.kind!r}: use one of {', '.join(KINDS)}", 2)
+        if self.kind == "wheel" and self.side not in SIDES:
+            raise NodeError(f"a wheel node needs --side {'|'.join(SIDES)}", 2)
+
+    @property
+    def attr(self) -> str:
+        """The `plant.bench.Boards` field, also the node's log name (wheel_left, ...)."""
+        return f"wheel_{self.side}" if self.kind == "wheel" else self.kind
+
+
+def percentiles_ms(samples: Sequence[float]) -> dict[str, float | None]:
+    """p50, p99 and max of wall-time samples [s], in ms (None when there are none)."""
+    if not samples:
+        return {"p50": None, "p99": None, "max": None}
+    ordered = sorted(samples)
+
+    def at(q: float) -> float:
+        return 1e3 * ordered[min(len(ordered) - 1, max(0, math.ceil(q * len(ordered)) - 1))]
+
+    return {"p50": at(0.50), "p99": at(0.99), "max": 1e3 * ordered[-1]}
+
+
+def parse_expect(text: str | None) -> tuple[str, ...]:
+    """`--expect`: comma-separated DBC node names (MASTER,WHEEL_L,...); '' means none."""
+    if text is None:
+        return BOARD_NODES
+    names = tuple(n.strip().upper() for n in text.split(",") if n.strip())
+    unknown = [n for n in names if n not in can_db.NODE_IDS]
+    if unknown:
+        raise NodeError(
+            f"--expect {text!r}: unknown node(s) {', '.join(unknown)}; "
+            f"use a comma-separated subset of {','.join(BOARD_NODES)}",
+            2,
+        )
+    return names
+
+
+def open_buses(
+    vehicle_spec: str | BusSpec | None, io_spec: str | BusSpec | None
+) -> tuple[dict[str, can.BusABC], dict[str, BusSpec]]:
+    """Resolve and open both buses (one object for both roles when the SPECs agree).
+
+    :raises NodeError: one line, the `BusOpenError` or `SpecError` message.
+    """
+    specs: dict[str, BusSpec] = {}
+    buses: dict[str, can.BusABC] = {}
+    try:
+        specs[VEHICLE] = resolve_spec(VEHICLE, vehicle_spec)
+        specs[IO] = resolve_spec(IO, io_spec)
+        buses[VEHICLE] = open_bus(specs[VEHICLE], VEHICLE)
+        if str(specs[IO]) == str(specs[VEHICLE]):
+            buses[IO] = buses[VEHICLE]  # one physical bus carries both databases
+        else:
+            buses[IO] = open_bus(specs[IO], IO)
+    except (BusOpenError, SpecError) as error:
+        for bus in {id(b): b for b in buses.values()}.values():
+            bus.shutdown()
+        raise NodeError(str(error)) from error
+    return buses, specs
+
+
+def write_json(path: Path, data: Mapping[str, Any]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2, allow_nan=False, default=_jsonable) + "\n")
+    os.replace(tmp, path)  # a launcher never reads half a file
+
+
+def _jsonable(value: object) -> object:
+    if hasattr(value, "item"):  # numpy scalars
+        return value.item()  # type: ignore[attr-defined]
+    raise TypeError(f"{type(value).__name__} is not JSON serialisable")
+
+
+@dataclass
+class PlantRunStats:
+    """What the plant's runner measures besides the board's own counters."""
+
+    tick_latency_s: list[float] = field(default_factory=list)
+    resends: int = 0
+    wall_s: float = 0.0
+    simulated_s: float = 0.0
+
+    @property
+    def realtime_factor(self) -> float | None:
+        return self.simulated_s / self.wall_s if self.wall_s > 0 else None
+
+
+def wait_for_boot(
+    bus: can.BusABC,
+    expect: Iterable[str],
+    timeout_s: float = BOOT_TIMEOUT_S,
+    stop: Callable[[], bool] = lambda: False,
+) -> bool:
+    """Read the vehicle bus raw until a heartbeat of every node in `expect` came; False
+    if `stop()` said to give up first.
+
+    :raises NodeError: after `timeout_s`, naming the nodes still missing.
+    """
+    codec = Codec(can_db.load_vehicle())
+    wanted = {can_db.heartbeat_name(n): n for n in expect}
+    missing = set(wanted.values())
+    end = time.monotonic() + timeout_s
+    while missing:
+        if stop():
+            return False
+        remaining = end - time.monotonic()
+        if remaining <= 0:
+            raise NodeError(
+                f"no boot-up heartbeat from {', '.join(sorted(missing))} within {timeout_s:g} s "
+                "on the vehicle bus: start those boards on the same buses after the plant "
+                "(or pass --expect with only the boards that run)"
+            )
+        msg = bus.recv(min(remaining, 0.1))
+        if msg is None or msg.is_error_frame:
+            continue
+        name = codec.name_of(msg)
+        if name in wanted and wanted[name] in missing:
+            missing.discard(wanted[name])
+            log.info("plant: %s is up", wanted[name])
+    return True
+
+
+def _run_plant_lockstep(node: Node, board: PlantBoard, stats: PlantRunStats) -> None:
+    node.start()
+    dt = board.plant.dt_control
+    start = published = last_sent = time.monotonic()
+    tick = board.tick
+    first_tick = tick
+    while not board.finished and not node.stop_requested:
+        node.poll(LOOP_WAIT_S)
+        now = time.monotonic()
+        if board.tick != tick:
+            # From the first publication of the tick, resends included: what a tick cost.
+            stats.tick_latency_s.append(now - published)
+            tick, published = board.tick, now
+            last_sent = now
+        elif now - last_sent >= RESEND_TIMEOUT_S and not board.finished:
+            node.send(board.resend())
+            stats.resends += 1
+            last_sent = now
+    stats.wall_s = time.monotonic() - start
+    stats.simulated_s = (board.tick - first_tick) * dt
+
+
+def _run_plant_realtime(node: Node, board: PlantBoard, stats: PlantRunStats) -> None:
+    node.start()
+    dt = board.plant.dt_control
+    start = time.monotonic()
+    first_tick = board.tick
+    while not board.finished and not node.stop_requested:
+        node.poll(0.05)
+    stats.wall_s = time.monotonic() - start
+    stats.simulated_s = (board.tick - first_tick) * dt
+    stats.resends = board.resends
+    stats.tick_latency_s = list(board.latencies_s)
+
+
+def run_plant(
+    node: Node,
+    board: PlantBoard,
+    scenario: Scenario,
+    mode: Mode,
+    expect: Sequence[str],
+    log_dir: Path | None,
+    ready_file: Path | None = None,
+) -> int:
+    """The plant node's life: wait for the boards, run the scenario, write the results."""
+    from plant.metrics import compute_metrics
+
+    if ready_file is not None:
+        ready_file.parent.mkdir(parents=True, exist_ok=True)
+        ready_file.write_text(f"{os.getpid()}\n")
+    stats = PlantRunStats()
+    try:
+        up = not expect or wait_for_boot(
+            node.buses[VEHICLE], expect, stop=lambda: node.stop_requested
+        )
+        if not up:
+            log.warning("plant stopped while waiting for %s", ", ".join(expect))
+        elif mode is Mode.LOCKSTEP:
+            _run_plant_lockstep(node, board, stats)
+        else:
+            _run_plant_realtime(node, board, stats)
+    finally:
+        node.stop_node()
+    metrics = compute_metrics(board.trajectory, scenario) if len(board.trajectory) else None
+    report: dict[str, Any] = {
+        "node": "plant",
+        "pid": os.getpid(),
+        "mode": mode.name.lower(),
+        "finished": board.finished,
+        "metrics": metrics,
+        "ticks": board.tick,
+        "control_period_s": board.plant.dt_control,
+        "resends": stats.resends,
+        "drive_misses": board.drive_misses,
+        "latency_ms": percentiles_ms(stats.tick_latency_s),
+        "latency_samples": len(stats.tick_latency_s),
+        "wall_s": stats.wall_s,
+        "simulated_s": stats.simulated_s,
+        "realtime_factor": stats.realtime_factor,
+        "stats": node.stats.as_dict(),
+    }
+    if log_dir is not None:
+        board.trajectory.write_csv(log_dir / "trajectory.csv")
+        if metrics is not None:
+            write_json(log_dir / "metrics.json", metrics)
+        write_json(log_dir / "plant.json", report)
+    if not board.finished:
+        log.warning("plant stopped at tick %d before the scenario's end", board.tick)
+    return EXIT_OK
+
+
+def run_board(node: Node, board: Board, name: str, log_dir: Path | None) -> int:
+    """A board's life: run until SIGINT/SIGTERM (the HMI also draws its LCD on stdout)."""
+    try:
+        if isinstance(board, HmiBoard):
+            from firmware.runtime.hmi_display import HmiDisplay
+
+            display = HmiDisplay(sys.stdout)
+            node.start()
+            try:
+                while not node.stop_requested:
+                    node.poll(HMI_POLL_S)
+                    display.show(board.view(), node.now)
+            finally:
+                node.stop_node()
+                display.close()
+        else:
+            node.run()
+    finally:
+        if log_dir is not None:
+            write_json(
+                log_dir / f"{name}.json",
+                {"node": name, "pid": os.getpid(), "stats": node.stats.as_dict()},
+            )
+    return EXIT_OK
+
+
+def run_node(
+    kind: str,
+    side: str | None,
+    vehicle_spec: str | BusSpec | None,
+    io_spec: str | BusSpec | None,
+    mode: Mode,
+    scenario: Scenario,
+    log_dir: Path | None,
+    expect: str | Sequence[str] | None,
+    *,
+    ready_file: Path | None = None,
+) -> int:
+    """Run one node in this process; returns the exit status.
+
+    :param expect: the plant's boards to wait for: DBC names, as a list or comma-separated
+        (None: all four).
+    :param ready_file: the plant writes its pid there once it listens on the vehicle bus.
+    :raises NodeError: a bus that cannot be opened, bad arguments, a board that never came.
+    """
+    choice = NodeChoice(kind, side)
+    expected = parse_expect(expect) if expect is None or isinstance(expect, str) else tuple(expect)
+    board = getattr(make_boards(scenario, mode), choice.attr)
+    buses, specs = open_buses(vehicle_spec, io_spec)
+    log.info("%s: vehicle bus %s, io bus %s", choice.attr, specs[VEHICLE], specs[IO])
+    try:
+        node = Node(board, buses, mode)
+    except Exception:
+        for bus in {id(b): b for b in buses.values()}.values():
+            bus.shutdown()
+        raise
+    node.install_signal_handlers()
+    if isinstance(board, PlantBoard):
+        return run_plant(node, board, scenario, mode, expected, log_dir, ready_file)
+    return run_board(node, board, choice.attr, log_dir)

@@ -1,0 +1,196 @@
+#!/usr/bin/env python3
+"""Benchmark of the whole system on the bus, with the figures the issue asks for.
+
+1. Lock-step, five processes (plant, master, two wheels, HMI) on the loopback fallback,
+   `push`: the real-time factor, next to a **bare ring** measured in the same run — five
+   processes passing the same frames (same IDs and lengths, the same chain: encoder →
+   wheel status, samples → torque command → motor drive → next tick) through the same
+   transport, with no decoding and no work.
+2. Real time, `ride` for --realtime-duration seconds (60 by default): deadline misses,
+   latency p50/p99 (a tick's samples leaving the plant → both drives of that tick back),
+   TORQUE_CMD period jitter p99, vehicle-bus load.
+3. Vehicle-bus load from the DBC's cycle times at 125/250/500/1000 kbit/s.
+
+    .venv/bin/python scripts/bench_bus.py [--duration 5] [--realtime-duration 60]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import can
+
+import can_db
+from can_db.codec import STANDARD_BITRATES, Codec, bus_load_percent
+from firmware.runtime.loopback import LoopbackMulticastBus
+
+ROOT = Path(__file__).resolve().parent.parent
+GROUP = "239.74.67.9"
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def escooter_run(mode: str, scenario: str, duration: float) -> dict:
+    port = free_port()
+    with tempfile.TemporaryDirectory() as logs:
+        cmd = [
+            str(Path(sys.executable).parent / "escooter"), "run", "--mode", mode,
+            "--scenario", scenario, "--duration", str(duration), "--log-dir", logs, "--json",
+            "--vehicle", f"loopback:239.74.67.11,port={port}",
+            "--io", f"loopback:239.74.67.12,port={port + 1}",
+        ]  # fmt: skip
+        out = subprocess.run(cmd, capture_output=True, text=True, check=False, cwd=ROOT)
+    if out.returncode != 0:
+        raise SystemExit(f"bench_bus: escooter run failed:\n{out.stderr}")
+    return json.loads(out.stdout)
+
+
+# --- the bare ring -------------------------------------------------------------------------
+
+
+def _frames() -> dict[str, can.Message]:
+    vehicle, io = Codec(can_db.load_vehicle()), Codec(can_db.load_io())
+    out = {}
+    for codec in (vehicle, io):
+        for name in codec.names:
+            message = codec.message(name)
+            out[name] = can.Message(
+                arbitration_id=message.frame_id, data=bytes(message.length), is_extended_id=False
+            )
+    return out
+
+
+# Who answers what, with what: the same chain of frames as the boards.
+RING = {
+    "wheel_left": {
+        "ENCODER_L": ["WHEEL_STATUS_L", "WHEEL_POS_L"],
+        "TORQUE_CMD": ["MOTOR_DRIVE_L"],
+    },
+    "wheel_right": {
+        "ENCODER_R": ["WHEEL_STATUS_R", "WHEEL_POS_R"],
+        "TORQUE_CMD": ["MOTOR_DRIVE_R"],
+    },
+    "master": {"POT_SAMPLE": ["TORQUE_CMD"]},
+    "hmi": {},
+}
+PLANT_FRAMES = ["PLANT_TICK", "ENCODER_L", "ENCODER_R", "IMU_ACCEL", "IMU_GYRO", "POT_SAMPLE"]
+
+
+def ring_node(role: str, port: int) -> None:
+    frames = _frames()
+    answers = {frames[k].arbitration_id: [frames[n] for n in v] for k, v in RING[role].items()}
+    bus = LoopbackMulticastBus(channel=GROUP, port=port)
+    ready = frames["HEARTBEAT_HMI"]
+    bus.send(ready)
+    stop_id = frames["EMCY_MASTER"].arbitration_id
+    while True:
+        msg = bus.recv(1.0)
+        if msg is None:
+            continue
+        if msg.arbitration_id == stop_id:
+            break
+        for reply in answers.get(msg.arbitration_id, ()):
+            bus.send(reply)
+    bus.shutdown()
+
+
+def bare_ring(ticks: int, period_s: float) -> float:
+    """Real-time factor of the bare ring: ticks × period / wall seconds."""
+    port = free_port()
+    frames = _frames()
+    bus = LoopbackMulticastBus(channel=GROUP, port=port)
+    procs = [
+        subprocess.Popen([sys.executable, __file__, "--ring-node", role, "--port", str(port)])
+        for role in RING
+    ]
+    try:
+        ready_id = frames["HEARTBEAT_HMI"].arbitration_id
+        seen = 0
+        deadline = time.monotonic() + 30.0
+        while seen < len(RING) and time.monotonic() < deadline:
+            msg = bus.recv(0.5)
+            seen += msg is not None and msg.arbitration_id == ready_id
+        drives = {frames["MOTOR_DRIVE_L"].arbitration_id, frames["MOTOR_DRIVE_R"].arbitration_id}
+        start = time.perf_counter()
+        for _ in range(ticks):
+            for name in PLANT_FRAMES:
+                bus.send(frames[name])
+            got: set[int] = set()
+            while got != drives:
+                msg = bus.recv(1.0)
+                if msg is None:
+                    raise SystemExit("bench_bus: the bare ring lost a frame; run it again")
+                if msg.arbitration_id in drives:
+                    got.add(msg.arbitration_id)
+        wall = time.perf_counter() - start
+        bus.send(frames["EMCY_MASTER"])
+    finally:
+        for p in procs:
+            try:
+                p.wait(5)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        bus.shutdown()
+    return ticks * period_s / wall
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--duration", type=float, default=5.0, help="lock-step push [s]")
+    ap.add_argument("--realtime-duration", type=float, default=60.0, help="real-time ride [s]")
+    ap.add_argument("--ring-node", help=argparse.SUPPRESS)
+    ap.add_argument("--port", type=int, help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.ring_node:
+        ring_node(args.ring_node, args.port)
+        return
+
+    print(f"machine: {os.cpu_count()} cores; loopback fallback bus; 200 Hz control", flush=True)
+    lock = escooter_run("lockstep", "push", args.duration)
+    ticks = round((args.duration + 1.0) * 200)  # the run's ticks, with the 1 s calibration
+    ring = bare_ring(ticks, 0.005)
+    print(
+        f"lock-step push {args.duration:g} s, 5 processes: {lock['realtime_factor']:.2f}x "
+        f"real time; bare ring {ring:.2f}x; ratio {lock['realtime_factor'] / ring:.2f}"
+    )
+    print(
+        f"  latency p50 {lock['latency_ms']['p50']:.2f} ms, p99 {lock['latency_ms']['p99']:.2f}"
+        f" ms; resends {lock['resends']}, lost {lock['lost_frames']}, bad {lock['bad_frames']}"
+    )
+
+    if args.realtime_duration > 0:
+        rt = escooter_run("realtime", "ride", args.realtime_duration)
+        lat = rt["latency_ms"]
+        print(
+            f"real-time ride {args.realtime_duration:g} s: deadline misses "
+            f"{rt['deadline_misses']}, drive misses {rt['drive_misses']}, "
+            f"latency p50 {lat['p50']:.2f} ms p99 "
+            f"{lat['p99']:.2f} ms max {lat['max']:.2f} ms, TORQUE_CMD jitter p99 "
+            f"{rt['period_jitter_ms']:.2f} ms, vehicle bus {rt['bus_load_percent']:.1f} % at "
+            f"1 Mbit/s, fell {rt['fell']}"
+        )
+
+    vehicle = can_db.load_vehicle()
+    loads = {b: bus_load_percent(vehicle, b) for b in STANDARD_BITRATES}
+    lowest = min((b for b, load in loads.items() if load < 50.0), default=None)
+    print(
+        "vehicle-bus load from the DBC: "
+        + ", ".join(f"{b // 1000} kbit/s {load:.1f} %" for b, load in loads.items())
+    )
+    print(f"  lowest standard bitrate under 50 %: {lowest // 1000 if lowest else None} kbit/s")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,57 @@
+#!/usr/bin/env bash
+# The four boards and the plant on the scooter's CAN buses, in real time, with the HMI's
+# LCD in this terminal; records vehicle.log and io.log (candump -L) and prints a summary.
+#
+#   scripts/launch_bus.sh [--scenario NAME|FILE] [--duration S] [any `escooter run` option]
+#
+# SCENARIO (default ride) and LOG_DIR (default out/bus) may also come from the environment.
+# Uses vcan0/vcan1 when they exist or can be made (root and the vcan module); otherwise the
+# loopback multicast fallback, which never leaves this host. Ctrl-C stops every node cleanly.
+# Needs scripts/bootstrap.sh to have been run once (it creates .venv).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+escooter=.venv/bin/escooter
+if [ ! -x "$escooter" ]; then
+    echo "launch_bus: $escooter is missing: run scripts/bootstrap.sh first" >&2
+    exit 2
+fi
+
+scenario=${SCENARIO:-ride}
+log_dir=${LOG_DIR:-out/bus}
+args=()
+while [ $# -gt 0 ]; do
+    case "$1" in
+        --scenario) scenario=$2; shift 2 ;;
+        --scenario=*) scenario=${1#*=}; shift ;;
+        --log-dir) log_dir=$2; shift 2 ;;
+        --log-dir=*) log_dir=${1#*=}; shift ;;
+        *) args+=("$1"); shift ;;
+    esac
+done
+
+# vcan0 / vcan1, idempotently; any failure means the fallback, said in one line.
+vcan_up() {
+    local ch
+    for ch in vcan0 vcan1; do
+        if [ ! -e "/sys/class/net/$ch" ]; then
+            ip link add dev "$ch" type vcan 2>/dev/null || return 1
+        fi
+        ip link set up "$ch" 2>/dev/null || return 1
+    done
+}
+buses=()
+if [ -e /sys/class/net/vcan0 ] && [ -e /sys/class/net/vcan1 ] && vcan_up; then
+    buses=(--vehicle socketcan:vcan0 --io socketcan:vcan1)
+elif [ "$(id -u)" = 0 ] && modprobe vcan 2>/dev/null && vcan_up; then
+    buses=(--vehicle socketcan:vcan0 --io socketcan:vcan1)
+else
+    echo "launch_bus: no vcan here (needs root and the vcan kernel module), so the buses run on the loopback multicast fallback (this host only)" >&2
+    buses=(--vehicle loopback:239.74.67.1,port=43110 --io loopback:239.74.67.2,port=43111)
+fi
+
+mkdir -p "$log_dir"
+status=0
+"$escooter" run --mode realtime --scenario "$scenario" --log-dir "$log_dir" --hmi-terminal \
+    "${buses[@]}" "${args[@]}" || status=$?
+echo "logs: $log_dir/vehicle.log $log_dir/io.log (cantools decode can_db/escooter.dbc < $log_dir/vehicle.log; python -m can.player $log_dir/vehicle.log)"
+exit "$status"

@@ -1,0 +1,108 @@
+"""Whole runs of `escooter run` on the loopback fallback: five processes, real frames.
+
+Each test takes its own ports, so runs never hear each other; nothing leaves the host.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import subprocess
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import cantools
+import numpy as np
+import pytest
+
+import can_db
+
+ROOT = Path(__file__).resolve().parent.parent
+pytestmark = pytest.mark.slow
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def run(tmp_path: Path, *args: str, vehicle_opts: str = "", io_opts: str = "") -> dict:
+    port = free_port()
+    cmd = [
+        sys.executable, "-m", "plant.cli", "run", "--log-dir", str(tmp_path), "--json",
+        "--vehicle", f"loopback:239.74.67.21,port={port}{vehicle_opts}",
+        "--io", f"loopback:239.74.67.22,port={port + 1}{io_opts}", *args,
+    ]  # fmt: skip
+    result = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=180)
+    assert result.returncode == 0, result.stderr
+    return json.loads(result.stdout)
+
+
+def read_log(path: Path) -> list[tuple[float, int, bytes]]:
+    """candump -L lines: (timestamp) channel ID#DATA."""
+    frames = []
+    for line in path.read_text().splitlines():
+        stamp, _channel, frame = line.split()
+        can_id, data = frame.split("#")
+        frames.append((float(stamp.strip("()")), int(can_id, 16), bytes.fromhex(data)))
+    return frames
+
+
+def test_real_time_periods_match_the_dbc_cycle_times(tmp_path):
+    """Tolerance: the median period within 3 % of GenMsgCycleTime. (Five processes on two
+    cores jitter single periods by a few ms, and the start and the clean stop add a gap or
+    an extra frame; the median says whether the sender keeps its cycle.)"""
+    m = run(tmp_path, "--mode", "realtime", "--scenario", "balance", "--duration", "3")
+    assert not m["fell"] and m["deadline_misses"] == 0
+    db = cantools.database.load_file(str(can_db.VEHICLE_DBC), strict=True)
+    stamps: dict[str, list[float]] = defaultdict(list)
+    for t, can_id, data in read_log(tmp_path / "vehicle.log"):
+        message = db.get_message_by_frame_id(can_id)
+        message.decode(data)  # every frame seen decodes with the DBC
+        stamps[message.name].append(t)
+    checked = 0
+    for message in db.messages:
+        if message.cycle_time is None or len(stamps[message.name]) < 10:
+            continue
+        period = np.median(np.diff(stamps[message.name]))
+        assert period == pytest.approx(message.cycle_time / 1000.0, rel=0.03), message.name
+        checked += 1
+    assert checked >= 8  # TORQUE_CMD, WHEEL_STATUS/POS ×2, MASTER_*, HMI_STATUS, heartbeats
+    assert m["period_jitter_ms"] is not None and m["bus_load_percent"] < 25.0
+
+
+def test_a_lost_frame_does_not_hang_lock_step(tmp_path):
+    """The fallback loses frames (injected here: every 97th/101st received); the plant
+    re-sends the tick after its timeout, the boards answer from their caches."""
+    m = run(
+        tmp_path,
+        "--mode", "lockstep", "--scenario", "push", "--duration", "1",
+        vehicle_opts=",drop_every=101", io_opts=",drop_every=97",
+    )  # fmt: skip
+    assert m["plant_finished"] and m["rows"] == 200 and not m["fell"]
+    assert m["resends"] > 0
+    assert m["lost_frames"] > 0  # counted by the rolling counters
+    assert m["bad_frames"] == 0
+
+
+def _tx_packets() -> dict[str, int]:
+    counters = {}
+    for line in Path("/proc/net/dev").read_text().splitlines()[2:]:
+        name, fields = line.split(":", 1)
+        counters[name.strip()] = int(fields.split()[9])  # transmit packets
+    return counters
+
+
+def test_a_ride_on_the_fallback_stays_on_loopback(tmp_path):
+    before = _tx_packets()
+    m = run(tmp_path, "--mode", "lockstep", "--scenario", "ride", "--duration", "1")
+    after = _tx_packets()
+    frames = sum(m["frames"].values())
+    assert frames > 3000
+    assert after["lo"] - before["lo"] >= frames
+    for name in after:
+        if name != "lo":
+            # Other programs on the machine may send a little; the run's frames must not.
+            assert after[name] - before.get(name, 0) < 0.05 * frames, name

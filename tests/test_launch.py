@@ -1,0 +1,262 @@
+"""`escooter node` and `escooter run`: the boards and the plant as processes on the loopback
+fallback bus. Every test uses its own random free ports (never the default ones), so
+parallel runs cannot hear each other, and nothing leaves this host."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cantools
+import pytest
+
+from plant.bench import run_lockstep
+from plant.scenario import load, with_overrides
+
+ROOT = Path(__file__).resolve().parents[1]
+DURATION_S = 1.0
+PLANT_COLUMNS = ("x", "v", "theta", "theta_dot", "delta", "delta_dot", "C_L", "C_R")
+BOARD_ARGS = {
+    "master": ["master"],
+    "wheel_left": ["wheel", "--side", "left"],
+    "wheel_right": ["wheel", "--side", "right"],
+    "hmi": ["hmi"],
+}
+
+
+def free_udp_ports() -> tuple[int, int]:
+    """Two free UDP ports (the vehicle and the io bus of one test)."""
+    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(2)]
+    try:
+        for s in socks:
+            s.bind(("127.0.0.1", 0))
+        return socks[0].getsockname()[1], socks[1].getsockname()[1]
+    finally:
+        for s in socks:
+            s.close()
+
+
+@pytest.fixture
+def specs() -> tuple[str, str]:
+    vehicle_port, io_port = free_udp_ports()
+    return (
+        f"loopback:239.74.67.1,port={vehicle_port}",
+        f"loopback:239.74.67.2,port={io_port}",
+    )
+
+
+def node_cmd(kind: list[str], vehicle: str, io: str, log_dir: Path) -> list[str]:
+    return [
+        sys.executable, "-m", "plant.cli", "node", *kind,
+        "--vehicle", vehicle, "--io", io, "--mode", "lockstep", "--scenario", "push",
+        "--duration", str(DURATION_S), "--log-dir", str(log_dir),
+    ]  # fmt: skip
+
+
+def read_csv(path: Path) -> tuple[list[str], list[list[str]]]:
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    return [h.split("[")[0] for h in rows[0]], rows[1:]
+
+
+def assert_gone(pids: list[int]) -> None:
+    for pid in pids:
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory: pytest.TempPathFactory) -> tuple[list[str], list[list[str]]]:
+    scenario = with_overrides(load("push"), duration_s=DURATION_S)
+    traj, _, _ = run_lockstep(scenario)
+    path = tmp_path_factory.mktemp("ref") / "trajectory.csv"
+    traj.write_csv(path)
+    return read_csv(path)
+
+
+def test_five_processes_in_lockstep(tmp_path: Path, specs: tuple[str, str], reference) -> None:
+    vehicle, io = specs
+    ready = tmp_path / "ready"
+    procs: dict[str, subprocess.Popen[bytes]] = {}
+    try:
+        procs["plant"] = subprocess.Popen(
+            [*node_cmd(["plant"], vehicle, io, tmp_path), "--ready-file", str(ready)],
+            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        )  # fmt: skip
+        end = time.monotonic() + 60
+        while not ready.exists():
+            assert procs["plant"].poll() is None, procs["plant"].communicate()
+            assert time.monotonic() < end, "the plant never got ready"
+            time.sleep(0.05)
+        for name, kind in BOARD_ARGS.items():
+            procs[name] = subprocess.Popen(
+                node_cmd(kind, vehicle, io, tmp_path),
+                cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+            )  # fmt: skip
+        out, err = procs["plant"].communicate(timeout=90)
+        assert procs["plant"].returncode == 0, err.decode()
+        for name in BOARD_ARGS:
+            assert procs[name].poll() is None, f"{name} died: {procs[name].communicate()}"
+            procs[name].send_signal(signal.SIGTERM)
+        outputs = {}
+        for name in BOARD_ARGS:
+            outputs[name], err = procs[name].communicate(timeout=10)
+            assert procs[name].returncode == 0, f"{name}: {err.decode()}"
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    assert_gone([p.pid for p in procs.values()])
+
+    report = json.loads((tmp_path / "plant.json").read_text())
+    assert report["finished"] and report["metrics"]["rows"] > 0
+    assert report["latency_ms"]["p50"] is not None and report["realtime_factor"] > 0
+    for name in BOARD_ARGS:
+        assert "frames_tx" in json.loads((tmp_path / f"{name}.json").read_text())["stats"]
+    assert "MASTER:up" in outputs["hmi"].decode()  # the LCD, as plain lines (no tty)
+
+    header, rows = read_csv(tmp_path / "trajectory.csv")
+    ref_header, ref_rows = reference
+    assert header == ref_header and len(rows) == len(ref_rows)
+    # The first rows, before any tick needed a resend, match float for float.
+    cols = [header.index(c) for c in PLANT_COLUMNS]
+    assert [rows[0][i] for i in cols] == [ref_rows[0][i] for i in cols]
+
+
+def test_plant_columns_match_in_process_run(tmp_path: Path, specs, reference) -> None:
+    vehicle, io = specs
+    result = subprocess.run(
+        [sys.executable, "-m", "plant.cli", "run", "--vehicle", vehicle, "--io", io,
+         "--duration", str(DURATION_S), "--log-dir", str(tmp_path), "--json"],
+        cwd=ROOT, capture_output=True, timeout=120,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr.decode()
+    header, rows = read_csv(tmp_path / "trajectory.csv")
+    ref_header, ref_rows = reference
+    cols = [header.index(c) for c in PLANT_COLUMNS]
+    assert [[r[i] for i in cols] for r in rows] == [[r[i] for i in cols] for r in ref_rows]
+
+
+def test_unopenable_bus_is_one_line(tmp_path: Path, specs: tuple[str, str]) -> None:
+    _, io = specs
+    result = subprocess.run(
+        node_cmd(["master"], "socketcan:vcan0", io, tmp_path),
+        cwd=ROOT, capture_output=True, timeout=60,
+    )  # fmt: skip
+    assert result.returncode == 1
+    lines = result.stderr.decode().strip().splitlines()
+    assert len(lines) == 1, lines
+    assert lines[0].startswith("escooter node master: ") and "socketcan:vcan0" in lines[0]
+
+
+def test_node_help_names_buses_and_sniffing() -> None:
+    result = subprocess.run(
+        [sys.executable, "-m", "plant.cli", "node", "--help"],
+        cwd=ROOT, capture_output=True, timeout=60, text=True,
+    )  # fmt: skip
+    assert result.returncode == 0
+    text = " ".join(result.stdout.split())
+    assert "candump -L vcan0" in text and "-i loopback" in text and "io bus" in text
+
+
+def test_escooter_run_records_both_buses(tmp_path: Path, specs: tuple[str, str]) -> None:
+    vehicle, io = specs
+    result = subprocess.run(
+        [sys.executable, "-m", "plant.cli", "run", "--vehicle", vehicle, "--io", io,
+         "--duration", str(DURATION_S), "--log-dir", str(tmp_path), "--json"],
+        cwd=ROOT, capture_output=True, timeout=120,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr.decode()
+    metrics = json.loads(result.stdout)
+    for name in ("TORQUE_CMD", "WHEEL_STATUS_L", "WHEEL_STATUS_R", "PLANT_TICK"):
+        assert metrics["frames"].get(name, 0) > 0, name
+    assert metrics["period_jitter_ms"] is None  # lock-step
+    assert 0 < metrics["bus_load_percent"] < 100
+    assert metrics["latency_ms"]["p99"] is not None and metrics["rows"] > 0
+    assert set(metrics["nodes"]) == {"plant", "master", "wheel_left", "wheel_right", "hmi"}
+    assert all(n["exit_code"] == 0 for n in metrics["nodes"].values())
+    assert_gone([n["pid"] for n in metrics["nodes"].values()])
+
+    db = cantools.database.load_file(str(ROOT / "can_db" / "escooter.dbc"))
+    lines = (tmp_path / "vehicle.log").read_text().splitlines()
+    assert len(lines) == sum(
+        n for name, n in metrics["frames"].items() if name in {m.name for m in db.messages}
+    )
+    for line in lines:
+        stamp, channel, frame = line.split()
+        assert stamp.startswith("(") and channel == "vcan0"
+        ident, data = frame.split("#")
+        db.decode_message(int(ident, 16), bytes.fromhex(data))
+    io_line = (tmp_path / "io.log").read_text().splitlines()[0]
+    assert io_line.split()[1] == "vcan1"
+
+
+def children_of(pid: int) -> list[int]:
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                stat = (entry / "stat").read_text()
+            except OSError:
+                continue
+            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+                found.append(int(entry.name))
+    return found
+
+
+def start_run(tmp_path: Path, specs: tuple[str, str]) -> tuple[subprocess.Popen[bytes], list[int]]:
+    """`escooter run` of a long scenario, once all five nodes are up."""
+    vehicle, io = specs
+    run = subprocess.Popen(
+        [sys.executable, "-m", "plant.cli", "run", "--vehicle", vehicle, "--io", io,
+         "--duration", "30", "--log-dir", str(tmp_path)],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+    )  # fmt: skip
+    end = time.monotonic() + 60
+    while len(kids := children_of(run.pid)) < 5:
+        assert run.poll() is None, run.communicate()
+        assert time.monotonic() < end, "the nodes did not start"
+        time.sleep(0.1)
+    time.sleep(1.0)
+    return run, kids
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs /proc")
+def test_run_stops_everything_when_a_node_dies(tmp_path: Path, specs) -> None:
+    run, kids = start_run(tmp_path, specs)
+    victim = kids[1]  # the first board started after the plant: the master
+    os.kill(victim, signal.SIGKILL)
+    _, err = run.communicate(timeout=30)
+    assert run.returncode == 1
+    assert "node master" in err.decode() and "exited early" in err.decode()
+    assert_gone(kids)
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs /proc")
+def test_run_ctrl_c_stops_everything(tmp_path: Path, specs) -> None:
+    run, kids = start_run(tmp_path, specs)
+    run.send_signal(signal.SIGINT)
+    _, err = run.communicate(timeout=30)
+    assert run.returncode == 130, err.decode()
+    assert_gone(kids)
+    report = json.loads((tmp_path / "plant.json").read_text())
+    assert report["finished"] is False  # stopped, but it wrote what it had
+
+
+def test_run_rejects_unknown_nodes(tmp_path: Path, specs) -> None:
+    vehicle, io = specs
+    result = subprocess.run(
+        [sys.executable, "-m", "plant.cli", "run", "--vehicle", vehicle, "--io", io,
+         "--log-dir", str(tmp_path), "--nodes", "master,bogus"],
+        cwd=ROOT, capture_output=True, timeout=60,
+    )  # fmt: skip
+    assert result.returncode == 1
+    assert "bogus" in result.stderr.decode()
