@@ -21,7 +21,6 @@ from __future__ import annotations
 from collections.abc import Mapping
 
 from firmware.boards.base import IO, Board, Frame, Mode, NmtState, Received
-from plant.dynamics import DELTA, DELTA_DOT, THETA, THETA_DOT, X_DOT, X
 from plant.hardware import Plant, PlantSamples
 from plant.scenario import Scenario
 from plant.trajectory import Trajectory
@@ -171,30 +170,20 @@ class PlantBoard(Board):
 
     def _record(self, t: float, y, push_force: float) -> None:
         m = self._master.get
-        plant, sc = self.plant, self.scenario
+        plant = self.plant
         ghat, tauhat = m("MASTER_ADAPT.GHAT", 0.0), m("MASTER_ADAPT.TAUHAT", 0.0)
         self.trajectory.append(
-            t=t,
-            x=y[X],
-            v=y[X_DOT],
-            theta=y[THETA],
-            theta_dot=y[THETA_DOT],
-            delta=y[DELTA],
-            delta_dot=y[DELTA_DOT],
+            **plant.truth(t, y, push_force),
             theta_est=m("MASTER_STATUS.PITCH", 0.0),
             theta_dot_est=m("MASTER_STATUS.PITCH_RATE", 0.0),
             delta_est=m("MASTER_STATUS.YAW", 0.0),
             delta_dot_est=m("MASTER_ADAPT.YAW_RATE", 0.0),
             delta_ref=0.0,
             delta_dot_ref=m("MASTER_ADAPT.YAW_RATE_REF", 0.0),
-            speed_ref=sc.speed.at(t),
-            yaw_rate_ref=sc.steer.at(t),
             C_theta=m("TORQUE_CMD.TORQUE_L", 0.0) + m("TORQUE_CMD.TORQUE_R", 0.0),
             C_delta=m("TORQUE_CMD.TORQUE_L", 0.0) - m("TORQUE_CMD.TORQUE_R", 0.0),
             C_L_cmd=m("TORQUE_CMD.TORQUE_L", 0.0),
             C_R_cmd=m("TORQUE_CMD.TORQUE_R", 0.0),
-            C_L=plant.inputs.torque_left_nm,
-            C_R=plant.inputs.torque_right_nm,
             saturated=float(
                 max(abs(m("TORQUE_CMD.TORQUE_L", 0.0)), abs(m("TORQUE_CMD.TORQUE_R", 0.0)))
                 >= self.trajectory.torque_limit_nm - SATURATION_TOLERANCE_NM
@@ -202,7 +191,4 @@ class PlantBoard(Board):
             ghat=ghat,
             tauhat=tauhat,
             hhat=ghat * tauhat,
-            lean=plant.rider.lean_rad,
-            handlebar=plant.rider.handlebar_rad,
-            push_force=push_force,
         )

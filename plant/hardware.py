@@ -16,7 +16,7 @@ import numpy as np
 
 from firmware.board_config import BoardConfig
 from firmware.samples import ImuSample
-from plant.dynamics import DELTA_DOT, THETA, THETA_DOT, X_DOT, Inputs, X, make_model
+from plant.dynamics import DELTA, DELTA_DOT, THETA, THETA_DOT, X_DOT, Inputs, X, make_model
 from plant.integrator import rk4_step, solve_ivp_step
 from plant.motor import WheelMotor
 from plant.params import PlantParams
@@ -112,6 +112,27 @@ class Plant:
         half = 0.5 * v.track_m * self.state[DELTA_DOT]
         xd, thd = self.state[X_DOT], self.state[THETA_DOT]
         return (xd + half) / v.wheel_radius_m - thd, (xd - half) / v.wheel_radius_m - thd
+
+    def truth(self, t: float, state: np.ndarray, push_force: float) -> dict[str, float]:
+        """The trajectory's plant-side columns for the period that began at `t` in `state`
+        (the motors' torque and the rider's lean as they were over that period)."""
+        sc = self.scenario
+        return {
+            "t": t,
+            "x": state[X],
+            "v": state[X_DOT],
+            "theta": state[THETA],
+            "theta_dot": state[THETA_DOT],
+            "delta": state[DELTA],
+            "delta_dot": state[DELTA_DOT],
+            "speed_ref": sc.speed.at(t),
+            "yaw_rate_ref": sc.steer.at(t),
+            "C_L": self.inputs.torque_left_nm,
+            "C_R": self.inputs.torque_right_nm,
+            "lean": self.rider.lean_rad,
+            "handlebar": self.rider.handlebar_rad,
+            "push_force": push_force,
+        }
 
     def sample(self) -> PlantSamples:
         if self.held:

@@ -17,7 +17,6 @@ from firmware.board_config import BoardConfig
 from firmware.master import MasterConfig, MasterController, MasterOutput
 from firmware.samples import STANDSTILL
 from firmware.wheel_driver import WheelDriver, WheelDriverConfig
-from plant.dynamics import DELTA, DELTA_DOT, THETA, THETA_DOT, X_DOT, X
 from plant.hardware import Plant
 from plant.params import PlantParams
 from plant.scenario import Scenario
@@ -83,34 +82,21 @@ class ClosedLoop:
         if t < 0.0:
             return  # held at power-up: not part of the scenario
         self.trajectory.append(
-            t=t,
-            x=y[X],
-            v=y[X_DOT],
-            theta=y[THETA],
-            theta_dot=y[THETA_DOT],
-            delta=y[DELTA],
-            delta_dot=y[DELTA_DOT],
+            **plant.truth(t, y, push_force),
             theta_est=out.theta,
             theta_dot_est=out.theta_dot,
             delta_est=out.delta,
             delta_dot_est=out.delta_dot,
             delta_ref=out.delta_ref,
             delta_dot_ref=out.delta_dot_ref,
-            speed_ref=scenario.speed.at(t),
-            yaw_rate_ref=scenario.steer.at(t),
             C_theta=out.C_theta,
             C_delta=out.C_delta,
             C_L_cmd=out.torque_left_nm,
             C_R_cmd=out.torque_right_nm,
-            C_L=plant.inputs.torque_left_nm,
-            C_R=plant.inputs.torque_right_nm,
             saturated=float(out.saturated),
             ghat=out.ghat,
             tauhat=out.tauhat,
             hhat=out.ghat * out.tauhat,
-            lean=plant.rider.lean_rad,
-            handlebar=plant.rider.handlebar_rad,
-            push_force=push_force,
         )
 
 

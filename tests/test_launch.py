@@ -126,20 +126,30 @@ def test_five_processes_in_lockstep(tmp_path: Path, specs: tuple[str, str], refe
     header, rows = read_csv(tmp_path / "trajectory.csv")
     ref_header, ref_rows = reference
     assert header == ref_header and len(rows) == len(ref_rows)
-    # The first rows, before any tick needed a resend, match float for float.
+    # Float for float: the boards answer in an order the two sockets cannot change.
     cols = [header.index(c) for c in PLANT_COLUMNS]
-    assert [rows[0][i] for i in cols] == [ref_rows[0][i] for i in cols]
+    assert [[r[i] for i in cols] for r in rows] == [[r[i] for i in cols] for r in ref_rows]
 
 
-def test_plant_columns_match_in_process_run(tmp_path: Path, specs, reference) -> None:
-    vehicle, io = specs
+@pytest.fixture(scope="module")
+def escooter_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+    """One `escooter run` in lock-step, shared by the tests that read its outputs."""
+    log_dir = tmp_path_factory.mktemp("run")
+    vehicle_port, io_port = free_udp_ports()
     result = subprocess.run(
-        [sys.executable, "-m", "plant.cli", "run", "--vehicle", vehicle, "--io", io,
-         "--duration", str(DURATION_S), "--log-dir", str(tmp_path), "--json"],
+        [sys.executable, "-m", "plant.cli", "run",
+         "--vehicle", f"loopback:239.74.67.1,port={vehicle_port}",
+         "--io", f"loopback:239.74.67.2,port={io_port}",
+         "--duration", str(DURATION_S), "--log-dir", str(log_dir), "--json"],
         cwd=ROOT, capture_output=True, timeout=120,
     )  # fmt: skip
     assert result.returncode == 0, result.stderr.decode()
-    header, rows = read_csv(tmp_path / "trajectory.csv")
+    return log_dir, json.loads(result.stdout)
+
+
+def test_plant_columns_match_in_process_run(escooter_run, reference) -> None:
+    log_dir, _ = escooter_run
+    header, rows = read_csv(log_dir / "trajectory.csv")
     ref_header, ref_rows = reference
     cols = [header.index(c) for c in PLANT_COLUMNS]
     assert [[r[i] for i in cols] for r in rows] == [[r[i] for i in cols] for r in ref_rows]
@@ -167,15 +177,8 @@ def test_node_help_names_buses_and_sniffing() -> None:
     assert "candump -L vcan0" in text and "-i loopback" in text and "io bus" in text
 
 
-def test_escooter_run_records_both_buses(tmp_path: Path, specs: tuple[str, str]) -> None:
-    vehicle, io = specs
-    result = subprocess.run(
-        [sys.executable, "-m", "plant.cli", "run", "--vehicle", vehicle, "--io", io,
-         "--duration", str(DURATION_S), "--log-dir", str(tmp_path), "--json"],
-        cwd=ROOT, capture_output=True, timeout=120,
-    )  # fmt: skip
-    assert result.returncode == 0, result.stderr.decode()
-    metrics = json.loads(result.stdout)
+def test_escooter_run_records_both_buses(escooter_run) -> None:
+    tmp_path, metrics = escooter_run
     for name in ("TORQUE_CMD", "WHEEL_STATUS_L", "WHEEL_STATUS_R", "PLANT_TICK"):
         assert metrics["frames"].get(name, 0) > 0, name
     assert metrics["period_jitter_ms"] is None  # lock-step
