@@ -317,6 +317,19 @@ def run_board(node: Node, board: Board, name: str, log_dir: Path | None) -> int:
     return EXIT_OK
 
 
+# Real time on a shared machine: the control chain (plant → master → wheels → plant) goes
+# before the display. Raising priority needs root; without it the nodes run as they are.
+REALTIME_NICENESS = {"plant": -10, "master": -10, "wheel_left": -10, "wheel_right": -10, "hmi": 5}
+
+
+def _prioritise(name: str) -> None:
+    increment = REALTIME_NICENESS.get(name, 0)
+    try:
+        os.nice(increment)
+    except OSError as exc:
+        log.info("%s: runs at normal priority (%s)", name, exc.strerror)
+
+
 def run_node(
     kind: str,
     side: str | None,
@@ -348,6 +361,8 @@ def run_node(
             bus.shutdown()
         raise
     node.install_signal_handlers()
+    if mode is Mode.REALTIME:
+        _prioritise(choice.attr)
     if isinstance(board, PlantBoard):
         return run_plant(node, board, scenario, mode, expected, log_dir, ready_file)
     return run_board(node, board, choice.attr, log_dir)
