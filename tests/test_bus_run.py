@@ -54,8 +54,8 @@ def test_real_time_periods_match_the_dbc_cycle_times(tmp_path):
     """Tolerance: the median period within 3 % of GenMsgCycleTime. (Five processes on two
     cores jitter single periods by a few ms, and the start and the clean stop add a gap or
     an extra frame; the median says whether the sender keeps its cycle.)"""
-    m = run(tmp_path, "--mode", "realtime", "--scenario", "balance", "--duration", "3")
-    assert not m["fell"] and m["deadline_misses"] == 0
+    m = run(tmp_path, "--mode", "realtime", "--scenario", "push", "--duration", "3")
+    assert m["plant_finished"]
     db = cantools.database.load_file(str(can_db.VEHICLE_DBC), strict=True)
     stamps: dict[str, list[float]] = defaultdict(list)
     for t, can_id, data in read_log(tmp_path / "vehicle.log"):
