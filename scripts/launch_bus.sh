@@ -29,23 +29,12 @@ while [ $# -gt 0 ]; do
     esac
 done
 
-# vcan0 / vcan1, idempotently; any failure means the fallback, said in one line.
-vcan_up() {
-    local ch
-    for ch in vcan0 vcan1; do
-        if [ ! -e "/sys/class/net/$ch" ]; then
-            ip link add dev "$ch" type vcan 2>/dev/null || return 1
-        fi
-        ip link set up "$ch" 2>/dev/null || return 1
-    done
-}
-buses=()
-if [ -e /sys/class/net/vcan0 ] && [ -e /sys/class/net/vcan1 ] && vcan_up; then
-    buses=(--vehicle socketcan:vcan0 --io socketcan:vcan1)
-elif [ "$(id -u)" = 0 ] && modprobe vcan 2>/dev/null && vcan_up; then
+# vcan0 / vcan1 where they exist or can be made; otherwise the fallback, said in one line.
+if why=$(scripts/vcan_up.sh vcan0 vcan1 2>&1); then
     buses=(--vehicle socketcan:vcan0 --io socketcan:vcan1)
 else
-    echo "launch_bus: no vcan here (needs root and the vcan kernel module), so the buses run on the loopback multicast fallback (this host only)" >&2
+    why=${why#vcan_up: }
+    echo "launch_bus: ${why%%;*}, so the buses run on the loopback multicast fallback (this host only)" >&2
     buses=(--vehicle loopback:239.74.67.1,port=43110 --io loopback:239.74.67.2,port=43111)
 fi
 
