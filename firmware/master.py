@@ -42,6 +42,8 @@ CONTROLLER_KINDS = ("paper", "robust")
 class MasterState(IntEnum):
     """The master's states, numbered as MASTER_STATUS.STATE in the DBC."""
 
+    INIT = 0  # powered, no sensor sample yet (the board reports it; the controller starts
+    # calibrating with its first sample)
     CALIBRATING = 1  # scooter held still: averaging the gyro's bias and the tilt
     BALANCING = 2
     FAULT = 3

@@ -183,3 +183,12 @@ def test_wheel_keeps_a_command_that_overtakes_its_encoder_sample():
     out = w.on_frame(encoder(1), 0.005)
     assert names(out) == ["WHEEL_STATUS_L", "WHEEL_POS_L", "MOTOR_DRIVE_L"]
     assert out[-1].signals == {"DRIVE_TORQUE": 4.0, "TICK_LOW": 1}
+
+
+def test_master_reports_init_until_its_first_sample():
+    m = master()
+    status = m.on_task("MASTER_STATUS", 0.02)
+    assert names(status) == ["MASTER_STATUS"]
+    assert status[0].signals["STATE"] == int(MasterState.INIT)
+    feed_tick(m, 0)
+    assert m.on_task("MASTER_STATUS", 0.04)[0].signals["STATE"] == int(MasterState.CALIBRATING)

@@ -106,3 +106,61 @@ def test_a_ride_on_the_fallback_stays_on_loopback(tmp_path):
         if name != "lo":
             # Other programs on the machine may send a little; the run's frames must not.
             assert after[name] - before.get(name, 0) < 0.05 * frames, name
+
+
+@pytest.mark.parametrize(
+    ("node", "command", "stop_frame"),
+    [
+        (["master"], "TORQUE_CMD", {"TORQUE_L": 0.0, "TORQUE_R": 0.0, "MODE": 0}),
+        (["wheel", "--side", "left"], "MOTOR_DRIVE_L", {"DRIVE_TORQUE": 0.0}),
+    ],
+)
+def test_sigint_commands_zero_torque_and_says_stopped(node, command, stop_frame):
+    import signal
+    import time
+
+    from can_db.codec import Codec
+    from firmware.runtime.loopback import LoopbackMulticastBus
+
+    port = free_port()
+    groups = {"vehicle": ("239.74.67.23", port), "io": ("239.74.67.24", port + 1)}
+    sniffers = {role: LoopbackMulticastBus(channel=g, port=p) for role, (g, p) in groups.items()}
+    codecs = {"vehicle": Codec(can_db.load_vehicle()), "io": Codec(can_db.load_io())}
+    cmd = [
+        sys.executable, "-m", "plant.cli", "node", *node, "--mode", "realtime",
+        "--vehicle", f"loopback:{groups['vehicle'][0]},port={port}",
+        "--io", f"loopback:{groups['io'][0]},port={port + 1}",
+    ]  # fmt: skip
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    seen: list[tuple[str, dict]] = []
+
+    def drain(until: float) -> None:
+        while time.monotonic() < until:
+            for role, bus in sniffers.items():
+                msg = bus.recv(0.01)
+                decoded = msg is not None and codecs[role].decode(msg)
+                if decoded:
+                    seen.append(decoded)
+
+    try:
+        heartbeat = can_db.heartbeat_name("MASTER" if node[0] == "master" else "WHEEL_L")
+        end = time.monotonic() + 60.0
+        while not any(n == heartbeat for n, _ in seen) and time.monotonic() < end:
+            drain(time.monotonic() + 0.1)
+        assert any(n == heartbeat for n, _ in seen), "the node never booted"
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=30)
+        drain(time.monotonic() + 0.3)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        for bus in sniffers.values():
+            bus.shutdown()
+    assert proc.returncode == 0, proc.stderr.read().decode()
+    names = [n for n, _ in seen]
+    last_heartbeat = max(i for i, n in enumerate(names) if n == heartbeat)
+    assert seen[last_heartbeat][1]["NMT_STATE"] == 4  # STOPPED is its last word
+    # Nothing else drives a motor here (no plant): this zero torque is the stop's.
+    assert any(n == command and all(s[k] == v for k, v in stop_frame.items()) for n, s in seen), (
+        names
+    )

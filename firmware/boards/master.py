@@ -177,29 +177,13 @@ class MasterBoard(Board):
 
     def on_task(self, task: str, now: float) -> list[Frame]:
         out = self.output
-        if out is None:
-            return []
+        if out is None:  # no sample yet: say so, with the faults a lost wheel already set
+            state = MasterState.FAULT if self.faults else MasterState.INIT
+            return [self._status_frame(state, 0.0, 0.0, 0.0, saturated=False)]
         state = MasterState.FAULT if self.faults else out.state
         yaw = math.remainder(out.delta, 2.0 * math.pi)
         return [
-            Frame(
-                VEHICLE,
-                "MASTER_STATUS",
-                {
-                    "PITCH": out.theta,
-                    "PITCH_RATE": out.theta_dot,
-                    "YAW": yaw,
-                    "STATE": int(state),
-                    "FAULT_TILT_CUTOFF": int("TILT_CUTOFF" in self.faults),
-                    "FAULT_IMU_TIMEOUT": 0,
-                    "FAULT_WHEEL_L": int("WHEEL_L" in self.faults),
-                    "FAULT_WHEEL_R": int("WHEEL_R" in self.faults),
-                    "FAULT_HMI_LOST": 0,
-                    "FAULT_BAD_FRAME": 0,
-                    "FAULT_BUS_ERROR": 0,
-                    "TORQUE_SATURATED": int(out.saturated),
-                },
-            ),
+            self._status_frame(state, out.theta, out.theta_dot, yaw, out.saturated),
             Frame(
                 VEHICLE,
                 "MASTER_ADAPT",
@@ -211,6 +195,28 @@ class MasterBoard(Board):
                 },
             ),
         ]
+
+    def _status_frame(
+        self, state: MasterState, pitch: float, pitch_rate: float, yaw: float, saturated: bool
+    ) -> Frame:
+        return Frame(
+            VEHICLE,
+            "MASTER_STATUS",
+            {
+                "PITCH": pitch,
+                "PITCH_RATE": pitch_rate,
+                "YAW": yaw,
+                "STATE": int(state),
+                "FAULT_TILT_CUTOFF": int("TILT_CUTOFF" in self.faults),
+                "FAULT_IMU_TIMEOUT": 0,
+                "FAULT_WHEEL_L": int("WHEEL_L" in self.faults),
+                "FAULT_WHEEL_R": int("WHEEL_R" in self.faults),
+                "FAULT_HMI_LOST": 0,
+                "FAULT_BAD_FRAME": 0,
+                "FAULT_BUS_ERROR": 0,
+                "TORQUE_SATURATED": int(saturated),
+            },
+        )
 
     def on_node_lost(self, node: str, now: float) -> list[Frame]:
         """A wheel driver silent for 300 ms: the scooter cannot balance on one motor."""
