@@ -52,8 +52,14 @@ log = logging.getLogger(__name__)
 KINDS = ("master", "wheel", "hmi", "plant")
 SIDES = ("left", "right")
 BOARD_NODES = ("MASTER", "WHEEL_L", "WHEEL_R", "HMI")  # the DBC names; the plant's --expect
-RESEND_TIMEOUT_S = 0.015  # lock-step: wall time without a new tick before it is sent again
-BOOT_TIMEOUT_S = 30.0  # lock-step: how long the plant waits for the boards' boot-up
+# Lock-step: wall time without a new tick before it is sent again. At least this, and at
+# least RESEND_LATENCY_FACTOR times the typical tick latency so far: a slow machine (the
+# QEMU guest ticks in ~60 ms) would otherwise re-send every tick, a fast one waits 15 ms.
+RESEND_TIMEOUT_S = 0.015
+RESEND_LATENCY_FACTOR = 8.0
+# How long the plant waits for the boards' boot-up heartbeats: imports alone take ~45 s in
+# the QEMU guest of scripts/vcan_vm.sh.
+BOOT_TIMEOUT_S = 120.0
 LOOP_WAIT_S = 0.005  # the plant's poll slice in lock-step
 HMI_POLL_S = 0.05
 EXIT_OK = 0
@@ -206,15 +212,21 @@ def _run_plant_lockstep(node: Node, board: PlantBoard, stats: PlantRunStats) -> 
     start = published = last_sent = time.monotonic()
     tick = board.tick
     first_tick = tick
+    typical = 0.0  # an average of the recent tick latencies [s]
     while not board.finished and not node.stop_requested:
         node.poll(LOOP_WAIT_S)
         now = time.monotonic()
         if board.tick != tick:
             # From the first publication of the tick, resends included: what a tick cost.
-            stats.tick_latency_s.append(now - published)
+            latency = now - published
+            stats.tick_latency_s.append(latency)
+            typical += 0.05 * (latency - typical)
             tick, published = board.tick, now
             last_sent = now
-        elif now - last_sent >= RESEND_TIMEOUT_S and not board.finished:
+        elif (
+            now - last_sent >= max(RESEND_TIMEOUT_S, RESEND_LATENCY_FACTOR * typical)
+            and not board.finished
+        ):
             node.send(board.resend())
             stats.resends += 1
             last_sent = now

@@ -104,6 +104,7 @@ qemu-system-x86_64 -accel tcg -cpu max -m 1024 -smp 2 -nographic -no-reboot \
     < /dev/null > "$console" 2>&1 &
 qpid=$!
 trap 'kill $qpid 2>/dev/null' EXIT
+trap 'exit 130' INT TERM
 seen=0
 t_boot=""; t_vcan=""; t_run0=""; t_run1=""
 deadline=$(( $(date +%s) + ${timeout_s%.*} ))
@@ -113,6 +114,7 @@ while :; do
     if [ "$n" -gt "$seen" ]; then
         while IFS= read -r line; do
             line=${line%$'\r'}
+            case $line in *VMSTAGE*) line=VMSTAGE${line#*VMSTAGE} ;; *VMFAIL*) line=VMFAIL${line#*VMFAIL} ;; esac
             case $line in
                 VMSTAGE\ kernel-up*) t_boot=$(el); say "kernel up (guest uptime ${line##* } s)" ;;
                 VMSTAGE\ hostroot-mounted*) say "host root mounted over 9p" ;;

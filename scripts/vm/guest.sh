@@ -23,6 +23,7 @@ sleep 0.5
   done ) & ticker=$!
 echo "VMSTAGE run-start $(up)"
 t0=$(up)
+date +%s.%N > "$out/run_start.epoch"
 .venv/bin/escooter run --mode lockstep --scenario "$VM_SCENARIO" --duration "$VM_DURATION" \
     --vehicle socketcan:vcan0 --io socketcan:vcan1 --log-dir "$out" --json \
     > "$out/run.json" 2> "$out/run.err"
@@ -34,6 +35,8 @@ kill -INT "$c0" "$c1" 2>/dev/null
 wait "$c0" "$c1" 2>/dev/null
 echo "VMSTAGE frames $(up) vcan0=$(wc -l < "$out/candump_vcan0.log") vcan1=$(wc -l < "$out/candump_vcan1.log")"
 if [ "$rc" != 0 ]; then
-    echo "VMFAIL escooter run exited $rc: $(tail -1 "$out/run.err")"; done_rc 20
+    why=$(tail -1 "$out/run.err")
+    case $why in *"the plant exited"*) why="$why; plant: $(tail -1 "$out/plant.out" 2>/dev/null)" ;; esac
+    echo "VMFAIL escooter run exited $rc: $why"; done_rc 20
 fi
 done_rc 0
