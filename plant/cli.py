@@ -144,8 +144,9 @@ def _add_sim(subparsers: argparse._SubParsersAction) -> None:
         "sim",
         help="run a scenario in-process and write its trajectory, metrics and figures",
         description=(
-            "Run a scenario (a built-in or a TOML file) through the plant and the boards, "
-            "print a summary, and write trajectory.csv, metrics.json and PNG figures."
+            "Run a scenario (a built-in or a TOML file) through the plant and the master's "
+            "and wheel drivers' logic in one process (no bus), print a summary, and write "
+            "trajectory.csv, metrics.json and PNG figures."
         ),
     )
     p.add_argument(
