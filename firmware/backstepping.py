@@ -19,13 +19,13 @@ Case 2 (g, h unknown), the law implemented here:
     dτ̂/dt = k4 e2,   dĝ/dt = k5 (ε + τ̂) e2,   k4 > 0, k5 < 0   (61)
 
 k5 stands for k3/g with k3 > 0 of V3 = V2 + g̃²/(2 k3) + τ̃²/(2 k4) (57): only the sign of g is
-known. The corrections to the printed equations are those of PAPER_NOTES.md ("Controller").
+known. The corrections to the printed equations are those of the README ("Reading the paper").
 
 Two variants:
 
 * ``"paper"``: (52) and (61) exactly, integrated by forward Euler at the control period.
 * ``"robust"``: the same law with the standard remedies for what a sampled, delayed,
-  saturated loop does to (61) (ĝ drifts without bound, PAPER_NOTES.md):
+  saturated loop does to (61) (ĝ drifts without bound; README, "Where the paper's law holds"):
   projection of ĝ onto [g_min, g_max] < 0; adaptation and the integrator z1 frozen while the
   wheels were saturated (their torque was not the one asked for, so e2 says nothing about
   ĝ); σ-modification, dĝ/dt −= σ (ĝ − ĝ0), dτ̂/dt −= σ τ̂; and a dead-zone |e2| ≤ e2_dead
@@ -298,7 +298,7 @@ class AdaptiveBackstepping:
     """C_θa of eq. (52) with the adaptation (61), one control period per `step`.
 
     ĝ(0) = g_of(design, 0) and τ̂(0) = tau_of(design, 0, 0) = 0: the paper gives no initial
-    values, so the estimates start from the nominal model upright (PAPER_NOTES.md).
+    values, so the estimates start from the nominal model upright (README, "Reading the paper").
     """
 
     def __init__(

@@ -8,7 +8,7 @@ The PD
 
 makes the tracking error e_δ = δ_ref − δ obey ë_δ + 2 ε ω_n ė_δ + ω_n² e_δ = δ̈_ref (31), (32):
 poles at the roots of s² + 2 ε ω_n s + ω_n². The paper has δ_ref = 0 and ε = 1, ω_n = 10;
-the reference is added (PAPER_NOTES.md) so the handlebar can ask for a turn.
+the reference is added (README, "Reading the paper") so the handlebar can ask for a turn.
 """
 
 from __future__ import annotations

@@ -1,5 +1,6 @@
 """Equations of motion of the scooter: a rigorous two-wheeled inverted pendulum (the default
-plant) and the paper's own model, eqs. (23), (24), (30) as corrected in PAPER_NOTES.md.
+plant) and the paper's own model, eqs. (23), (24), (30) as corrected (README, "Reading the
+paper").
 
 State vector (numpy float array, length 6), indexed by the constants below:
 
