@@ -20,12 +20,12 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 
+from can_db.codec import tick_low
 from firmware.boards.base import IO, Board, Frame, Mode, NmtState, Received
 from plant.hardware import Plant, PlantSamples
 from plant.scenario import Scenario
 from plant.trajectory import Trajectory
 
-TICK_LOW_MODULO = 1 << 16
 BUTTON_EVERY_TICKS = 4
 PUBLISHED_KEPT = (
     32  # ticks of publication times kept for the latency  # HMI_BUTTON's 20 ms at 200 Hz
@@ -82,7 +82,7 @@ class PlantBoard(Board):
 
     def _publish(self) -> list[Frame]:
         s: PlantSamples = self.plant.sample()
-        k = s.tick % TICK_LOW_MODULO
+        k = tick_low(s.tick)
         imu = s.imu
         frames = [
             Frame(
@@ -120,7 +120,7 @@ class PlantBoard(Board):
         self._frames = frames
         self._drives = {}
         self._published[k] = self._now
-        self._published.pop((k - PUBLISHED_KEPT) % TICK_LOW_MODULO, None)
+        self._published.pop(tick_low(k - PUBLISHED_KEPT), None)
         return list(frames)
 
     def on_frame(self, rx: Received, now: float) -> list[Frame]:
@@ -131,7 +131,7 @@ class PlantBoard(Board):
                 return []
             side = name[-1]
             tick = int(signals["TICK_LOW"])
-            if tick == self.tick % TICK_LOW_MODULO:
+            if tick == tick_low(self.tick):
                 self._drives[side] = float(signals["DRIVE_TORQUE"])
             if self.mode is Mode.REALTIME:
                 self._time_drive(tick, side, now)
@@ -149,7 +149,7 @@ class PlantBoard(Board):
         if len(sides) == 2 and tick in self._published:
             self.latencies_s.append(now - self._published[tick])
             del self._answered[tick]
-        self._answered.pop((tick - PUBLISHED_KEPT) % TICK_LOW_MODULO, None)
+        self._answered.pop(tick_low(tick - PUBLISHED_KEPT), None)
 
     def on_task(self, task: str, now: float) -> list[Frame]:
         self._now = now

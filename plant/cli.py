@@ -139,6 +139,18 @@ class _ProgressLine:
 # --- sim ------------------------------------------------------------------------------------
 
 
+def _add_scenario_choice(p: argparse.ArgumentParser, note: str = "") -> None:
+    """--scenario, --duration, --seed: what every command that runs a scenario takes."""
+    p.add_argument(
+        "--scenario",
+        default="push",
+        metavar="NAME|FILE.toml",
+        help=f"a built-in ({', '.join(BUILTIN_NAMES)}) or a scenario file (default: push){note}",
+    )
+    p.add_argument("--duration", type=float, metavar="S", help="simulated seconds")
+    p.add_argument("--seed", type=int, metavar="N", help="noise seed")
+
+
 def _add_sim(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "sim",
@@ -149,18 +161,11 @@ def _add_sim(subparsers: argparse._SubParsersAction) -> None:
             "trajectory.csv, metrics.json and PNG figures."
         ),
     )
-    p.add_argument(
-        "--scenario",
-        default="push",
-        metavar="NAME|FILE.toml",
-        help=f"a built-in ({', '.join(BUILTIN_NAMES)}) or a scenario file (default: push)",
-    )
+    _add_scenario_choice(p)
     p.add_argument("--model", choices=MODELS, help="plant model (default: the scenario's)")
     p.add_argument(
         "--controller", choices=CONTROLLER_KINDS, help="balance law (default: the scenario's)"
     )
-    p.add_argument("--duration", type=float, metavar="S", help="simulated seconds")
-    p.add_argument("--seed", type=int, metavar="N", help="noise seed")
     p.add_argument(
         "--out", type=Path, metavar="DIR", help="output directory (default: out/<scenario>)"
     )
@@ -326,15 +331,7 @@ def _add_scenario_args(p: argparse.ArgumentParser) -> None:
         default="lockstep",
         help="clock: the plant's tick (lockstep, default) or the wall clock (realtime)",
     )
-    p.add_argument(
-        "--scenario",
-        default="push",
-        metavar="NAME|FILE.toml",
-        help=f"a built-in ({', '.join(BUILTIN_NAMES)}) or a scenario file (default: push); "
-        "every node needs it, for its configuration",
-    )
-    p.add_argument("--duration", type=float, metavar="S", help="simulated seconds")
-    p.add_argument("--seed", type=int, metavar="N", help="noise seed")
+    _add_scenario_choice(p, "; every node needs it, for its configuration")
 
 
 def _add_node(subparsers: argparse._SubParsersAction) -> None:

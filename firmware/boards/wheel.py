@@ -22,11 +22,11 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 
 from can_db import emcy_name
+from can_db.codec import tick_low
 from firmware.boards.base import IO, VEHICLE, Board, Frame, Mode, NmtState, Received
 from firmware.wheel_driver import Fault, WheelDriver, WheelDriverConfig
 
 COUNTER_MODULO = 16
-TICK_LOW_MODULO = 1 << 16
 COMMAND_TIMEOUT_S = 0.05
 MASTER_HEARTBEAT_TIMEOUT_S = 0.3
 RAMP_NM_PER_S = 800.0  # zero from the full 80 N·m in 0.1 s
@@ -158,7 +158,7 @@ class WheelBoard(Board):
         self._drive = Frame(
             IO,
             f"MOTOR_DRIVE_{self.suffix}",
-            {"DRIVE_TORQUE": demand, "TICK_LOW": (tick or 0) % TICK_LOW_MODULO},
+            {"DRIVE_TORQUE": demand, "TICK_LOW": tick_low(tick or 0)},
         )
         return self._drive
 
