@@ -16,16 +16,27 @@ from firmware.boards.base import Board, Mode
 from firmware.boards.hmi import HmiBoard
 from firmware.boards.master import MasterBoard, MasterBoardConfig
 from firmware.boards.wheel import WheelBoard, WheelBoardConfig
+from firmware.master import MasterConfig
 from firmware.runtime.node import Node
 from firmware.runtime.scheduler import LockstepScheduler, virtual_buses
 from firmware.wheel_driver import WheelDriverConfig
 from plant.board import PlantBoard
 from plant.hardware import Plant
+from plant.params import PlantParams
 from plant.scenario import Scenario
-from plant.sim import master_config
 from plant.trajectory import Trajectory
 
 NODE_NAMES = ("plant", "master", "wheel_left", "wheel_right", "hmi")
+
+
+def master_config(scenario: Scenario, plant_params: PlantParams | None = None) -> MasterConfig:
+    c = scenario.controller
+    return MasterConfig(
+        controller=c.kind,
+        rate_hz=c.rate_hz,
+        delay_periods=c.delay_periods,
+        torque_limit_nm=(plant_params or PlantParams()).motor.peak_torque_nm,
+    )
 
 
 @dataclass
@@ -63,23 +74,55 @@ def make_boards(scenario: Scenario, mode: Mode, integrator: str = "rk4") -> Boar
     )
 
 
+class LockstepBench:
+    """The five boards on virtual buses under the lock-step scheduler, tick by tick.
+
+    Build, then `run` to the end, or `advance_to` a tick to look inside the boards between
+    ticks (tests do); `stop` ends the run as the multi-process one ends: final frames and
+    STOPPED heartbeats.
+    """
+
+    def __init__(self, scenario: Scenario, integrator: str = "rk4") -> None:
+        self.scenario = scenario
+        self.boards = make_boards(scenario, Mode.LOCKSTEP, integrator)
+        buses = virtual_buses()
+        self.nodes = [Node(board, buses(), Mode.LOCKSTEP) for board in self.boards.in_order()]
+        self.scheduler = LockstepScheduler(self.nodes)
+        self.scheduler.start()
+
+    @property
+    def finished(self) -> bool:
+        """The scenario's end, or the fall."""
+        return self.boards.plant.finished
+
+    def advance_to(self, tick: int) -> None:
+        """Run scheduler rounds until the plant has published `tick` (or finished)."""
+        plant = self.boards.plant
+        while plant.tick < tick and not plant.finished:
+            if self.scheduler.step() == 0:
+                raise RuntimeError(f"the lock-step loop stalled at tick {plant.tick}")
+
+    def run(self, progress: Callable[[float], None] | None = None) -> Trajectory:
+        """To the end; `progress(t)` once per simulated second."""
+        plant = self.boards.plant
+        every = max(1, round(self.scenario.controller.rate_hz))
+        while not plant.finished:
+            self.advance_to(plant.tick + every)
+            if progress is not None:
+                progress(plant.plant.t)
+        self.stop()
+        return plant.trajectory
+
+    def stop(self) -> None:
+        self.scheduler.stop()
+
+
 def run_lockstep(
     scenario: Scenario,
     progress: Callable[[float], None] | None = None,
     integrator: str = "rk4",
 ) -> tuple[Trajectory, Boards, list[Node]]:
     """Run a scenario to its end (or the fall) with every board in this process."""
-    boards = make_boards(scenario, Mode.LOCKSTEP, integrator)
-    buses = virtual_buses()
-    nodes = [Node(board, buses(), Mode.LOCKSTEP) for board in boards.in_order()]
-    scheduler = LockstepScheduler(nodes)
-    scheduler.start()
-    plant = boards.plant
-    report_every = round(scenario.controller.rate_hz)
-    while not plant.finished:
-        if scheduler.step() == 0:
-            raise RuntimeError(f"the lock-step loop stalled at tick {plant.tick}")
-        if progress is not None and plant.tick % report_every == 0:
-            progress(plant.plant.t)
-    scheduler.stop()
-    return plant.trajectory, boards, nodes
+    bench = LockstepBench(scenario, integrator)
+    trajectory = bench.run(progress)
+    return trajectory, bench.boards, bench.nodes

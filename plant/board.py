@@ -20,6 +20,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 
+import can_db
 from can_db.codec import tick_low
 from firmware.boards.base import IO, Board, Frame, Mode, NmtState, Received
 from plant.hardware import Plant, PlantSamples
@@ -63,8 +64,11 @@ class PlantBoard(Board):
         return {"TICK": self.plant.dt_control} if self.mode is Mode.REALTIME else {}
 
     def listens(self) -> frozenset[str]:
-        # The PLANT is no node of the vehicle DBC: what it records, it asks for.
-        return frozenset({"MASTER_STATUS", "MASTER_ADAPT", "TORQUE_CMD"})
+        # The PLANT is no node of the vehicle DBC: what it records, it asks for; and the
+        # boards' heartbeats, whose boot-up its runner waits for before the first tick
+        # (an interface with acceptance filters would drop them otherwise).
+        heartbeats = {can_db.heartbeat_name(node) for node in can_db.NODE_IDS}
+        return frozenset({"MASTER_STATUS", "MASTER_ADAPT", "TORQUE_CMD", *heartbeats})
 
     @property
     def tick(self) -> int:

@@ -357,6 +357,13 @@ def _add_node(subparsers: argparse._SubParsersAction) -> None:
         help="plant only: the boards to wait for, comma-separated DBC names "
         "(default MASTER,WHEEL_L,WHEEL_R,HMI; '' for none)",
     )
+    p.add_argument(
+        "--bus-grace",
+        type=float,
+        metavar="S",
+        help="how long a lost bus (adapter unplugged, bus-off) is reopened before the node "
+        "stops with zero torque and exits 1 (default: the runtime's BUS_GRACE_S, 2 s)",
+    )
     p.add_argument("--ready-file", type=Path, metavar="FILE", help=argparse.SUPPRESS)
     p.set_defaults(func=_cmd_node)
 
@@ -374,6 +381,8 @@ def _cmd_node(args: argparse.Namespace) -> int:
         raise CliError("escooter node wheel needs --side left|right")
     if args.kind != "wheel" and args.side is not None:
         raise CliError(f"--side is for wheel nodes, not {args.kind}")
+    if args.bus_grace is not None and not 0 < args.bus_grace < float("inf"):
+        raise CliError(f"--bus-grace {args.bus_grace}: give a positive number of seconds")
     scenario = _load_scenario(args)
     try:
         return run_node(
@@ -386,6 +395,7 @@ def _cmd_node(args: argparse.Namespace) -> int:
             args.log_dir,
             args.expect,
             ready_file=args.ready_file,
+            **({} if args.bus_grace is None else {"bus_grace_s": args.bus_grace}),
         )
     except NodeError as e:
         sys.stderr.write(f"{PROG} node {args.kind}: {' '.join(str(e).split())}\n")
@@ -498,6 +508,61 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return result.status
 
 
+# --- bridge ---------------------------------------------------------------------------------
+
+
+def _add_bridge(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "bridge",
+        help="forward frames both ways between two CAN buses (e.g. an adapter and the fallback)",
+        description=(
+            "Repeat every frame of bus A on bus B and every frame of B on A, once: frames the "
+            "bridge sent that come back as echoes are not forwarded again, error frames are "
+            "counted and not forwarded. Runs until SIGINT/SIGTERM (exit 0) or --duration, then "
+            "prints the counters."
+        ),
+        epilog=(
+            "SPECs as for `escooter node`, e.g. `escooter bridge socketcan:can0@1000000 "
+            "loopback:239.74.67.1,port=43110`. Keep bridged buses a tree: two bridges between "
+            "the same buses repeat every frame."
+        ),
+    )
+    p.add_argument("a", metavar="A_SPEC", help="one bus, INTERFACE[:CHANNEL][@BITRATE][,k=v...]")
+    p.add_argument("b", metavar="B_SPEC", help="the other bus")
+    p.add_argument(
+        "--role",
+        choices=("vehicle", "io"),
+        default="vehicle",
+        help="which scooter bus the pair carries: a bare `loopback` SPEC is its default group "
+        "(default: vehicle)",
+    )
+    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    p.add_argument("--json", action="store_true", help="print the counters as JSON on stdout")
+    p.set_defaults(func=_cmd_bridge)
+
+
+def _cmd_bridge(args: argparse.Namespace) -> int:
+    from firmware.runtime.bridge import BridgeConfig, BridgeError, run_bridge
+    from firmware.runtime.bus import BusOpenError, SpecError
+
+    if args.duration is not None and not 0 < args.duration < float("inf"):
+        raise CliError(f"--duration {args.duration}: give a positive number of seconds")
+
+    def started(bridge: Any) -> None:
+        # Also the sign, for scripts and tests, that both buses are open.
+        sys.stderr.write(f"{PROG} bridge: forwarding {bridge.a.label} <-> {bridge.b.label}\n")
+        sys.stderr.flush()
+
+    try:
+        stats = run_bridge(BridgeConfig(args.a, args.b, args.role), args.duration, started)
+    except SpecError as e:
+        raise CliError(f"bridge: {e}") from e
+    except (BusOpenError, BridgeError) as e:
+        raise CliError(f"bridge: {e}", EXIT_FAILURE) from e
+    print(json.dumps(stats.to_dict(), indent=2) if args.json else stats.summary())
+    return EXIT_OK
+
+
 # --- entry point ----------------------------------------------------------------------------
 
 
@@ -513,6 +578,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_sim(subparsers)
     _add_node(subparsers)
     _add_run(subparsers)
+    _add_bridge(subparsers)
     return parser
 
 

@@ -55,6 +55,9 @@ KILL_AFTER_S = 3.0
 READY_TIMEOUT_S = 60.0
 RECORDER_SETTLE_S = 0.2  # after the last child exited: its last frames are in flight
 POLL_S = 0.05
+# The recorder's nap between batches: ~70 frames at lock-step's fastest, well inside a
+# socket's receive buffer (4 MiB on the fallback, ~200 kB or ~250 frames on SocketCAN).
+BATCH_S = 0.005
 
 
 class LaunchError(Exception):
@@ -196,29 +199,37 @@ class Recorder:
         return roles[0]
 
     def _read(self, bus: can.BusABC, roles: tuple[str, ...]) -> None:
+        # Batched: wait for a frame, take all that are queued, then sleep a little. The
+        # time stamps are the bus's (the sender's on the fallback, the kernel's on
+        # SocketCAN), so the log loses nothing, while the boards' processes do not share
+        # the two cores with a recorder that wakes up for every frame.
         while not self._stop.is_set():
             try:
                 msg = bus.recv(POLL_S)
+                while msg is not None:
+                    self._file(msg, roles)
+                    msg = bus.recv(0)
             except (can.CanError, OSError) as error:
                 log.warning("recorder: reading %s failed: %s", bus.channel_info, error)
                 return
-            if msg is None:
-                continue
-            role = self._role_of(msg, roles)
-            message = self._by_id[role].get(msg.arbitration_id)
-            with self._lock:
-                self._writers[role].write(candump_line(msg, LOG_CHANNELS[role]))
-                rec = self.recording
-                rec.first.setdefault(role, msg.timestamp)
-                rec.last[role] = msg.timestamp
-                if message is None:
-                    rec.unknown[role] += 1
-                    continue
-                rec.frames[message.name] += 1
-                if role == VEHICLE and not msg.is_error_frame:
-                    rec.vehicle_bits += frame_bits_worst_case(msg.dlc, msg.is_extended_id)
-                if message.name == "TORQUE_CMD":
-                    rec.torque_cmd_times.append(msg.timestamp)
+            self._stop.wait(BATCH_S)
+
+    def _file(self, msg: can.Message, roles: tuple[str, ...]) -> None:
+        role = self._role_of(msg, roles)
+        message = self._by_id[role].get(msg.arbitration_id)
+        with self._lock:
+            self._writers[role].write(candump_line(msg, LOG_CHANNELS[role]))
+            rec = self.recording
+            rec.first.setdefault(role, msg.timestamp)
+            rec.last[role] = msg.timestamp
+            if message is None:
+                rec.unknown[role] += 1
+                return
+            rec.frames[message.name] += 1
+            if role == VEHICLE and not msg.is_error_frame:
+                rec.vehicle_bits += frame_bits_worst_case(msg.dlc, msg.is_extended_id)
+            if message.name == "TORQUE_CMD":
+                rec.torque_cmd_times.append(msg.timestamp)
 
     def close(self) -> None:
         """Stop the threads, shut the buses down, flush the logs; safe to call twice."""

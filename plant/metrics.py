@@ -66,7 +66,7 @@ def compute_metrics(traj: Trajectory, scenario: Scenario) -> dict[str, Any]:
     t = traj["t"]
     theta_deg = np.degrees(traj["theta"])
     dt = 1.0 / scenario.controller.rate_hz
-    # Rows are stamped at the start of the control period they record (plant.sim), so the
+    # Rows are stamped at the start of the control period they record (plant.board), so the
     # run reached t[-1] + dt. One that stops more than 3/4 of a period short (more than
     # rounding the duration to whole periods explains) was cut short.
     simulated_s = float(t[-1]) + dt if n else None

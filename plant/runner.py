@@ -18,6 +18,13 @@ Every node buses: both. The boards need the io bus (their ADC, encoder and motor
 and the lock-step clock) and the vehicle bus (the scooter's own CAN); the plant listens on
 the vehicle bus as a bench does (what the master reports) and to see the boards come up.
 
+A bus lost while a node runs (an adapter unplugged, bus-off: see "Lost buses" in
+`firmware.runtime.node`) is reopened from its SPEC for `bus_grace_s`; one that does not
+come back stops the node cleanly (zero torque, a STOPPED heartbeat where it can still be
+sent) and `run_node` raises `NodeError`: one line with the bus, its SPEC and what happened.
+An SLCAN adapter that comes back under another name (/dev/ttyACM1 for /dev/ttyACM0) is not
+found again: name it by a path that survives a replug (/dev/serial/by-id/...).
+
 On exit a node writes ``<log_dir>/<name>.json``; the plant also writes
 ``trajectory.csv`` and ``metrics.json`` there.
 """
@@ -42,7 +49,7 @@ from can_db.codec import Codec
 from firmware.boards.base import IO, VEHICLE, Board, Mode
 from firmware.boards.hmi import HmiBoard
 from firmware.runtime.bus import BusOpenError, BusSpec, SpecError, open_bus, resolve_spec
-from firmware.runtime.node import Node
+from firmware.runtime.node import BUS_ERRORS, BUS_GRACE_S, Node
 from plant.bench import make_boards
 from plant.board import PlantBoard
 from plant.scenario import Scenario
@@ -118,6 +125,37 @@ def parse_expect(text: str | None) -> tuple[str, ...]:
             2,
         )
     return names
+
+
+def reopener(specs: Mapping[str, BusSpec]) -> Callable[[str], can.BusABC]:
+    """What a `Node` calls to reopen a lost bus: the role's SPEC opened again."""
+
+    def reopen(role: str) -> can.BusABC:
+        try:
+            return open_bus(specs[role], role)
+        except BusOpenError as error:
+            # Reported beside the SPEC and a remedy already: the cause alone is what is new.
+            cause = error.__cause__ or error
+            raise can.CanInitializationError(" ".join(str(cause).split())) from error
+
+    return reopen
+
+
+def bus_lost_error(node: Node, name: str, specs: Mapping[str, BusSpec]) -> NodeError | None:
+    """The one line for a node that stopped because a bus was lost, or None."""
+    failure = node.failure
+    if failure is None:
+        return None
+    buses = " and ".join(f"{role} bus {specs.get(role, '?')}" for role in failure.roles)
+    if failure.attempts:
+        tried = f"{failure.attempts} reopen attempts failed, the last: {failure.last_error}"
+    else:
+        tried = "nothing reopened it"
+    return NodeError(
+        f"{name} stopped with zero torque: lost the {buses} ({failure.cause}), not back "
+        f"within {failure.lost_for_s:.1f} s ({tried}); check the adapter, its cable and "
+        "termination, then start the node again"
+    )
 
 
 def open_buses(
@@ -196,7 +234,13 @@ def wait_for_boot(
                 "on the vehicle bus: start those boards on the same buses after the plant "
                 "(or pass --expect with only the boards that run)"
             )
-        msg = bus.recv(min(remaining, 0.1))
+        try:
+            msg = bus.recv(min(remaining, 0.1))
+        except BUS_ERRORS as error:
+            raise NodeError(
+                f"the vehicle bus failed while waiting for the boards' boot-up: {error}; "
+                "check the adapter and start the plant again"
+            ) from error
         if msg is None or msg.is_error_frame:
             continue
         name = codec.name_of(msg)
@@ -255,8 +299,12 @@ def run_plant(
     expect: Sequence[str],
     log_dir: Path | None,
     ready_file: Path | None = None,
+    specs: Mapping[str, BusSpec] | None = None,
 ) -> int:
-    """The plant node's life: wait for the boards, run the scenario, write the results."""
+    """The plant node's life: wait for the boards, run the scenario, write the results.
+
+    :raises NodeError: a bus was lost for good (after the results are written).
+    """
     from plant.metrics import compute_metrics
 
     if ready_file is not None:
@@ -300,11 +348,23 @@ def run_plant(
         write_json(log_dir / "plant.json", report)
     if not board.finished:
         log.warning("plant stopped at tick %d before the scenario's end", board.tick)
+    error = bus_lost_error(node, "plant", specs or {})
+    if error is not None:
+        raise error
     return EXIT_OK
 
 
-def run_board(node: Node, board: Board, name: str, log_dir: Path | None) -> int:
-    """A board's life: run until SIGINT/SIGTERM (the HMI also draws its LCD on stdout)."""
+def run_board(
+    node: Node,
+    board: Board,
+    name: str,
+    log_dir: Path | None,
+    specs: Mapping[str, BusSpec] | None = None,
+) -> int:
+    """A board's life: run until SIGINT/SIGTERM (the HMI also draws its LCD on stdout).
+
+    :raises NodeError: a bus was lost for good (the node has stopped cleanly first).
+    """
     try:
         if isinstance(board, HmiBoard):
             from firmware.runtime.hmi_display import HmiDisplay
@@ -326,6 +386,9 @@ def run_board(node: Node, board: Board, name: str, log_dir: Path | None) -> int:
                 log_dir / f"{name}.json",
                 {"node": name, "pid": os.getpid(), "stats": node.stats.as_dict()},
             )
+    error = bus_lost_error(node, name, specs or {})
+    if error is not None:
+        raise error
     return EXIT_OK
 
 
@@ -353,13 +416,16 @@ def run_node(
     expect: str | Sequence[str] | None,
     *,
     ready_file: Path | None = None,
+    bus_grace_s: float = BUS_GRACE_S,
 ) -> int:
     """Run one node in this process; returns the exit status.
 
     :param expect: the plant's boards to wait for: DBC names, as a list or comma-separated
         (None: all four).
     :param ready_file: the plant writes its pid there once it listens on the vehicle bus.
-    :raises NodeError: a bus that cannot be opened, bad arguments, a board that never came.
+    :param bus_grace_s: how long a lost bus is reopened before the node stops.
+    :raises NodeError: a bus that cannot be opened, bad arguments, a board that never came,
+        a bus lost and not back within `bus_grace_s`.
     """
     choice = NodeChoice(kind, side)
     expected = parse_expect(expect) if expect is None or isinstance(expect, str) else tuple(expect)
@@ -367,7 +433,7 @@ def run_node(
     buses, specs = open_buses(vehicle_spec, io_spec)
     log.info("%s: vehicle bus %s, io bus %s", choice.attr, specs[VEHICLE], specs[IO])
     try:
-        node = Node(board, buses, mode)
+        node = Node(board, buses, mode, reopen=reopener(specs), bus_grace_s=bus_grace_s)
     except Exception:
         for bus in {id(b): b for b in buses.values()}.values():
             bus.shutdown()
@@ -376,5 +442,5 @@ def run_node(
     if mode is Mode.REALTIME:
         _prioritise(choice.attr)
     if isinstance(board, PlantBoard):
-        return run_plant(node, board, scenario, mode, expected, log_dir, ready_file)
-    return run_board(node, board, choice.attr, log_dir)
+        return run_plant(node, board, scenario, mode, expected, log_dir, ready_file, specs)
+    return run_board(node, board, choice.attr, log_dir, specs)

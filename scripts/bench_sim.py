@@ -1,9 +1,10 @@
 #!/usr/bin/env python3
 """Benchmark: simulated seconds per wall-clock second of `escooter sim` on the `push` scenario.
 
-Runs the rigorous model (1 kHz physics, 200 Hz control) twice in one process: with the
-project's fixed-step RK4, and with the same plant integrated step by step by
-scipy's `solve_ivp` (RK45, rtol 1e-9) as the baseline. Prints both rates and their ratio.
+`escooter sim` is the five boards exchanging DBC frames on python-can's virtual buses. The
+rigorous model (1 kHz physics, 200 Hz control) runs twice in one process: with the
+project's fixed-step RK4, and with the same plant integrated step by step by scipy's
+`solve_ivp` (RK45, rtol 1e-9) as the baseline. Prints both rates and their ratio.
 
     .venv/bin/python scripts/bench_sim.py [--scenario push] [--repeat 3]
 """

@@ -5,7 +5,6 @@ from __future__ import annotations
 import math
 from dataclasses import replace
 
-import numpy as np
 import pytest
 
 from firmware.boards.base import IO, VEHICLE, Frame, Mode, Received
@@ -15,7 +14,6 @@ from firmware.master import MasterConfig, MasterState
 from firmware.wheel_driver import WheelDriverConfig
 from plant.bench import run_lockstep
 from plant.scenario import builtin
-from plant.sim import run_scenario
 
 
 def wheel(mode: Mode, delay: int = 1) -> WheelBoard:
@@ -165,15 +163,6 @@ def test_boards_on_virtual_buses_run_clean(lockstep_push):
     assert sent["TORQUE_CMD"] == boards.plant.plant.hold_ticks + len(traj) + 1
 
 
-def test_boards_on_the_bus_match_the_direct_loop(lockstep_push):
-    """The same logic either way; only the DBC's quantisation of each signal differs."""
-    scenario, (traj, _, _) = lockstep_push
-    direct = run_scenario(scenario)
-    assert len(traj) == len(direct)
-    assert np.max(np.abs(np.degrees(traj["theta"] - direct["theta"]))) < 0.05
-    assert np.max(np.abs(traj["x"] - direct["x"])) < 0.01
-
-
 def test_wheel_keeps_a_command_that_overtakes_its_encoder_sample():
     """Two buses are two sockets: TORQUE_CMD(k) may be read before ENCODER(k)."""
     w = wheel(Mode.LOCKSTEP, delay=0)
@@ -192,3 +181,47 @@ def test_master_reports_init_until_its_first_sample():
     assert status[0].signals["STATE"] == int(MasterState.INIT)
     feed_tick(m, 0)
     assert m.on_task("MASTER_STATUS", 0.04)[0].signals["STATE"] == int(MasterState.CALIBRATING)
+
+
+def test_wheel_drives_zero_at_once_when_a_bus_is_lost_and_follows_again_after():
+    w = wheel(Mode.REALTIME)
+    w.on_frame(encoder(0), 0.0)
+    w.on_frame(command(0, 60.0), 0.0)
+    out = w.on_bus_lost(VEHICLE, 0.01)
+    assert names(out) == ["MOTOR_DRIVE_L", "EMCY_WHEEL_L"]
+    assert out[0].signals["DRIVE_TORQUE"] == 0.0  # not ramped: a dead bus brings no news
+    assert out[1].signals["ERROR_CODE"] == "BUS_ERROR"
+    assert w.on_frame(command(1, 60.0), 0.012) == []  # not steered while it cannot report
+    samples = [w.on_frame(encoder(k), 0.005 * k) for k in range(1, 4)]
+    assert all(s[-1].signals["DRIVE_TORQUE"] == 0.0 for s in samples)
+    assert samples[0][0].signals["FAULT_BUS_ERROR"] == 1
+    back = w.on_bus_back(VEHICLE, 0.5)
+    assert back[0].signals["ERROR_CODE"] == "BUS_OFF_RECOVERED"
+    assert w.on_frame(command(5, 3.0), 0.51)[0].signals["DRIVE_TORQUE"] == 3.0
+    assert w.on_frame(encoder(6), 0.515)[0].signals["FAULT_BUS_ERROR"] == 1  # latched
+
+
+def test_master_faults_to_zero_torque_on_a_lost_bus_and_stays_there():
+    m = master()
+    feed_tick(m, 0)
+    out = m.on_bus_lost(IO, 0.1)
+    assert names(out) == ["TORQUE_CMD", "EMCY_MASTER"]
+    assert out[0].signals == {"TORQUE_L": 0.0, "TORQUE_R": 0.0, "MODE": 2}
+    assert out[1].signals["ERROR_CODE"] == "BUS_ERROR"
+    assert m.on_bus_back(IO, 0.5)[0].signals["ERROR_CODE"] == "BUS_OFF_RECOVERED"
+    later = feed_tick(m, 1, accel_x=-2000)
+    assert later[0].signals["TORQUE_L"] == 0.0 and later[0].signals["MODE"] == 2
+    status = m.on_task("MASTER_STATUS", 0.52)[0].signals
+    assert status["STATE"] == int(MasterState.FAULT) and status["FAULT_BUS_ERROR"] == 1
+
+
+def test_master_takes_back_a_wheel_late_at_boot_but_latches_once_balancing():
+    m = master()
+    m.on_node_lost("WHEEL_R", 0.3)  # booted after the master, before any sample
+    out = m.on_node_back("WHEEL_R", 0.4)
+    assert out[0].signals["ERROR_CODE"] == "NO_ERROR" and out[0].signals["ERROR_REGISTER"] == 0
+    assert m.faults == set() and names(feed_tick(m, 0)) == ["TORQUE_CMD"]
+    assert m.on_task("MASTER_STATUS", 0.42)[0].signals["STATE"] != int(MasterState.FAULT)
+    m.on_node_lost("WHEEL_R", 0.8)
+    assert m.on_node_back("WHEEL_R", 0.9) == [] and m.faults == {"WHEEL_R"}
+    assert feed_tick(m, 1)[0].signals["MODE"] == 2

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import logging
 import os
+import random
 import select
 import socket
 import subprocess
@@ -15,6 +16,7 @@ import sys
 import textwrap
 import threading
 import time
+import types
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -338,7 +340,9 @@ def test_frames_arrive_intact_and_the_sender_does_not_hear_itself(
         assert got.is_rx
     assert receiver.recv(0.05) is None
     assert sender.recv(0.05) is None
-    assert sender.stats.sent == len(frames) and sender.stats.dropped_own == len(frames)
+    assert sender.stats.sent == len(frames)
+    # The kernel's filter drops the echo before it reaches Python (Linux).
+    assert sender.stats.dropped_own == (0 if sender._kernel_filtered else len(frames))
     assert receiver.stats.received == len(frames)
 
 
@@ -380,6 +384,48 @@ def test_filters_and_malformed_datagrams(
     got = receiver.recv(1.0)
     assert got is not None and got.arbitration_id == 0x100
     assert receiver.stats.malformed == 1
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="SO_ATTACH_FILTER is Linux's")
+def test_kernel_filters_accept_exactly_what_python_cans_filters_accept(
+    pair: tuple[LoopbackMulticastBus, LoopbackMulticastBus],
+) -> None:
+    """The BPF program against `BusABC._matches_filters`, on random IDs, masks and flags."""
+    rng = random.Random(5)
+    sender, receiver = pair
+    reference = types.SimpleNamespace(_filters=None)  # enough for BusABC._matches_filters
+    for _ in range(5):
+        filters = []
+        for _ in range(rng.randint(1, 4)):
+            f = {"can_id": rng.getrandbits(11), "can_mask": rng.choice([0x7FF, 0x700, 0x0F0])}
+            if rng.random() < 0.5:
+                f["extended"] = rng.random() < 0.5
+            filters.append(f)
+        receiver.set_filters(filters)
+        reference._filters = filters
+        assert receiver._kernel_filtered
+        frames = []
+        for f in filters:  # some that match, many that do not
+            frames.append(can.Message(arbitration_id=f["can_id"], is_extended_id=False))
+        for _ in range(60):
+            extended = rng.random() < 0.3
+            ident = rng.getrandbits(29 if extended else 11)
+            frames.append(can.Message(arbitration_id=ident, is_extended_id=extended))
+        frames.append(can.Message(arbitration_id=0, is_error_frame=True))
+        for frame in frames:
+            sender.send(frame)
+        expected = [
+            (m.arbitration_id, m.is_extended_id)
+            for m in frames
+            if m.is_error_frame or can.BusABC._matches_filters(reference, m)
+        ]
+        got = []
+        while (msg := receiver._recv_internal(0.05)[0]) is not None:  # below BusABC.recv
+            got.append((msg.arbitration_id, msg.is_extended_id))
+        assert got == expected, filters
+    receiver.set_filters(None)
+    sender.send(can.Message(arbitration_id=0x123, is_extended_id=False))
+    assert receiver.recv(1.0).arbitration_id == 0x123
 
 
 def test_burst_of_2000_frames_to_a_draining_receiver(

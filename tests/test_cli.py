@@ -184,6 +184,14 @@ def test_bad_input_is_one_error_line_and_status_2(
     assert fake_sim.calls == []  # nothing ran
 
 
+@pytest.mark.parametrize("grace", ["0", "-1", "inf"])
+def test_node_refuses_a_bus_grace_that_is_not_a_positive_time(capsys, grace: str) -> None:
+    status, out, err = run(capsys, "node", "wheel", "--side", "left", "--bus-grace", grace)
+    assert status == 2 and out == ""
+    assert err.splitlines() == [f"escooter: error: --bus-grace {float(grace)}: give a positive "
+                                "number of seconds"]  # fmt: skip
+
+
 @pytest.mark.parametrize(
     "argv", [[], ["sim", "--model", "exact"], ["sim", "--duration", "long"], ["fly"]]
 )

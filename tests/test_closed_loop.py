@@ -1,4 +1,5 @@
-"""Whole closed-loop runs: rigorous plant, real sensors and filters in the loop, noise on.
+"""Whole closed-loop runs (`escooter sim`: the boards on virtual buses): rigorous plant,
+real sensors and filters in the loop, noise on.
 
 The `robust` controller at 200 Hz with one period of delay, as the issue asks; the
 `paper` controller where the published law holds.
@@ -12,10 +13,11 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from plant.bench import LockstepBench
 from plant.metrics import compute_metrics
 from plant.params import VehicleParams
 from plant.scenario import Push, builtin, with_overrides
-from plant.sim import ClosedLoop, run_scenario
+from plant.sim import run_scenario
 
 
 def run(scenario):
@@ -102,16 +104,15 @@ def test_tilt_estimate_stays_close_while_accelerating(ride):
 
 def test_pitch_filter_finds_the_true_gyro_bias_while_balancing():
     """Forget the bias the calibration measured: the filter alone must find it in the loop."""
-    loop = ClosedLoop(with_overrides(builtin("balance"), duration_s=10.0))
-    rate = loop.scenario.controller.rate_hz
-    for _ in range(loop.plant.hold_ticks + 1):
-        loop.step()
-    pitch_filter = loop.master.pitch_filter
+    bench = LockstepBench(with_overrides(builtin("balance"), duration_s=10.0))
+    plant = bench.boards.plant.plant
+    start = plant.hold_ticks + 1
+    bench.advance_to(start)
+    pitch_filter = bench.boards.master.controller.pitch_filter
     pitch_filter.reset(pitch_filter.angle, 0.0)
-    for _ in range(int(8 * rate)):
-        loop.step()
-    assert not loop.plant.fell
-    true_bias = math.radians(loop.plant.params.sensors.gyro_bias_dps[1])
+    bench.advance_to(start + int(8 * bench.scenario.controller.rate_hz))
+    assert not plant.fell
+    true_bias = math.radians(plant.params.sensors.gyro_bias_dps[1])
     assert pitch_filter.bias == pytest.approx(true_bias, abs=math.radians(0.05))
 
 

@@ -68,6 +68,7 @@ class Probe(Board):
     heartbeat_timeouts: dict[str, float] = field(default_factory=dict)
     start_frames: list[Frame] = field(default_factory=list)
     stop_frames: list[Frame] = field(default_factory=list)
+    bus_lost_frames: list[Frame] = field(default_factory=list)
     task_handlers: dict[str, Handler] = field(default_factory=dict)
     frame_handler: Callable[[Received, float], list[Frame]] | None = None
     calls: list[Call] = field(default_factory=list)
@@ -110,6 +111,14 @@ class Probe(Board):
 
     def on_node_back(self, node: str, now: float) -> list[Frame]:
         self.calls.append(("back", node, now))
+        return []
+
+    def on_bus_lost(self, bus: str, now: float) -> list[Frame]:
+        self.calls.append(("bus_lost", bus, now))
+        return list(self.bus_lost_frames)
+
+    def on_bus_back(self, bus: str, now: float) -> list[Frame]:
+        self.calls.append(("bus_back", bus, now))
         return []
 
     def stop(self, now: float) -> list[Frame]:
@@ -364,7 +373,7 @@ def test_plant_board_listens_to_what_it_records() -> None:
     from plant.scenario import builtin
 
     plant = make_boards(builtin("push"), Mode.LOCKSTEP).plant
-    assert plant.listens() == {"MASTER_STATUS", "MASTER_ADAPT", "TORQUE_CMD"}
+    assert {"MASTER_STATUS", "MASTER_ADAPT", "TORQUE_CMD"} <= plant.listens()
     buses = virtual_buses()()
     node = Node(plant, buses, Mode.LOCKSTEP)
     try:
@@ -941,3 +950,233 @@ def test_two_nodes_over_the_loopback_bus_in_threads() -> None:
     assert beats[-1].frame.signals["NMT_STATE"] == NmtState.STOPPED
     assert not wheel_board_.of("lost") and not wheel_board_.of("timeout")
     assert not master_board_.of("lost")
+
+
+# -- lost buses ------------------------------------------------------------------------------
+
+
+class BreakableBus(VirtualBus):
+    """A virtual bus whose receive fails once `broken`, as python-can's slcan does after
+    the adapter is unplugged."""
+
+    broken = False
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        if self.broken:
+            raise can.CanOperationError("Could not read from serial device")
+        return super()._recv_internal(timeout)
+
+
+class Opener:
+    """A `reopen` callable: fails `failures` times, then opens a bus on `channel`."""
+
+    def __init__(self, channel: str, failures: int) -> None:
+        self.channel, self.failures = channel, failures
+        self.calls: list[str] = []
+
+    def __call__(self, role: str) -> can.BusABC:
+        self.calls.append(role)
+        if len(self.calls) <= self.failures:
+            raise can.CanInitializationError(f"no such device (attempt {len(self.calls)})")
+        return VirtualBus(channel=self.channel)
+
+
+def test_a_failed_receive_loses_the_bus_until_it_is_reopened(
+    channel: str, raw: VirtualBus, caplog: pytest.LogCaptureFixture
+) -> None:
+    clock = FakeClock()
+    io_channel = f"io-{uuid.uuid4().hex}"
+    io_sniffer = VirtualBus(channel=io_channel)
+    board = Probe(
+        node="WHEEL_L",
+        bus_lost_frames=[
+            frame(IO, "MOTOR_DRIVE_L", DRIVE_TORQUE=0.0, TICK_LOW=0),
+            frame(VEHICLE, "EMCY_WHEEL_L", ERROR_CODE=0x8120),
+        ],
+    )
+    vehicle = BreakableBus(channel=channel)
+    opener = Opener(channel, failures=2)
+    node = Node(
+        board,
+        {VEHICLE: vehicle, IO: VirtualBus(channel=io_channel)},
+        Mode.REALTIME,
+        heartbeat_period_s=0.1,
+        clock=clock,
+        reopen=opener,
+    )
+    node.start()
+    sniff(raw, VEH)  # the boot-up heartbeat
+    inject(raw, VEH, "TORQUE_CMD", TORQUE_CMD_COUNTER=0)
+    clock.at(0.01)
+    node.poll(0)
+    vehicle.broken = True
+    clock.at(0.02)
+    with caplog.at_level(logging.WARNING, logger="firmware.runtime.node"):
+        node.poll(0)
+    assert board.of("bus_lost") == [("bus_lost", VEHICLE, pytest.approx(0.02))]
+    [line] = [r.getMessage() for r in caplog.records]
+    assert "lost the vehicle bus" in line and "Could not read from serial device" in line
+    assert list(node.lost_buses) == [VEHICLE] and node.stats.bus_losses == {VEHICLE: 1}
+    # The board's safe-state frames: the one for the bus that works goes out.
+    assert [name for name, _ in sniff(io_sniffer, IOC)] == ["MOTOR_DRIVE_L"]
+    assert node.stats.dropped_bus_lost["EMCY_WHEEL_L"] == 1
+    with pytest.raises(can.CanOperationError):
+        vehicle.send(can.Message(arbitration_id=1))  # the node shut the failed bus down
+    assert opener.calls == [VEHICLE]  # at once, then every REOPEN_INTERVAL_S
+    for t in (0.05, 0.11, 0.13):
+        clock.at(t)
+        node.poll(0)
+    assert len(opener.calls) == 2 and not board.of("bus_back")
+    assert node.stats.dropped_bus_lost["HEARTBEAT_WHEEL_L"] == 1  # the one due at 0.1 s
+    clock.at(0.24)
+    node.poll(0)
+    assert len(opener.calls) == 3
+    assert board.of("bus_back") == [("bus_back", VEHICLE, pytest.approx(0.24))]
+    assert node.lost_buses == {} and node.stats.reopen_attempts == {VEHICLE: 2}
+    assert node.buses[VEHICLE] is not vehicle
+    # The rolling counters start afresh: frames missed while down were never in transit.
+    inject(raw, VEH, "TORQUE_CMD", TORQUE_CMD_COUNTER=9)
+    clock.at(0.25)
+    node.poll(0)
+    last = board.received[-1]
+    assert (last.frame.name, last.fault, last.lost) == ("TORQUE_CMD", None, 0)
+    assert node.stats.lost == {}
+    clock.at(0.31)
+    node.poll(0)
+    assert [name for name, _ in sniff(raw, VEH)] == ["HEARTBEAT_WHEEL_L"]  # on the new bus
+    assert node.failure is None
+    node.stop_node()
+    io_sniffer.shutdown()
+
+
+def test_a_bus_not_back_within_the_grace_stops_the_node(channel: str, raw: VirtualBus) -> None:
+    clock = FakeClock()
+    board = Probe(node="MASTER", stop_frames=[torque_cmd(0.0, 0.0, mode=0)])
+    io = BreakableBus(channel=f"io-{uuid.uuid4().hex}")
+    node = Node(
+        board,
+        {VEHICLE: VirtualBus(channel=channel), IO: io},
+        Mode.REALTIME,
+        heartbeat_period_s=0.1,
+        clock=clock,
+        reopen=Opener(channel, failures=1000),
+        bus_grace_s=0.5,
+    )
+    node.start()
+    io.broken = True
+    for t in (0.01, 0.2, 0.49):
+        clock.at(t)
+        node.poll(0)
+        assert not node.stop_requested
+    clock.at(0.52)
+    node.poll(0)
+    assert node.stop_requested and node.failure is not None
+    failure = node.failure
+    assert (failure.roles, failure.kind, failure.attempts) == ((IO,), "failed", 3)
+    assert failure.lost_for_s == pytest.approx(0.51)
+    assert str(failure) == (
+        "the io bus was lost (receive failed: Could not read from serial device) and did not "
+        "come back within 0.5 s (3 reopen attempts, the last: no such device (attempt 3))"
+    )
+    node.run()  # returns at once, through the clean stop
+    assert board.of("stop")
+    last = sniff(raw, VEH)[-2:]
+    assert [name for name, _ in last] == ["TORQUE_CMD", "HEARTBEAT_MASTER"]
+    assert last[1][1]["NMT_STATE"] == NmtState.STOPPED  # on the bus that still works
+
+
+def test_a_failed_bus_without_reopen_stops_the_node_at_once(channel: str) -> None:
+    bus = BreakableBus(channel=channel)
+    node = Node(Probe(node="HMI"), {VEHICLE: bus}, Mode.REALTIME, heartbeat_period_s=None)
+    node.start()
+    bus.broken = True
+    node.poll(0)
+    assert node.stop_requested
+    assert str(node.failure).endswith("and nothing could reopen it")
+    node.stop_node()
+
+
+def test_error_frames_are_counted_and_logged_at_a_rate_never_handed_over(
+    channel: str, raw: VirtualBus, caplog: pytest.LogCaptureFixture
+) -> None:
+    clock = FakeClock()
+    board = Probe(node="WHEEL_L")
+    node = vehicle_node(board, channel, clock)
+    node.start()
+    error = can.Message(arbitration_id=0x004, is_error_frame=True, data=bytes([0, 0x04] + [0] * 6))
+    with caplog.at_level(logging.WARNING, logger="firmware.runtime.node"):
+        for t in (0.01, 1.0, 4.9, 5.02):
+            clock.at(t)
+            raw.send(error)
+            node.poll(0)
+    assert node.stats.error_frames == 4 and board.received == []
+    lines = [r.getMessage() for r in caplog.records]
+    assert len(lines) == 2, lines
+    assert "error frame on the vehicle bus (ID 0x004" in lines[0] and "1 in all" in lines[0]
+    assert "3 in all" in lines[1]
+    assert node.lost_buses == {}  # error frames alone are no lost bus
+    node.stop_node()
+
+
+def test_bus_off_loses_the_bus_until_traffic_or_a_restart(channel: str, raw: VirtualBus) -> None:
+    clock = FakeClock()
+    board = Probe(node="WHEEL_L")
+    node = vehicle_node(board, channel, clock, bus_grace_s=1.0)
+    node.start()
+    bus_off = can.Message(arbitration_id=0x040, is_error_frame=True, data=bytes(8))
+    restarted = can.Message(arbitration_id=0x100, is_error_frame=True, data=bytes(8))
+
+    def at(t: float, *msgs: can.Message) -> None:
+        clock.at(t)
+        for msg in msgs:
+            raw.send(msg)
+        node.poll(0)
+
+    at(0.01, bus_off)
+    assert board.of("bus_lost") == [("bus_lost", VEHICLE, pytest.approx(0.01))]
+    assert node.lost_buses[VEHICLE].startswith("bus-off")
+    at(0.5, bus_off)  # still off: told once
+    assert len(board.of("bus_lost")) == 1
+    at(0.6, VEH.encode("TORQUE_CMD", VEH.defaults("TORQUE_CMD")))
+    # Back before the frame that shows it reaches the board.
+    assert [c[:2] for c in board.calls[-2:]] == [("bus_back", VEHICLE), ("frame", "TORQUE_CMD")]
+    at(0.7, bus_off)
+    at(0.8, restarted)
+    assert len(board.of("bus_back")) == 2 and node.lost_buses == {}
+    at(1.0, bus_off)
+    at(1.99)
+    assert not node.stop_requested
+    at(2.01)
+    assert node.stop_requested and node.failure is not None
+    assert node.failure.kind == "bus-off" and node.stats.bus_losses == {VEHICLE: 3}
+    node.stop_node()
+
+
+def test_sends_failing_for_a_while_lose_the_bus_but_never_stop_the_node(
+    channel: str, raw: VirtualBus
+) -> None:
+    board = Probe(node="MASTER", task_periods={"cmd": 0.01})
+    board.task_handlers["cmd"] = lambda now: [torque_cmd(1.0)]
+    bus = FailingBus(channel=channel)
+    clock = FakeClock()
+    node = Node(board, {VEHICLE: bus}, Mode.REALTIME, heartbeat_period_s=None, clock=clock)
+    node.start()
+    for k in range(1, 11):  # failing from 0.01 s: 0.09 s of failures, not yet lost
+        clock.at(0.01 * k)
+        node.poll(0)
+    assert not board.of("bus_lost")
+    clock.at(0.11)
+    node.poll(0)
+    assert board.of("bus_lost") == [("bus_lost", VEHICLE, pytest.approx(0.11))]
+    assert node.lost_buses[VEHICLE].startswith("no-ack: 11 sends failed in 0.10 s")
+    for k in range(12, 500, 7):  # seconds more of it: a board alone waits, it does not stop
+        clock.at(0.01 * k)
+        node.poll(0)
+    assert not node.stop_requested and node.failure is None
+    bus.failing = False
+    clock.at(5.0)
+    node.poll(0)
+    assert board.of("bus_back") == [("bus_back", VEHICLE, pytest.approx(5.0))]
+    assert node.lost_buses == {} and node.stats.frames_tx["TORQUE_CMD"] == 1
+    assert sniff(raw, VEH)[0][0] == "TORQUE_CMD"
+    node.stop_node()

@@ -269,3 +269,87 @@ def test_torque_cmd_crosses_the_adapter_intact(pty: SlcanPty, buses) -> None:
         assert back is not None and codec.decode_checked(back)[2] is None
     finally:
         bus.shutdown()
+
+
+def test_bus_off_refuses_host_frames_and_writes_none(pty: SlcanPty, buses) -> None:
+    _, peer = buses
+    host = RawHost(pty.device)
+    try:
+        assert host.ask("S8") == b"\r" and host.ask("O") == b"\r"
+        pty.bus_off = True
+        assert host.ask("t1000") == b"\a"  # nothing to send with: BELL, not z
+        peer.send(can.Message(arbitration_id=0x321, is_extended_id=False, data=b"\x01"))
+        wait_for(lambda: pty.stats.dropped_bus_off == 2)
+        assert host.ask("F") == b"FA4\r"
+        pty.bus_off = False  # the controller's restart
+        assert host.ask("F") == b"F00\r"
+        peer.send(can.Message(arbitration_id=0x322, is_extended_id=False, data=b"\x02"))
+        assert host.read_line() == b"t322102\r"  # the one from before the restart is gone
+        assert host.ask("t1001AA") == b"z\r"
+    finally:
+        host.close()
+    assert peer.recv(1).arbitration_id == 0x100
+    assert pty.stats.to_backend == 1
+
+
+@needs_serial
+def test_replug_brings_the_adapter_back_behind_the_same_link(buses, tmp_path) -> None:
+    backend, peer = buses
+    link = tmp_path / "ttyCAN0"
+    first = SlcanPty(backend, link=link)
+    second = None
+    try:
+        assert os.readlink(link) == first.device
+        bus = can.Bus(interface="slcan", channel=str(link), bitrate=1_000_000, sleep_after_open=0)
+        first.unplug()
+        assert not os.path.lexists(link)  # as udev removes /dev/serial/by-id/...
+        with pytest.raises(can.CanOperationError):
+            bus.recv(0.1)
+        with pytest.raises(can.CanOperationError):
+            bus.shutdown()
+        second = first.replug()
+        assert os.readlink(link) == second.device and second.bitrate is None
+        assert first.unplugged and not second.unplugged
+        bus = can.Bus(interface="slcan", channel=str(link), bitrate=500_000, sleep_after_open=0)
+        try:
+            assert bus.get_version(1) == (10, 13)
+            bus.send(can.Message(arbitration_id=0x123, is_extended_id=False, data=b"\x01"))
+            assert peer.recv(1).arbitration_id == 0x123
+            peer.send(can.Message(arbitration_id=0x124, is_extended_id=False, data=b"\x02"))
+            got = bus.recv(1)
+            assert got is not None and got.arbitration_id == 0x124
+        finally:
+            bus.shutdown()
+    finally:
+        first.close()
+        if second is not None:
+            second.close()
+    assert not os.path.lexists(link)  # closed: the link goes with it
+
+
+def test_a_link_path_that_is_no_symlink_is_refused(buses, tmp_path) -> None:
+    taken = tmp_path / "ttyCAN0"
+    taken.write_text("not a device")
+    with pytest.raises(FileExistsError, match="is no symlink"):
+        SlcanPty(buses[0], link=taken)
+
+
+@needs_serial
+def test_python_can_slcan_sees_no_ack_and_bus_off_as_silence(pty: SlcanPty, buses) -> None:
+    """What a node can know through python-can's slcan: no exception, no error frame, no
+    status; only the frames that do not come (its watchdogs and heartbeat consumers)."""
+    _, peer = buses
+    bus = open_slcan(pty)
+    try:
+        frame = can.Message(arbitration_id=0x121, is_extended_id=False, data=b"\x01")
+        pty.no_ack = True
+        bus.send(frame)  # answered z, which python-can does not read
+        assert peer.recv(0.1) is None
+        pty.no_ack, pty.bus_off = False, True
+        bus.send(frame)  # answered BELL, which it does not read either
+        peer.send(frame)
+        assert bus.recv(0.1) is None and peer.recv(0.05) is None
+        assert (pty.stats.dropped_no_ack, pty.stats.dropped_bus_off) == (1, 2)
+        assert not hasattr(bus, "get_status")
+    finally:
+        bus.shutdown()

@@ -100,6 +100,18 @@ class Board:
     def on_node_back(self, node: str, now: float) -> list[Frame]:
         return []
 
+    def on_bus_lost(self, bus: str, now: float) -> list[Frame]:
+        """The runtime lost `bus` (VEHICLE or IO): its adapter failed or was unplugged, the
+        controller went bus-off, or every send failed for a while. Return what makes the
+        board safe; frames for a bus whose adapter failed are dropped until it is reopened,
+        so the ones for the other bus are what gets out. If it does not come back within
+        the runtime's grace, `stop` follows."""
+        return []
+
+    def on_bus_back(self, bus: str, now: float) -> list[Frame]:
+        """`bus` works again after `on_bus_lost` (reopened, or traffic on it again)."""
+        return []
+
     def stop(self, now: float) -> list[Frame]:
         """SIGINT/SIGTERM: the last frames (zero torque); the runtime then sends a last
         heartbeat saying STOPPED."""

@@ -10,8 +10,14 @@ tick k, so they are already queued — waiting for them only makes the order of 
 two buses irrelevant). If the plant re-sends a tick because a frame was lost, the master
 answers from its cache, or, still missing a status, runs with the latest it has.
 
-Safety: a wheel's heartbeat missing for 300 ms, or a tilt beyond 45°, and the master goes
-to FAULT: zero torque, MODE FAULT_STOP, an emergency frame.
+Safety: a wheel's heartbeat missing for 300 ms, a tilt beyond 45°, or a bus lost
+(`on_bus_lost`: no samples, or no way to command the wheels), and the master goes to FAULT:
+zero torque, MODE FAULT_STOP, an emergency frame. FAULT latches once the master has run a
+control period: a wheel or a bus that comes back is announced (a bus with an emergency
+BUS_OFF_RECOVERED) but does not re-arm the balance loop, which would put torque on the
+wheels of a scooter left to fall. Before its first sample nothing has been commanded, so a
+wheel that boots more than 300 ms after the master is taken back when its heartbeat comes
+(an emergency NO_ERROR says the faults cleared): boards power up in any order.
 """
 
 from __future__ import annotations
@@ -30,6 +36,7 @@ WHEEL_HEARTBEAT_TIMEOUT_S = 0.3
 STATUS_PERIOD_S = 0.02  # MASTER_STATUS and MASTER_ADAPT (their GenMsgCycleTime)
 MODE_OFF, MODE_BALANCE, MODE_FAULT_STOP = 0, 1, 2
 SAMPLES = ("IMU_ACCEL", "IMU_GYRO", "POT_SAMPLE")
+BUS_FAULT = "BUS_"  # + the role, in `faults`
 SIDES = ("L", "R")
 
 
@@ -213,7 +220,7 @@ class MasterBoard(Board):
                 "FAULT_WHEEL_R": int("WHEEL_R" in self.faults),
                 "FAULT_HMI_LOST": 0,
                 "FAULT_BAD_FRAME": 0,
-                "FAULT_BUS_ERROR": 0,
+                "FAULT_BUS_ERROR": int(any(f.startswith(BUS_FAULT) for f in self.faults)),
                 "TORQUE_SATURATED": int(saturated),
             },
         )
@@ -223,15 +230,30 @@ class MasterBoard(Board):
         self.faults.add(node)
         return [_zero_torque(MODE_FAULT_STOP), self._emergency("HEARTBEAT_LOST")]
 
+    def on_node_back(self, node: str, now: float) -> list[Frame]:
+        """A wheel late at boot is taken back; after the first control period, not."""
+        if self.output is not None or node not in self.faults:
+            return []
+        self.faults.discard(node)
+        return [] if self.faults else [self._emergency("NO_ERROR", register=0)]
+
+    def on_bus_lost(self, bus: str, now: float) -> list[Frame]:
+        """No samples (io) or no wheels to command (vehicle): FAULT, zero torque."""
+        self.faults.add(BUS_FAULT + bus.upper())
+        return [_zero_torque(MODE_FAULT_STOP), self._emergency("BUS_ERROR")]
+
+    def on_bus_back(self, bus: str, now: float) -> list[Frame]:
+        return [self._emergency("BUS_OFF_RECOVERED")]
+
     def stop(self, now: float) -> list[Frame]:
         super().stop(now)
         return [_zero_torque(MODE_OFF)]
 
-    def _emergency(self, code: str) -> Frame:
+    def _emergency(self, code: str, register: int = 1) -> Frame:
         return Frame(
             VEHICLE,
             emcy_name(self.node),
-            {"ERROR_CODE": code, "ERROR_REGISTER": 1, "FAULT_NODE": 0, "FAULT_DETAIL": 0},
+            {"ERROR_CODE": code, "ERROR_REGISTER": register, "FAULT_NODE": 0, "FAULT_DETAIL": 0},
         )
 
 

@@ -12,7 +12,12 @@ comes, as real firmware does.
 
 Safety: no valid TORQUE_CMD for 50 ms → the torque ramps to zero, FAULT_CMD_TIMEOUT is set
 and an emergency frame goes out; a bad TORQUE_CMD (CRC, range, counter) is counted and
-ignored.
+ignored. A bus lost (`on_bus_lost`) → zero torque at once, not ramped (a dead bus brings no
+newer command, and the old one is stale), FAULT_BUS_ERROR set (it stays set) and an
+emergency BUS_ERROR on the vehicle bus if that still works. While the vehicle bus is lost
+commands are ignored and every encoder sample drives zero; once it is back an emergency
+BUS_OFF_RECOVERED says so, and the board follows the next valid command (the master, having
+missed this board's heartbeat, has gone to FAULT and commands zero).
 """
 
 from __future__ import annotations
@@ -54,6 +59,8 @@ class WheelBoard(Board):
         self._command = 0.0  # latest valid command [N·m]
         self._timed_out = False
         self._early: tuple[int, float] | None = None  # (counter, torque) ahead of its tick
+        self.buses_lost: set[str] = set()
+        self._bus_fault = False  # latched, as the driver's own fault bits are
         self.bad_commands = 0
         self.lost_commands = 0
 
@@ -95,7 +102,7 @@ class WheelBoard(Board):
                     "FAULT_MASTER_LOST": 0,
                     "FAULT_ENCODER": 0,
                     "FAULT_OVERSPEED": 0,
-                    "FAULT_BUS_ERROR": 0,
+                    "FAULT_BUS_ERROR": int(self._bus_fault),
                     "TORQUE_LIMITED": int(bool(fault & Fault.OVER_RANGE)),
                     "WHEEL_STATUS_COUNTER": counter,
                     "DRIVE_MODE": MODE_BALANCE if not self._timed_out else 0,
@@ -111,8 +118,9 @@ class WheelBoard(Board):
         out = list(self._status)
         if self._early is not None and self._early[0] == counter:
             out += self._release(self._early[1])
-        if self.config.mode is Mode.REALTIME and self._timed_out:
-            # No commands to answer: the ramp to zero is paced by the encoder's samples.
+        if (self.config.mode is Mode.REALTIME and self._timed_out) or VEHICLE in self.buses_lost:
+            # No commands to answer: the ramp to zero is paced by the encoder's samples (and
+            # without a vehicle bus no command can come, even in lock-step).
             self._ramp_to_zero(1.0 / self.config.driver.rate_hz)
             out.append(self._drive_frame(self._command))
         return out
@@ -122,6 +130,8 @@ class WheelBoard(Board):
             self.bad_commands += 1
             self.driver.fault |= Fault.BAD_COMMAND
             return []
+        if VEHICLE in self.buses_lost:
+            return []  # a bus that cannot carry this board's status must not steer it
         self.lost_commands += rx.lost
         signals = rx.frame.signals
         side = f"TORQUE_{self.suffix}"
@@ -183,6 +193,20 @@ class WheelBoard(Board):
 
     def on_node_lost(self, node: str, now: float) -> list[Frame]:
         return [self._emergency("HEARTBEAT_LOST")]
+
+    def on_bus_lost(self, bus: str, now: float) -> list[Frame]:
+        """Zero torque on the motor now; say so on whichever bus still works."""
+        self.buses_lost.add(bus)
+        self._bus_fault = True
+        self._timed_out = True
+        self._command = 0.0
+        self._early = None
+        self._in_flight = deque([0.0] * self.config.delay_periods)
+        return [self._drive_frame(0.0), self._emergency("BUS_ERROR")]
+
+    def on_bus_back(self, bus: str, now: float) -> list[Frame]:
+        self.buses_lost.discard(bus)
+        return [self._emergency("BUS_OFF_RECOVERED")]
 
     def stop(self, now: float) -> list[Frame]:
         super().stop(now)

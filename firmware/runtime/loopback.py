@@ -10,6 +10,12 @@ the LAN, and a sender hears its own frames back. This bus:
   refused with a ``ValueError``;
 - drops the multicast echo of its own frames, as a CAN controller does (unless
   ``receive_own_messages=True``), and drops datagrams that do not come from 127.0.0.0/8;
+- applies `set_filters` in the kernel, as a CAN controller's acceptance filters (or
+  SocketCAN's ``CAN_RAW_FILTER``) do: a classic BPF program on the socket
+  (``SO_ATTACH_FILTER``, Linux) drops the frames no filter accepts, and the echo of the
+  bus's own frames, before they wake the process. Every process on a bus receives every
+  datagram of its group, and waking up for a frame costs a Python process more than
+  handling it; elsewhere the filters apply in Python;
 - uses a 4 MiB receive buffer (best effort) so a receiver that falls behind a burst
   loses fewer frames.
 
@@ -27,6 +33,7 @@ is installed. ``python -m firmware.runtime.loopback GROUP --port PORT`` dumps a 
 from __future__ import annotations
 
 import argparse
+import ctypes
 import ipaddress
 import logging
 import os
@@ -38,7 +45,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import can
-import msgpack
 from can import BusABC, CanProtocol, Message
 
 log = logging.getLogger(__name__)
@@ -52,8 +58,15 @@ DEFAULT_PORT = DEFAULT_PORTS[VEHICLE_GROUP]
 
 LOOPBACK_ADDRESS = "127.0.0.1"
 RECEIVE_BUFFER_BYTES = 4 * 1024 * 1024
-_MAX_DATAGRAM = 2048  # a packed CAN FD frame is ~120 bytes; anything larger is not ours
-_FORMAT_VERSION = 1
+_MAX_DATAGRAM = 2048  # a CAN FD frame is 88 bytes here; anything larger is not ours
+_FORMAT_VERSION = 2
+#: One datagram, one frame: this header, then the data bytes. Fixed offsets, so that the
+#: kernel's filter can read the ID and the sender (see `_kernel_filter`).
+_HEADER = struct.Struct("!BBBxIQd")  # version, flags, dlc, -, arbitration ID, sender, time
+_FLAG_EXTENDED, _FLAG_REMOTE, _FLAG_ERROR = 0x01, 0x02, 0x04
+_FLAG_FD, _FLAG_BRS, _FLAG_ESI = 0x08, 0x10, 0x20
+_SO_ATTACH_FILTER = getattr(socket, "SO_ATTACH_FILTER", 26)  # Linux's value
+_DONTWAIT = getattr(socket, "MSG_DONTWAIT", 0)
 
 
 @dataclass
@@ -62,7 +75,7 @@ class LoopbackStats:
 
     sent: int = 0
     received: int = 0
-    dropped_own: int = 0  # multicast echo of our own frames, dropped like CAN does
+    dropped_own: int = 0  # multicast echo of our own frames that reached Python
     dropped_foreign: int = 0  # datagrams from outside 127.0.0.0/8 (should never happen)
     malformed: int = 0  # datagrams on our group+port that are not our frames
     dropped_injected: int = 0  # lost on purpose (`drop_every`)
@@ -100,6 +113,61 @@ def _check_pinned_to_loopback(interface: str, ttl: int) -> None:
         )
 
 
+# Classic BPF (linux/filter.h): the opcodes used, and where the datagram starts. A UDP
+# socket's filter sees the packet from the UDP header (8 bytes) on.
+_BPF_LD_W, _BPF_LD_B = 0x20, 0x30  # BPF_LD|BPF_W|BPF_ABS, BPF_LD|BPF_B|BPF_ABS
+_BPF_AND, _BPF_JEQ, _BPF_JSET, _BPF_RET = 0x54, 0x15, 0x45, 0x06  # ALU|AND|K, JMP|..|K, RET|K
+_UDP_HEADER = 8
+_ACCEPT, _DROP = 0xFFFF_FFFF, 0
+
+
+def _kernel_filter(
+    filters: can.typechecking.CanFilters | None, own_sender: int | None
+) -> list[tuple[int, int, int, int]]:
+    """The BPF program that does in the kernel what `BusABC._matches_filters` does in Python,
+    and drops the echo of `own_sender`'s frames. Datagrams that are not frames of this
+    format pass, for `_decode` to count and report; error frames pass, as python-can's
+    filters do not apply to them on SocketCAN either."""
+    at = _UDP_HEADER
+    version, flags, ident = at, at + 1, at + 4
+    sender_high, sender_low = at + 8, at + 12
+    prog = [
+        (_BPF_LD_B, 0, 0, version),
+        (_BPF_JEQ, 1, 0, _FORMAT_VERSION),
+        (_BPF_RET, 0, 0, _ACCEPT),
+    ]
+    if own_sender is not None:
+        prog += [
+            (_BPF_LD_W, 0, 0, sender_high),
+            (_BPF_JEQ, 0, 3, own_sender >> 32),
+            (_BPF_LD_W, 0, 0, sender_low),
+            (_BPF_JEQ, 0, 1, own_sender & 0xFFFF_FFFF),
+            (_BPF_RET, 0, 0, _DROP),
+        ]
+    prog += [(_BPF_LD_B, 0, 0, flags), (_BPF_JSET, 0, 1, _FLAG_ERROR), (_BPF_RET, 0, 0, _ACCEPT)]
+    if not filters:
+        return [*prog, (_BPF_RET, 0, 0, _ACCEPT)]
+    for f in filters:
+        mask = int(f["can_mask"]) & 0x1FFF_FFFF
+        match = [
+            (_BPF_LD_W, 0, 0, ident),
+            (_BPF_AND, 0, 0, mask),
+            (_BPF_JEQ, 0, 0, int(f["can_id"]) & mask),  # jf: to the next filter, below
+        ]
+        if "extended" in f:
+            wanted = _FLAG_EXTENDED if f["extended"] else 0
+            match += [
+                (_BPF_LD_B, 0, 0, flags),
+                (_BPF_AND, 0, 0, _FLAG_EXTENDED),
+                (_BPF_JEQ, 0, 1, wanted),
+            ]
+        match.append((_BPF_RET, 0, 0, _ACCEPT))
+        op, jt, _, k = match[2]
+        match[2] = (op, jt, len(match) - 3, k)
+        prog += match
+    return [*prog, (_BPF_RET, 0, 0, _DROP)]
+
+
 class LoopbackMulticastBus(BusABC):
     """python-can bus over UDP multicast on 127.0.0.1 (interface name ``loopback``).
 
@@ -109,7 +177,8 @@ class LoopbackMulticastBus(BusABC):
     :param receive_own_messages: deliver our own frames back (``is_rx=False``).
     :param multicast_interface: must be 127.0.0.1; there only to refuse others loudly.
     :param ttl: must be 0; ``hop_limit`` (python-can's udp_multicast name) is an alias.
-    :param can_filters: see :meth:`can.BusABC.set_filters` (applied in Python).
+    :param can_filters: see :meth:`can.BusABC.set_filters` (applied in the kernel on
+        Linux, else in Python).
     """
 
     def __init__(
@@ -151,8 +220,8 @@ class LoopbackMulticastBus(BusABC):
         # mistake each other's frames for their own echo.
         self.sender_id = int.from_bytes(os.urandom(8), "big")
         self._destination = (str(group), port)
-        self._packer = msgpack.Packer(use_bin_type=True)
         self._socket = self._open_socket(group, port)
+        self._kernel_filtered = False  # set_filters' filters are applied by the kernel
         self._can_protocol = CanProtocol.CAN_FD
         super().__init__(channel=self.channel, can_filters=can_filters, **kwargs)
 
@@ -189,23 +258,18 @@ class LoopbackMulticastBus(BusABC):
 
     def send(self, msg: Message, timeout: float | None = None) -> None:
         """Put one frame on the bus (``timeout`` is unused: a loopback send never waits)."""
-        wire_time = time.time()
-        datagram = self._packer.pack(
-            [
-                _FORMAT_VERSION,
-                self.sender_id,
-                wire_time,
-                msg.arbitration_id,
-                msg.is_extended_id,
-                msg.is_remote_frame,
-                msg.is_error_frame,
-                msg.is_fd,
-                msg.bitrate_switch,
-                msg.error_state_indicator,
-                msg.dlc,
-                bytes(msg.data),
-            ]
+        flags = (
+            _FLAG_EXTENDED * msg.is_extended_id
+            | _FLAG_REMOTE * msg.is_remote_frame
+            | _FLAG_ERROR * msg.is_error_frame
+            | _FLAG_FD * msg.is_fd
+            | _FLAG_BRS * msg.bitrate_switch
+            | _FLAG_ESI * msg.error_state_indicator
         )
+        header = _HEADER.pack(
+            _FORMAT_VERSION, flags, msg.dlc, msg.arbitration_id, self.sender_id, time.time()
+        )
+        datagram = header + bytes(msg.data)
         try:
             self._socket.sendto(datagram, self._destination)
         except OSError as error:
@@ -217,23 +281,23 @@ class LoopbackMulticastBus(BusABC):
     def _recv_internal(self, timeout: float | None) -> tuple[Message | None, bool]:
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
-            remaining = None if deadline is None else max(0.0, deadline - time.monotonic())
-            readable, _, _ = select.select([self._socket], [], [], remaining)
-            if readable:
-                try:
-                    datagram, (source, _) = self._socket.recvfrom(
-                        _MAX_DATAGRAM, getattr(socket, "MSG_DONTWAIT", 0)
-                    )
-                except BlockingIOError:  # another reader of this bus took it
-                    datagram = None
-                if datagram is not None:
-                    msg = self._decode(datagram, source)
-                    if msg is not None and self._inject_loss():
-                        msg = None
-                    if msg is not None:
-                        return msg, False
-            if deadline is not None and time.monotonic() >= deadline:
+            # Try first, wait only when nothing is queued: an event loop that drains the
+            # bus after its own select then costs one system call per frame, not two.
+            try:
+                if not _DONTWAIT and not select.select([self._socket], [], [], 0)[0]:
+                    raise BlockingIOError  # no MSG_DONTWAIT (Windows): ask first
+                datagram, (source, _) = self._socket.recvfrom(_MAX_DATAGRAM, _DONTWAIT)
+            except BlockingIOError:  # nothing queued, or another reader of this bus took it
+                datagram = None
+            if datagram is not None:
+                msg = self._decode(datagram, source)
+                if msg is not None and not self._inject_loss():
+                    return msg, self._kernel_filtered
+                continue
+            remaining = None if deadline is None else deadline - time.monotonic()
+            if remaining is not None and remaining <= 0:
                 return None, False
+            select.select([self._socket], [], [], remaining)
 
     def _inject_loss(self) -> bool:
         if not self.drop_every:
@@ -250,12 +314,12 @@ class LoopbackMulticastBus(BusABC):
             log.warning("dropped a datagram from %s on %s", source, self.channel_info)
             return None
         try:
-            fields = msgpack.unpackb(datagram, raw=False)
-            if not (isinstance(fields, list) and len(fields) == 12):
-                raise ValueError("not a 12-field frame record")
-            if fields[0] != _FORMAT_VERSION:
-                raise ValueError(f"format version {fields[0]!r}, expected {_FORMAT_VERSION}")
-        except (ValueError, TypeError, msgpack.UnpackException) as problem:
+            if len(datagram) < _HEADER.size:
+                raise ValueError(f"{len(datagram)} bytes, shorter than a frame header")
+            version, flags, dlc, arbitration_id, sender, wire_time = _HEADER.unpack_from(datagram)
+            if version != _FORMAT_VERSION:
+                raise ValueError(f"format version {version}, expected {_FORMAT_VERSION}")
+        except (ValueError, struct.error) as problem:
             self.stats.malformed += 1
             # Logged once: a stray sender on our port would otherwise flood the log.
             level = logging.WARNING if self.stats.malformed == 1 else logging.DEBUG
@@ -268,8 +332,6 @@ class LoopbackMulticastBus(BusABC):
                 self.port,
             )
             return None
-        (_, sender, wire_time, arbitration_id, extended, remote, error, fd, brs, esi, dlc,
-         data) = fields  # fmt: skip
         own = sender == self.sender_id
         if own and not self.receive_own_messages:
             self.stats.dropped_own += 1
@@ -278,17 +340,34 @@ class LoopbackMulticastBus(BusABC):
         return Message(
             timestamp=wire_time,  # the same for every receiver, as on a real bus
             arbitration_id=arbitration_id,
-            is_extended_id=extended,
-            is_remote_frame=remote,
-            is_error_frame=error,
-            is_fd=fd,
-            bitrate_switch=brs,
-            error_state_indicator=esi,
+            is_extended_id=bool(flags & _FLAG_EXTENDED),
+            is_remote_frame=bool(flags & _FLAG_REMOTE),
+            is_error_frame=bool(flags & _FLAG_ERROR),
+            is_fd=bool(flags & _FLAG_FD),
+            bitrate_switch=bool(flags & _FLAG_BRS),
+            error_state_indicator=bool(flags & _FLAG_ESI),
             dlc=dlc,
-            data=data,
+            data=datagram[_HEADER.size :],
             channel=self.channel,
             is_rx=not own,
         )
+
+    def _apply_filters(self, filters: can.typechecking.CanFilters | None) -> None:
+        """`set_filters`: a BPF program on the socket (see `_kernel_filter`); where the
+        kernel takes none, `BusABC.recv` applies the filters in Python."""
+        own = None if self.receive_own_messages else self.sender_id
+        program = _kernel_filter(filters, own)
+        code = b"".join(struct.pack("HBBI", *insn) for insn in program)
+        buffer = ctypes.create_string_buffer(code, len(code))
+        fprog = struct.pack("HL", len(program), ctypes.addressof(buffer))  # struct sock_fprog
+        try:
+            self._socket.setsockopt(socket.SOL_SOCKET, _SO_ATTACH_FILTER, fprog)
+        except OSError as error:
+            if self._kernel_filtered or filters:
+                log.debug("%s: filters apply in Python (%s)", self.channel_info, error)
+            self._kernel_filtered = False
+            return
+        self._kernel_filtered = True
 
     def fileno(self) -> int:
         """The socket's descriptor, for an event loop's ``select`` (-1 once shut down)."""

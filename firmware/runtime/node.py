@@ -14,7 +14,9 @@ Receive path
     at construction, so a frame meant for other boards costs a dictionary look-up and is
     counted as ``ignored_foreign``, as are frames with IDs in neither database. Frames
     whose DBC sender is this board (the multicast echo, a bus looped back by mistake) are
-    counted as ``ignored_own`` and dropped. Every received frame reaches `Board.on_frame`
+    counted as ``ignored_own`` and dropped. Where the interface filters below Python, the
+    same table programs its acceptance filters (`_program_acceptance_filters`), so the
+    others' frames do not even wake the process. Every received frame reaches `Board.on_frame`
     as a `Received`: ``fault`` is the codec's check reason ("length", "crc", "range",
     "choice") or "repeated" (same rolling counter twice), ``lost`` the frames missing
     before it by its rolling counter. A frame that fails the codec's check comes with no
@@ -39,6 +41,29 @@ Deadlines
     heartbeat producer sends once at `start` (the CANopen boot-up) and then every period.
     A heartbeat consumer or watchdog lapses when ``now - last >= timeout``, counting from
     `start` for a node or frame never received, and fires once per lapse.
+
+Lost buses
+    A bus is lost when (a) its receive raises (``can.CanError``, ``OSError``: an adapter
+    unplugged, a driver gone), (b) an error frame carries SocketCAN's bus-off class bit
+    (``CAN_ERR_BUSOFF`` in the ID, as python-can's socketcan hands it over), or (c) every
+    send on it has failed for `SEND_FAILURE_LOST_S` (a transmit queue that never drains:
+    no ACK, nobody else on the bus). The node logs one line naming the role and the
+    cause, counts it (``bus_losses``) and calls `Board.on_bus_lost` for every role of that
+    bus object, whose frames make the board safe (zero torque, a fault bit, an emergency
+    frame on whatever still works). Then, per cause: (a) the bus object is shut down,
+    frames for it are dropped and counted (``dropped_bus_lost``), and the node calls
+    ``reopen(role)`` every `REOPEN_INTERVAL_S`; (b) the bus object is kept, and any frame
+    received on it again (or SocketCAN's ``CAN_ERR_RESTARTED``) means it is back; (c) the
+    node keeps sending, and the first send that succeeds means it is back. A bus back
+    calls `Board.on_bus_back` (the rolling-counter checks of its frames start afresh). A
+    bus of cause (a) or (b) not back within ``bus_grace_s`` of wall time (at once for (a)
+    without ``reopen``) is given up: `failure` says which and why, and the node stops
+    (`run` returns through `stop_node`: the board's stop frames, a STOPPED heartbeat, on
+    the buses that still work). Cause (c) never stops the node: a board alone on its bus
+    waits for the others, safe, as a CAN controller in error-passive keeps retrying.
+
+    Error frames never reach the board. They are counted (``error_frames``) and logged at
+    most once per `ERROR_FRAME_LOG_INTERVAL_S`, with the count since the last such line.
 """
 
 from __future__ import annotations
@@ -85,6 +110,24 @@ MAX_WAIT_S = 0.05  # longest single wait, so that an external stop Event is seen
 POLL_SLICE_S = 0.001  # how often buses without a file descriptor are polled
 MAX_FRAMES_PER_POLL = 1000  # per bus: a flooded bus must not starve the timers
 
+BUS_GRACE_S = 2.0  # default: how long a lost bus may take to come back before the node stops
+REOPEN_INTERVAL_S = 0.1  # between attempts to reopen a failed bus
+# Sends failing without one success for this long (and at least this many) lose the bus:
+# one failure is a full queue for a moment, a tenth of a second of them is no ACK.
+SEND_FAILURE_LOST_S = 0.1
+SEND_FAILURE_LOST_COUNT = 3
+ERROR_FRAME_LOG_INTERVAL_S = 5.0
+# SocketCAN error classes (linux/can/error.h), in the ID of an error frame.
+CAN_ERR_BUSOFF = 0x040
+CAN_ERR_RESTARTED = 0x100
+# What a backend raises for a bus that stopped working; anything else is a bug.
+BUS_ERRORS = (can.CanError, OSError)
+
+# Why a bus was lost (see "Lost buses" in the module docstring).
+LOST_FAILED = "failed"  # receive raised: the bus object is shut down and reopened
+LOST_BUS_OFF = "bus-off"  # the controller left the bus: kept, back on its next frame
+LOST_NO_ACK = "no-ack"  # sends keep failing: kept, back on the next good send
+
 
 @dataclass
 class NodeStats:
@@ -104,6 +147,10 @@ class NodeStats:
     ignored_own: int = 0
     ignored_foreign: int = 0
     error_frames: int = 0
+    bus_losses: Counter[str] = field(default_factory=Counter)  # by role
+    reopen_attempts: Counter[str] = field(default_factory=Counter)  # by role, failed ones
+    # Frames a board sent to a bus that was down (failed and not yet reopened), by name.
+    dropped_bus_lost: Counter[str] = field(default_factory=Counter)
 
     def bad_by_reason(self) -> Counter[str]:
         """Bad frames summed over message names, by reason."""
@@ -134,7 +181,44 @@ class NodeStats:
             "ignored_own": self.ignored_own,
             "ignored_foreign": self.ignored_foreign,
             "error_frames": self.error_frames,
+            "bus_losses": dict(self.bus_losses),
+            "reopen_attempts": dict(self.reopen_attempts),
+            "dropped_bus_lost": dict(self.dropped_bus_lost),
         }
+
+
+@dataclass(frozen=True)
+class BusFailure:
+    """A bus the node gave up on: it stopped because of it."""
+
+    roles: tuple[str, ...]  # every role the lost bus object carried
+    kind: str  # LOST_FAILED or LOST_BUS_OFF
+    cause: str  # what happened, one line (the exception's text)
+    lost_for_s: float  # wall time from the loss to giving up
+    attempts: int  # reopen attempts that failed
+    last_error: str | None  # the last of them, one line
+
+    def __str__(self) -> str:
+        text = f"the {'+'.join(self.roles)} bus was lost ({self.cause}) and "
+        if self.kind == LOST_FAILED and self.attempts == 0:
+            return text + "nothing could reopen it"
+        text += f"did not come back within {self.lost_for_s:.1f} s"
+        if self.attempts:
+            text += f" ({self.attempts} reopen attempts, the last: {self.last_error})"
+        return text
+
+
+@dataclass
+class _Loss:
+    """A lost bus object, while the node waits for it to come back."""
+
+    roles: tuple[str, ...]
+    kind: str
+    cause: str
+    since: float  # wall clock
+    next_attempt: float = 0.0
+    attempts: int = 0
+    last_error: str | None = None
 
 
 @dataclass
@@ -216,6 +300,10 @@ class _Route:
     def __post_init__(self) -> None:
         object.__setattr__(self, "take", _nonblocking_receiver(self.bus))
 
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(role for role, _ in self.roles)
+
 
 @functools.cache
 def _default_codec(role: str) -> Codec:
@@ -258,6 +346,32 @@ def _nonblocking_receiver(bus: can.BusABC) -> Callable[[], can.Message | None]:
     return partial(bus.recv, 0)
 
 
+def _program_acceptance_filters(route: _Route) -> None:
+    """Where the interface filters below Python (SocketCAN's CAN_RAW_FILTER, the loopback
+    fallback's BPF program, an adapter's acceptance filters: it overrides
+    `BusABC._apply_filters`), let it drop the frames this board neither receives nor sends:
+    a process then does not wake up for the other boards' traffic. Elsewhere (python-can's
+    virtual bus filters in `recv`, after the copy is made) the receive table alone does it."""
+    bus = route.bus
+    if type(bus)._apply_filters is can.BusABC._apply_filters or bus.filters:
+        return  # no filters below Python, or the user's own: leave them
+    accepted = sorted(frame_id for frame_id, entry in route.rx.items() if not entry.own)
+    if accepted:
+        bus.set_filters(
+            [{"can_id": frame_id, "can_mask": 0x7FF, "extended": False} for frame_id in accepted]
+        )
+
+
+def _one_line(error: BaseException) -> str:
+    """The error's text on one line, with its cause's: python-can's wrappers ("Could not
+    read from serial device") leave the OS's reason to the chained exception."""
+    text = str(error) or type(error).__name__
+    cause = error.__cause__
+    if cause is not None and str(cause) and str(cause) not in text:
+        text += f" ({cause})"
+    return " ".join(text.split())
+
+
 def _fileno(bus: can.BusABC) -> int:
     try:
         return bus.fileno()
@@ -275,7 +389,13 @@ class Node:
     :param mode: `Mode.REALTIME` (wall clock) or `Mode.LOCKSTEP` (the plant's tick).
     :param codecs: role → codec; missing roles get the project's DBC for that role.
     :param heartbeat_period_s: heartbeat producer period; None for no heartbeat.
-    :param clock: monotonic seconds, for real time (tests pass a fake one).
+    :param clock: monotonic seconds, for real time and for the lost-bus grace (tests pass
+        a fake one).
+    :param reopen: role → a newly opened bus for that role, raising when it cannot be
+        opened (e.g. `firmware.runtime.bus.open_bus` of the role's SPEC); called after a
+        bus failed (see "Lost buses"). None: a failed bus is given up at once.
+    :param bus_grace_s: how long (wall time) a lost bus may take to come back before the
+        node gives up and stops.
     """
 
     def __init__(
@@ -286,6 +406,8 @@ class Node:
         codecs: Mapping[str, Codec] | None = None,
         heartbeat_period_s: float | None = 0.1,
         clock: Callable[[], float] = time.monotonic,
+        reopen: Callable[[str], can.BusABC] | None = None,
+        bus_grace_s: float = BUS_GRACE_S,
     ) -> None:
         if not board.node:
             raise ValueError(
@@ -322,7 +444,15 @@ class Node:
         }
         self._tx_counters: dict[tuple[str, str], RollingCounter] = {}
         self._rx_counters: dict[tuple[str, str], CounterCheck] = {}
-        self._send_failing: dict[str, bool] = dict.fromkeys(self._buses, False)
+        # Per role: (wall time of the first failure, failures) since the last good send.
+        self._send_failing: dict[str, tuple[float, int]] = {}
+        self._reopen = reopen
+        self._grace_s = self._positive("bus_grace_s", bus_grace_s)
+        self._losses: dict[str, _Loss] = {}  # by role: every role of a lost bus object
+        self._dead: list[_Route] = []  # routes of failed buses, until reopened
+        self.failure: BusFailure | None = None
+        self._error_log_at: float | None = None  # wall time of the last error-frame line
+        self._error_frames_logged = 0
         self._encode_failed: set[tuple[str, str]] = set()
 
         if self.mode is Mode.LOCKSTEP and IO not in self._buses:
@@ -339,6 +469,7 @@ class Node:
         self._listened = self._build_listened(board.listens())
         for route in self._routes:
             route.rx.update(self._build_rx(route))
+            _program_acceptance_filters(route)
         self._producer: _Periodic | None = None
         if heartbeat_period_s is not None and board.node in can_db.NODE_IDS:
             if VEHICLE in self._buses:
@@ -666,26 +797,44 @@ class Node:
             )
 
     def _transmit(self, role: str, name: str, msg: can.Message) -> None:
+        loss = self._losses.get(role)
+        if loss is not None and loss.kind == LOST_FAILED:
+            self.stats.dropped_bus_lost[name] += 1  # no bus object to send on until reopened
+            return
         bus = self._buses[role]
         try:
             bus.send(msg)
-        except (can.CanError, OSError) as error:
-            self.stats.send_errors[name] += 1
-            if not self._send_failing[role]:
-                self._send_failing[role] = True
-                log.warning(
-                    "%s: cannot send %s on the %s bus (%s); counting further failures "
-                    "silently until a send succeeds",
-                    self,
-                    name,
-                    role,
-                    error,
-                )
+        except BUS_ERRORS as error:
+            self._send_failed(role, name, error)
             return
-        if self._send_failing[role]:
-            self._send_failing[role] = False
+        if role in self._send_failing:
+            del self._send_failing[role]
             log.info("%s: sending on the %s bus works again", self, role)
+            if loss is not None and loss.kind == LOST_NO_ACK:
+                self._bus_back(loss)
         self.stats.frames_tx[name] += 1
+
+    def _send_failed(self, role: str, name: str, error: Exception) -> None:
+        self.stats.send_errors[name] += 1
+        now = self._clock()
+        first, count = self._send_failing.get(role, (now, 0))
+        self._send_failing[role] = (first, count + 1)
+        if count == 0:
+            log.warning(
+                "%s: cannot send %s on the %s bus (%s); counting further failures "
+                "silently until a send succeeds",
+                self,
+                name,
+                role,
+                error,
+            )
+        if (
+            role not in self._losses
+            and count + 1 >= SEND_FAILURE_LOST_COUNT
+            and now - first >= SEND_FAILURE_LOST_S
+        ):
+            cause = f"{count + 1} sends failed in {now - first:.2f} s, the last: {_one_line(error)}"
+            self._bus_lost(self._route_of(role), LOST_NO_ACK, cause)
 
     def _emit(self, frames: Iterable[Frame] | None) -> None:
         """Encode and send what a board handler returned (None is taken as nothing)."""
@@ -719,8 +868,12 @@ class Node:
     def _on_message(self, msg: can.Message, route: _Route) -> None:
         stats = self.stats
         if msg.is_error_frame:
-            stats.error_frames += 1
+            self._on_error_frame(msg, route)
             return
+        if self._losses:
+            loss = self._losses.get(route.names[0])
+            if loss is not None and loss.kind == LOST_BUS_OFF:
+                self._bus_back(loss)  # a frame again: the controller is back on the bus
         # Only this board's frames and the ones it receives are in the table, so nothing
         # else is decoded (an extended or remote frame is never one of the DBC's).
         entry = (
@@ -773,12 +926,42 @@ class Node:
             self.board.on_frame(Received(Frame(entry.role, name, signals), fault, lost), now)
         )
 
+    def _on_error_frame(self, msg: can.Message, route: _Route) -> None:
+        self.stats.error_frames += 1
+        now = self._clock()
+        if self._error_log_at is None or now - self._error_log_at >= ERROR_FRAME_LOG_INTERVAL_S:
+            log.warning(
+                "%s: error frame on the %s bus (ID 0x%03X, data %s), %d in all since the "
+                "last such line; further ones are counted for %.0f s before the next line",
+                self,
+                "+".join(route.names),
+                msg.arbitration_id,
+                bytes(msg.data).hex() or "none",
+                self.stats.error_frames - self._error_frames_logged,
+                ERROR_FRAME_LOG_INTERVAL_S,
+            )
+            self._error_log_at, self._error_frames_logged = now, self.stats.error_frames
+        if msg.arbitration_id & CAN_ERR_BUSOFF:
+            self._bus_lost(route, LOST_BUS_OFF, "the controller went bus-off (error frame)")
+        elif msg.arbitration_id & CAN_ERR_RESTARTED:
+            loss = self._losses.get(route.names[0])
+            if loss is not None and loss.kind == LOST_BUS_OFF:
+                self._bus_back(loss)
+
+    def _take(self, route: _Route) -> can.Message | None:
+        """The route's next frame, or None; a receive that fails loses the bus."""
+        try:
+            return route.take()
+        except BUS_ERRORS as error:
+            self._bus_lost(route, LOST_FAILED, f"receive failed: {_one_line(error)}")
+            return None
+
     def _drain_route(self, route: _Route, limit: int | None) -> int:
         count = 0
-        take = route.take
+        take = self._take
         on_message = self._on_message
         while limit is None or count < limit:
-            msg = take()
+            msg = take(route)
             if msg is None:
                 break
             count += 1
@@ -792,7 +975,133 @@ class Node:
         frames drive the timers. Returns the frames taken off the buses.
         """
         self._require_running("drain")
-        return sum(self._drain_route(route, limit_per_bus) for route in self._routes)
+        # A copy: a bus that fails here leaves the list.
+        return sum(self._drain_route(route, limit_per_bus) for route in list(self._routes))
+
+    # -- lost buses ---------------------------------------------------------------------
+
+    @property
+    def lost_buses(self) -> Mapping[str, str]:
+        """Role → why it is lost, for every role lost now (see "Lost buses")."""
+        return {role: f"{loss.kind}: {loss.cause}" for role, loss in self._losses.items()}
+
+    def _route_of(self, role: str) -> _Route:
+        return next(r for r in (*self._routes, *self._dead) if role in r.names)
+
+    def _bus_lost(self, route: _Route, kind: str, cause: str) -> None:
+        """Take note of a lost bus, make the board safe, and (failed) drop the bus object."""
+        roles = route.names
+        loss = self._losses.get(roles[0])
+        if loss is not None and (loss.kind == LOST_FAILED or kind != LOST_FAILED):
+            return  # already lost, and the bus object is no worse off than known
+        now = self._clock()
+        fresh = loss is None
+        if loss is None:
+            loss = _Loss(roles, kind, cause, now)
+            for role in roles:
+                self._losses[role] = loss
+                self.stats.bus_losses[role] += 1
+        else:  # a kept bus (bus-off, no ACK) has now failed outright; the board knows
+            loss.kind, loss.cause = kind, cause
+        if kind == LOST_FAILED:
+            self._routes.remove(route)
+            self._dead.append(route)
+            loss.next_attempt = now  # the first reopen at the next poll
+            try:
+                route.bus.shutdown()
+            except BUS_ERRORS as error:  # e.g. slcan writes its close command to a dead port
+                log.debug("%s: shutting down the failed %s bus: %s", self, "+".join(roles), error)
+        plan = {
+            LOST_FAILED: (
+                f"reopening it for up to {self._grace_s:.1f} s"
+                if self._reopen is not None
+                else "nothing can reopen it: stopping"
+            ),
+            LOST_BUS_OFF: f"waiting up to {self._grace_s:.1f} s for it to come back",
+            LOST_NO_ACK: "waiting for a send to succeed",
+        }[kind]
+        log.warning(
+            "%s: lost the %s bus (%s): board in safe state, %s",
+            self,
+            "+".join(roles),
+            cause,
+            plan,
+        )
+        if fresh:
+            for role in roles:
+                self._emit(self.board.on_bus_lost(role, self.now))
+
+    def _bus_back(self, loss: _Loss) -> None:
+        for role in loss.roles:
+            del self._losses[role]
+        for (role, _), check in self._rx_counters.items():
+            if role in loss.roles:
+                check.reset()  # frames were missed while it was down, not lost in transit
+        log.warning(
+            "%s: the %s bus is back after %.2f s",
+            self,
+            "+".join(loss.roles),
+            self._clock() - loss.since,
+        )
+        for role in loss.roles:
+            self._emit(self.board.on_bus_back(role, self.now))
+
+    def _check_buses(self) -> None:
+        """Reopen failed buses when due; give up on those past their grace."""
+        if self.failure is not None:
+            return  # given up already: the stop is on its way
+        now = self._clock()
+        for loss in {id(x): x for x in self._losses.values()}.values():
+            if loss.kind == LOST_FAILED and self._reopen is not None and now >= loss.next_attempt:
+                if self._try_reopen(loss):
+                    continue
+                now = self._clock()
+            stuck = loss.kind == LOST_FAILED and self._reopen is None
+            if loss.kind != LOST_NO_ACK and (stuck or now - loss.since >= self._grace_s):
+                self._give_up(loss, now)
+                return
+
+    def _try_reopen(self, loss: _Loss) -> bool:
+        assert self._reopen is not None
+        dead = self._route_of(loss.roles[0])
+        try:
+            bus = self._reopen(loss.roles[0])
+        # Whatever the caller's opener raises means "not yet"; it is kept for the report.
+        except Exception as error:
+            loss.attempts += 1
+            loss.last_error = _one_line(error)
+            loss.next_attempt = self._clock() + REOPEN_INTERVAL_S
+            for role in loss.roles:
+                self.stats.reopen_attempts[role] += 1
+            log.debug("%s: reopening the %s bus failed: %s", self, loss.roles[0], error)
+            return False
+        route = _Route(bus, dead.roles, _fileno(bus) >= 0, rx=dead.rx)
+        _program_acceptance_filters(route)
+        self._dead.remove(dead)
+        self._routes.append(route)
+        self._routes.sort(key=lambda r: ROLE_ORDER.index(r.names[0]))
+        for role in loss.roles:
+            self._buses[role] = bus
+        log.info("%s: reopened the %s bus: %s", self, "+".join(loss.roles), bus.channel_info)
+        self._bus_back(loss)
+        return True
+
+    def _give_up(self, loss: _Loss, now: float) -> None:
+        self.failure = BusFailure(
+            loss.roles, loss.kind, loss.cause, now - loss.since, loss.attempts, loss.last_error
+        )
+        log.warning("%s: %s: stopping", self, self.failure)
+        self.request_stop()
+
+    def _bus_wait(self) -> float | None:
+        """Wall seconds until `_check_buses` has something to do; None when no bus is lost."""
+        waits = []
+        for loss in self._losses.values():
+            if loss.kind == LOST_FAILED and self._reopen is not None:
+                waits.append(loss.next_attempt)
+            if loss.kind != LOST_NO_ACK:
+                waits.append(loss.since + self._grace_s)
+        return max(0.0, min(waits) - self._clock()) if waits else None
 
     # -- life cycle ---------------------------------------------------------------------
 
@@ -827,13 +1136,14 @@ class Node:
         Returns the frames it had to take off a bus to find out (buses without a
         descriptor can only be asked by receiving).
         """
-        selectable = [r.bus for r in self._routes if r.selectable]
-        polled = [r for r in self._routes if not r.selectable]
+        routes = list(self._routes)
+        selectable = [r.bus for r in routes if r.selectable]
+        polled = [r for r in routes if not r.selectable]
         end = None if wait is None else time.monotonic() + max(0.0, wait)
         while not self._stop_requested.is_set():
             remaining = None if end is None else end - time.monotonic()
-            if remaining is not None and remaining <= 0:
-                return 0
+            if (remaining is not None and remaining <= 0) or len(self._routes) != len(routes):
+                return 0  # the time is up, or a bus was lost: the caller looks again
             if not polled:
                 if self._select(selectable, remaining):
                     return 0
@@ -842,9 +1152,14 @@ class Node:
                 # A lone bus without a descriptor blocks in its own recv (virtual bus: a
                 # queue wait), in bounded slices so that a stop request is seen.
                 timeout = MAX_WAIT_S if remaining is None else min(MAX_WAIT_S, remaining)
-                msg = polled[0].bus.recv(timeout)
+                route = polled[0]
+                try:
+                    msg = route.bus.recv(timeout)
+                except BUS_ERRORS as error:
+                    self._bus_lost(route, LOST_FAILED, f"receive failed: {_one_line(error)}")
+                    return 0
                 if msg is not None:
-                    self._on_message(msg, polled[0])
+                    self._on_message(msg, route)
                     return 1
                 continue
             timeout = POLL_SLICE_S if remaining is None else min(POLL_SLICE_S, remaining)
@@ -855,14 +1170,24 @@ class Node:
         return 0
 
     def _peek(self, route: _Route) -> int:
-        msg = route.take()
+        msg = self._take(route)
         if msg is None:
             return 0
         self._on_message(msg, route)
         return 1
 
     def _select(self, buses: list[can.BusABC], timeout: float | None) -> bool:
-        readable, _, _ = select.select([*buses, self._wake_r], [], [], timeout)
+        try:
+            readable, _, _ = select.select([*buses, self._wake_r], [], [], timeout)
+        except (*BUS_ERRORS, ValueError):
+            # A descriptor broke under the node (closed, or the bus cannot give one now):
+            # find which, lose it, and let the caller look again.
+            for route in [r for r in self._routes if r.bus in buses]:
+                try:
+                    select.select([route.bus], [], [], 0)
+                except (*BUS_ERRORS, ValueError) as error:
+                    self._bus_lost(route, LOST_FAILED, f"its descriptor failed: {error}")
+            return True
         if self._wake_r in readable:
             with contextlib.suppress(OSError):  # BlockingIOError: drained
                 while self._wake_r.recv(64):
@@ -884,22 +1209,29 @@ class Node:
                 if deadline is not None:
                     until = max(0.0, deadline - self.now)
                     wait = until if wait is None else min(wait, until)
+            if self._losses:
+                until = self._bus_wait()
+                if until is not None:
+                    wait = until if wait is None else min(wait, until)
             processed = self._wait(wait)
             processed += self.drain(MAX_FRAMES_PER_POLL)
         if self.mode is Mode.REALTIME:
             self._run_due(self.now)
+        if self._losses:
+            self._check_buses()
         return processed
 
     def run(self, stop: threading.Event | None = None) -> None:
         """Start (if not yet), loop on `poll` until `stop` is set or a stop is requested
-        (`request_stop`, SIGINT/SIGTERM), then `stop_node`. Also stops the node cleanly
-        (zero-torque frames, STOPPED heartbeat) when a board handler raises."""
+        (`request_stop`, SIGINT/SIGTERM, a lost bus given up: then `failure` says why),
+        then `stop_node`. Also stops the node cleanly (zero-torque frames, STOPPED
+        heartbeat) when a board handler raises."""
         if not self._started:
             self.start()
         try:
             while not self._stop_requested.is_set() and not (stop is not None and stop.is_set()):
                 self.poll(MAX_WAIT_S)
-            if self._stop_requested.is_set():
+            if self._stop_requested.is_set() and self.failure is None:
                 log.info("%s: stop requested", self)
         finally:
             self.stop_node()
@@ -947,10 +1279,10 @@ class Node:
                 if self._producer is not None:
                     self._send_heartbeat(NmtState.STOPPED)
         finally:
-            for route in self._routes:
+            for route in self._routes:  # the failed ones are shut down already
                 try:
                     route.bus.shutdown()
-                except (can.CanError, OSError) as error:
+                except BUS_ERRORS as error:
                     log.warning("%s: shutting down %s failed: %s", self, route.bus, error)
             self._wake_r.close()
             self._wake_w.close()

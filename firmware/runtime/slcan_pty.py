@@ -34,20 +34,38 @@ anything else  (incl. CAN FD ``d D b B Y``)            BELL
 Frames to the host use the same ``t``/``T``/``r``/``R`` lines. F flags (LAWICEL): 0x01 RX
 FIFO full, 0x04 error warning, 0x08 data overrun, 0x20 error passive, 0x80 bus error.
 
-Faults: `unplug` hangs the pty up, so the host's next read or write fails as with a pulled
-USB adapter; ``no_ack`` (or a `bus_bitrate` other than the one set with ``S``) makes host
-frames vanish unacknowledged (answered ``z`` but not forwarded) and raises 0xA4 in ``F``.
-A host that does not read makes the pty fill up: frames to it are then dropped (overrun).
+Faults:
+
+- `unplug` hangs the pty up, so the host's next read or write fails as with a pulled USB
+  adapter, and removes ``link``; `replug` is the adapter plugged in again: a new adapter on
+  the same backend, on a new pty (the device name may differ, as /dev/ttyACM0 may come back
+  as /dev/ttyACM1) with ``link`` pointing at it again, as udev's /dev/serial/by-id names
+  do. A host that opens ``link`` finds it again; one holding the old device name does not.
+- ``no_ack`` (or a `bus_bitrate` other than the one set with ``S``): host frames vanish
+  unacknowledged (answered ``z`` but not forwarded), ``F`` says 0xA4 (a board alone on
+  the bus).
+- ``bus_off``: the controller has left the bus: host frames are refused (BELL), backend
+  frames are not written, ``F`` says 0xA4; clearing it is the controller's restart.
+- A host that does not read makes the pty fill up: frames to it are then dropped (overrun).
+
+What the host learns of these depends on its driver. python-can's ``slcan`` (4.6) never
+sends ``F`` and reads every answer line but frames as nothing (``z``, BELL alike), so no
+ACK and bus-off reach it as silence only (its heartbeat consumers and watchdogs notice);
+an unplug reaches it as `can.CanOperationError` from recv and send. LAWICEL has no error
+frame line, nor does python-can's ``slcan`` parse one: error frames on the backend cannot
+be passed on and are counted (``dropped_unsupported``).
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 import select
 import threading
 import time
 import tty
 from dataclasses import dataclass
+from pathlib import Path
 
 import can
 
@@ -70,6 +88,7 @@ class SlcanStats:
     dropped_no_ack: int = 0  # host frames lost to the no-ACK fault or a bitrate mismatch
     dropped_overrun: int = 0  # lines lost because the host did not read the pty
     dropped_unsupported: int = 0  # backend frames LAWICEL cannot carry (FD, error frames)
+    dropped_bus_off: int = 0  # host and backend frames while the controller is bus-off
 
 
 def format_frame(msg: can.Message, timestamp_ms: int | None = None) -> bytes:
@@ -105,7 +124,13 @@ def parse_frame(line: str) -> can.Message:
 
 
 class SlcanPty:
-    """An emulated SLCAN adapter: use as ``with SlcanPty(backend) as pty: ... pty.device``."""
+    """An emulated SLCAN adapter: use as ``with SlcanPty(backend) as pty: ... pty.device``.
+
+    :param backend: the bus the adapter's CAN side is wired to; never shut down here.
+    :param bus_bitrate: the backend's bitrate; None: whatever ``S`` sets talks to it.
+    :param link: a path made a symlink to ``device`` while the adapter is plugged in (an
+        existing symlink there is replaced; anything else there is refused).
+    """
 
     def __init__(
         self,
@@ -114,13 +139,20 @@ class SlcanPty:
         bus_bitrate: int | None = None,
         version: str = "1013",
         serial_number: str = "ES01",
+        link: str | os.PathLike[str] | None = None,
     ) -> None:
         self.backend = backend
-        self.bus_bitrate = bus_bitrate  # None: any bitrate set with S talks to the backend
+        self.bus_bitrate = bus_bitrate
         self.version, self.serial_number = version, serial_number
+        self.link = None if link is None else Path(link)
+        if self.link is not None and self.link.exists() and not self.link.is_symlink():
+            raise FileExistsError(
+                f"SLCAN link {self.link} exists and is no symlink: give a free path for it"
+            )
         self.stats = SlcanStats()
         self.bitrate: int | None = None
         self.is_open = self.listen_only = self.timestamps = self.no_ack = False
+        self.bus_off = False
         self.unplugged = False
         self._flags = 0
         self._lock = threading.Lock()  # the master fd, its writes and the flags
@@ -129,6 +161,11 @@ class SlcanPty:
         tty.setraw(self._slave)  # no echo, no CR->NL: a byte pipe like a USB CDC port
         os.set_blocking(self._master, False)
         self.device = os.ttyname(self._slave)
+        if self.link is not None:
+            tmp = self.link.with_name(f".{self.link.name}.{os.getpid()}.tmp")
+            tmp.unlink(missing_ok=True)
+            tmp.symlink_to(self.device)
+            tmp.replace(self.link)  # atomic: a host never sees the link missing or half made
         self._wake_r, self._wake_w = os.pipe()
         self._threads = [
             threading.Thread(target=self._host_loop, name="slcan-host", daemon=True),
@@ -144,14 +181,33 @@ class SlcanPty:
         self.close()
 
     def unplug(self) -> None:
-        """Pull the adapter: the pty hangs up and ``device`` disappears once the host closes."""
+        """Pull the adapter: the pty hangs up, ``device`` disappears once the host closes,
+        ``link`` at once."""
         self.unplugged = True
         self.close()
 
+    def replug(self) -> SlcanPty:
+        """Plug the adapter in again (unplugging this one first if it is not yet): a new
+        adapter, closed and without a bitrate as after power-up, on the same backend and
+        ``link``; its ``device`` is a new pty."""
+        if not self.unplugged:
+            self.unplug()
+        return SlcanPty(
+            self.backend,
+            bus_bitrate=self.bus_bitrate,
+            version=self.version,
+            serial_number=self.serial_number,
+            link=self.link,
+        )
+
     def close(self) -> None:
-        """Stop both threads and close the pty (the host sees a hang-up)."""
+        """Remove ``link``, stop both threads and close the pty (the host sees a hang-up)."""
         if self._stop.is_set():
             return
+        if self.link is not None:
+            with contextlib.suppress(OSError):  # gone, or no longer ours (a replug's)
+                if os.readlink(self.link) == self.device:
+                    self.link.unlink()
         self._stop.set()
         os.write(self._wake_w, b"x")
         for thread in self._threads:
@@ -189,6 +245,8 @@ class SlcanPty:
                 continue
             if msg.is_fd or msg.is_error_frame:
                 self.stats.dropped_unsupported += 1
+            elif self.bus_off:
+                self.stats.dropped_bus_off += 1
             elif not self.is_open or self._bitrate_mismatch():
                 self.stats.dropped_closed += 1
             else:
@@ -238,6 +296,9 @@ class SlcanPty:
                 msg = parse_frame(line)
             except ValueError:
                 return BELL
+            if self.bus_off:
+                self.stats.dropped_bus_off += 1
+                return BELL  # a bus-off controller takes nothing to send
             if self.no_ack or self._bitrate_mismatch():
                 self.stats.dropped_no_ack += 1
                 with self._lock:
@@ -263,7 +324,7 @@ class SlcanPty:
             return OK
         if cmd == "F" and self.is_open:
             with self._lock:
-                flags = self._flags | (NO_ACK_FLAGS if self.no_ack else 0)
+                flags = self._flags | (NO_ACK_FLAGS if self.no_ack or self.bus_off else 0)
                 self._flags = 0
             return f"F{flags:02X}".encode() + OK
         if cmd == "V":
