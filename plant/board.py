@@ -22,7 +22,7 @@ from collections.abc import Mapping
 
 import can_db
 from can_db.codec import tick_low
-from firmware.boards.base import IO, Board, Frame, Mode, NmtState, Received
+from firmware.boards.base import IO, VEHICLE, Board, Frame, Mode, NmtState, Received
 from plant.hardware import Plant, PlantSamples
 from plant.scenario import Scenario
 from plant.trajectory import Trajectory
@@ -69,6 +69,11 @@ class PlantBoard(Board):
         # (an interface with acceptance filters would drop them otherwise).
         heartbeats = {can_db.heartbeat_name(node) for node in can_db.NODE_IDS}
         return frozenset({"MASTER_STATUS", "MASTER_ADAPT", "TORQUE_CMD", *heartbeats})
+
+    def background_buses(self) -> frozenset[str]:
+        # The vehicle bus is only recorded here: the wheels, not the plant, need the core
+        # when TORQUE_CMD comes.
+        return frozenset({VEHICLE})
 
     @property
     def tick(self) -> int:

@@ -31,6 +31,7 @@ On exit a node writes ``<log_dir>/<name>.json``; the plant also writes
 
 from __future__ import annotations
 
+import gc
 import json
 import logging
 import math
@@ -69,6 +70,7 @@ RESEND_LATENCY_FACTOR = 8.0
 BOOT_TIMEOUT_S = 120.0
 LOOP_WAIT_S = 0.005  # the plant's poll slice in lock-step
 HMI_POLL_S = 0.05
+HMI_VIEW_PERIOD_S = 0.05  # how often the HMI's LCD view is built (node time)
 EXIT_OK = 0
 EXIT_FAILURE = 1
 
@@ -372,11 +374,17 @@ def run_board(
             display = HmiDisplay(sys.stdout)
             node.start()
             try:
+                next_view = -math.inf
                 while not node.stop_requested:
                     node.poll(HMI_POLL_S)
-                    display.show(board.view(), node.now)
+                    # An LCD refreshes at tens of hertz: building the view after every
+                    # frame would cost the control chain's processes a core for nothing.
+                    if node.now >= next_view:
+                        display.show(board.view(), node.now)
+                        next_view = node.now + HMI_VIEW_PERIOD_S
             finally:
                 node.stop_node()
+                display.show(board.view(), node.now)  # the last state, skipped or not
                 display.close()
         else:
             node.run()
@@ -395,6 +403,7 @@ def run_board(
 # Real time on a shared machine: the control chain (plant → master → wheels → plant) goes
 # before the display. Raising priority needs root; without it the nodes run as they are.
 REALTIME_NICENESS = {"plant": -10, "master": -10, "wheel_left": -10, "wheel_right": -10, "hmi": 5}
+GC_YOUNG_THRESHOLD = 20_000  # objects allocated between young collections (CPython: 700)
 
 
 def _prioritise(name: str) -> None:
@@ -403,6 +412,17 @@ def _prioritise(name: str) -> None:
         os.nice(increment)
     except OSError as exc:
         log.info("%s: runs at normal priority (%s)", name, exc.strerror)
+
+
+def _quiet_garbage_collector() -> None:
+    """Real time: a full collection scans every object the process holds (numpy, cantools'
+    databases, filterpy, the plant's record) and stalls the control loop for milliseconds,
+    a missed deadline. What exists after start-up lives as long as the process, so it is
+    frozen out of the collector's scans, and the youngest generation is collected less
+    often: the loops allocate short-lived frames, not cycles."""
+    gc.collect()
+    gc.freeze()
+    gc.set_threshold(GC_YOUNG_THRESHOLD, *gc.get_threshold()[1:])
 
 
 def run_node(
@@ -441,6 +461,7 @@ def run_node(
     node.install_signal_handlers()
     if mode is Mode.REALTIME:
         _prioritise(choice.attr)
+        _quiet_garbage_collector()
     if isinstance(board, PlantBoard):
         return run_plant(node, board, scenario, mode, expected, log_dir, ready_file, specs)
     return run_board(node, board, choice.attr, log_dir, specs)

@@ -23,7 +23,6 @@ import json
 import os
 import select
 import signal
-import socket
 import statistics
 import subprocess
 import sys
@@ -35,17 +34,11 @@ from pathlib import Path
 
 import can
 
-from firmware.runtime.loopback import LoopbackMulticastBus
+from firmware.runtime.loopback import LoopbackMulticastBus, free_ports
 
 ROOT = Path(__file__).resolve().parent.parent
 GROUP_A, GROUP_B = "239.74.67.20", "239.74.67.21"
 RECV_TIMEOUT_S = 2.0  # a frame this late is lost
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @dataclass
@@ -166,7 +159,7 @@ def main() -> None:
     parser.add_argument("--json", action="store_true", help="print the figures as JSON")
     args = parser.parse_args()
 
-    port_a, port_b = free_port(), free_port()
+    port_a, port_b = free_ports(2)
     a, b = (GROUP_A, port_a), (GROUP_B, port_b)
 
     with nodes(*a) as na:

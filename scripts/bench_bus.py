@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import socket
 import subprocess
 import sys
 import tempfile
@@ -30,20 +29,14 @@ import can
 
 import can_db
 from can_db.codec import STANDARD_BITRATES, Codec, bus_load_percent
-from firmware.runtime.loopback import LoopbackMulticastBus
+from firmware.runtime.loopback import LoopbackMulticastBus, free_ports
 
 ROOT = Path(__file__).resolve().parent.parent
 GROUP = "239.74.67.9"
 
 
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def escooter_run(mode: str, scenario: str, duration: float) -> dict:
-    port = free_port()
+    port = free_ports()[0]
     with tempfile.TemporaryDirectory() as logs:
         cmd = [
             str(Path(sys.executable).parent / "escooter"), "run", "--mode", mode,
@@ -108,7 +101,7 @@ def ring_node(role: str, port: int) -> None:
 
 def bare_ring(ticks: int, period_s: float) -> float:
     """Real-time factor of the bare ring: ticks × period / wall seconds."""
-    port = free_port()
+    port = free_ports()[0]
     frames = _frames()
     bus = LoopbackMulticastBus(channel=GROUP, port=port)
     procs = [

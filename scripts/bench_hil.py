@@ -26,7 +26,6 @@ import json
 import os
 import resource
 import signal
-import socket
 import statistics
 import subprocess
 import sys
@@ -40,18 +39,12 @@ import can
 
 import can_db
 from can_db.codec import Codec
-from firmware.runtime.loopback import LoopbackMulticastBus
+from firmware.runtime.loopback import LoopbackMulticastBus, free_ports
 from firmware.runtime.slcan_pty import SlcanPty
 
 ROOT = Path(__file__).resolve().parent.parent
 VEHICLE_GROUP, IO_GROUP = "239.74.67.51", "239.74.67.52"
 CLOCK_TICKS = os.sysconf("SC_CLK_TCK")
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def cpu_seconds(pid: int) -> float:
@@ -73,7 +66,7 @@ def wait_for_heartbeat(bus: can.BusABC, name: str, timeout: float = 60.0) -> Non
 
 def ride(setup: str, duration: float) -> dict[str, Any]:
     """One real-time ride with the right wheel on `setup` ("fallback" or "slcan")."""
-    vehicle_port, io_port = free_port(), free_port()
+    vehicle_port, io_port = free_ports(2)
     vehicle = f"loopback:{VEHICLE_GROUP},port={vehicle_port}"
     io = f"loopback:{IO_GROUP},port={io_port}"
     backend = LoopbackMulticastBus(VEHICLE_GROUP, port=vehicle_port)
@@ -146,7 +139,7 @@ def one_way_ms(send: Callable[[can.Message], None], recv: Callable[[], can.Messa
 
 def hops(count: int) -> dict[str, tuple[float, float]]:
     """One-way latency of one frame over each path, in this process, machine idle."""
-    port = free_port()
+    port = free_ports()[0]
     a, b, backend = (LoopbackMulticastBus(VEHICLE_GROUP, port=port) for _ in range(3))
     adapter = SlcanPty(backend)
     try:
@@ -234,8 +227,9 @@ def main() -> None:
     to_host = paths["loopback -> adapter -> slcan host"][0]
     print(
         "\nwhat limits each (last run):\n"
-        "  fallback: every frame wakes every process on the bus (multicast fan-out) on "
-        f"{os.cpu_count()} cores; the chain's latency is those wake-ups in a row.\n"
+        "  fallback: the chain plant -> master -> wheels -> plant is four process wake-ups "
+        "in a row, each with its Python decode and encode, on "
+        f"{os.cpu_count()} cores shared by six processes; the tail is the machine's stalls.\n"
         f"  slcan: the chain's p50 is {extra:+.2f} ms longer. Idle, one frame into the host "
         f"takes {to_host:.3f} ms: the adapter's thread wakes and writes a line, and "
         "python-can's slcan reads it one byte per read() (pyserial: a select and a read "

@@ -10,7 +10,6 @@ import copy
 import json
 import select
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -35,19 +34,13 @@ from firmware.runtime.bridge import (
     open_bridge,
     run_bridge,
 )
-from firmware.runtime.loopback import LoopbackMulticastBus
+from firmware.runtime.loopback import LoopbackMulticastBus, free_ports
 from plant import cli
 
 ROOT = Path(__file__).resolve().parents[1]
 GROUP_A = "239.74.67.250"
 GROUP_B = "239.74.67.251"
 HEARTBEAT = 0x701
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
 
 
 def channel() -> str:
@@ -295,7 +288,7 @@ def loopback_spec(group: str, port: int, **options: object) -> str:
 def test_loopback_pair_does_not_loop(own: bool) -> None:
     """The loopback bus drops the multicast echo of its own sends itself (by sender id);
     with receive_own_messages it hands them back marked, and the bridge drops them."""
-    ports = free_udp_port(), free_udp_port()
+    ports = free_ports(2)
     config = BridgeConfig(
         loopback_spec(GROUP_A, ports[0], receive_own_messages=own),
         loopback_spec(GROUP_B, ports[1], receive_own_messages=own),
@@ -325,7 +318,7 @@ def test_loopback_pair_does_not_loop(own: bool) -> None:
 
 
 def test_a_bridge_onto_the_same_bus_is_refused() -> None:
-    port = free_udp_port()
+    port = free_ports()[0]
     with pytest.raises(BridgeError, match="same bus"):
         open_bridge(BridgeConfig(loopback_spec(GROUP_A, port), loopback_spec(GROUP_A, port)))
     name = channel()
@@ -403,7 +396,7 @@ def start_bridge_process(a: str, b: str) -> subprocess.Popen[str]:
 
 def test_bridge_process_stops_on_sigterm() -> None:
     proc = start_bridge_process(
-        loopback_spec(GROUP_A, free_udp_port()), loopback_spec(GROUP_B, free_udp_port())
+        *(loopback_spec(g, p) for g, p in zip((GROUP_A, GROUP_B), free_ports(2), strict=True))
     )
     proc.send_signal(signal.SIGTERM)
     out, err = proc.communicate(timeout=10)
@@ -415,7 +408,7 @@ def test_end_to_end_between_two_loopback_buses() -> None:
     """A master on bus A and a wheel on bus B, a bridge process between them: every frame
     arrives once, in order, and decodes with the DBC to what was sent."""
     n = 300
-    ports = free_udp_port(), free_udp_port()
+    ports = free_ports(2)
     proc = start_bridge_process(loopback_spec(GROUP_A, ports[0]), loopback_spec(GROUP_B, ports[1]))
     codec = Codec(can_db.load_vehicle())
     master = LoopbackMulticastBus(GROUP_A, port=ports[0])

@@ -33,21 +33,15 @@ from firmware.runtime.bus import (
     sniff_hint,
     socketcan_problem,
 )
-from firmware.runtime.loopback import IO_GROUP, VEHICLE_GROUP, LoopbackMulticastBus
+from firmware.runtime.loopback import IO_GROUP, VEHICLE_GROUP, LoopbackMulticastBus, free_ports
 
 TEST_GROUP = "239.74.67.250"
 REPO = Path(__file__).resolve().parents[1]
 
 
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
-
-
 @pytest.fixture
 def port() -> int:
-    return free_udp_port()
+    return free_ports()[0]
 
 
 @pytest.fixture
@@ -501,6 +495,6 @@ def test_no_frame_leaves_the_host(pair: tuple[LoopbackMulticastBus, LoopbackMult
     ],
 )
 def test_settings_that_could_leave_the_host_are_refused(kwargs: dict, option: str) -> None:
-    kwargs = {"channel": TEST_GROUP, "port": free_udp_port(), **kwargs}
+    kwargs = {"channel": TEST_GROUP, "port": free_ports()[0], **kwargs}
     with pytest.raises(ValueError, match=option.replace(".", r"\.")):
         LoopbackMulticastBus(**kwargs)

@@ -6,7 +6,6 @@ Each test takes its own ports, so runs never hear each other; nothing leaves the
 from __future__ import annotations
 
 import json
-import socket
 import subprocess
 import sys
 from collections import defaultdict
@@ -17,19 +16,14 @@ import numpy as np
 import pytest
 
 import can_db
+from firmware.runtime.loopback import free_ports
 
 ROOT = Path(__file__).resolve().parent.parent
 pytestmark = pytest.mark.slow
 
 
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def run(tmp_path: Path, *args: str, vehicle_opts: str = "", io_opts: str = "") -> dict:
-    port = free_port()
+    port = free_ports()[0]
     cmd = [
         sys.executable, "-m", "plant.cli", "run", "--log-dir", str(tmp_path), "--json",
         "--vehicle", f"loopback:239.74.67.21,port={port}{vehicle_opts}",
@@ -122,7 +116,7 @@ def test_sigint_commands_zero_torque_and_says_stopped(node, command, stop_frame)
     from can_db.codec import Codec
     from firmware.runtime.loopback import LoopbackMulticastBus
 
-    port = free_port()
+    port = free_ports()[0]
     groups = {"vehicle": ("239.74.67.23", port), "io": ("239.74.67.24", port + 1)}
     sniffers = {role: LoopbackMulticastBus(channel=g, port=p) for role, (g, p) in groups.items()}
     codecs = {"vehicle": Codec(can_db.load_vehicle()), "io": Codec(can_db.load_io())}

@@ -13,7 +13,6 @@ import importlib.util
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -26,7 +25,7 @@ import pytest
 
 import can_db
 from can_db.codec import Codec
-from firmware.runtime.loopback import LoopbackMulticastBus
+from firmware.runtime.loopback import LoopbackMulticastBus, free_ports
 from firmware.runtime.slcan_pty import SlcanPty
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -42,18 +41,6 @@ HOLD_TICKS = 200  # the plant's 1 s of holding still before scenario time 0, at 
 VEH = Codec(can_db.load_vehicle())
 IOC = Codec(can_db.load_io())
 FAULT, MODE_FAULT_STOP = 3, 2  # MASTER_STATUS.STATE, TORQUE_CMD.MODE
-
-
-def free_udp_ports() -> tuple[int, int]:
-    """Two free UDP ports (the vehicle and the io bus of one test)."""
-    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(2)]
-    try:
-        for s in socks:
-            s.bind(("127.0.0.1", 0))
-        return socks[0].getsockname()[1], socks[1].getsockname()[1]
-    finally:
-        for s in socks:
-            s.close()
 
 
 @dataclass
@@ -74,7 +61,7 @@ class Buses:
 
 @pytest.fixture
 def buses() -> Buses:
-    vehicle_port, io_port = free_udp_ports()
+    vehicle_port, io_port = free_ports(2)
     return Buses("239.74.67.41", vehicle_port, "239.74.67.42", io_port)
 
 
@@ -178,7 +165,7 @@ def test_a_ride_with_a_wheel_behind_the_slcan_adapter_matches_the_fallback(
     frames and the master's commands within 5 % of the fallback's counts; drive misses
     under 2 % of the ticks; at most 3 of the wheel's commands lost."""
     reference_dir, hil_dir = tmp_path / "fallback", tmp_path / "hil"
-    ports = free_udp_ports()
+    ports = free_ports(2)
     reference = finish(
         escooter_run(Buses("239.74.67.43", ports[0], "239.74.67.44", ports[1]), reference_dir, None)
     )

@@ -8,7 +8,6 @@ import csv
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -17,6 +16,7 @@ from pathlib import Path
 import cantools
 import pytest
 
+from firmware.runtime.loopback import free_ports
 from plant.bench import run_lockstep
 from plant.scenario import load, with_overrides
 
@@ -31,21 +31,9 @@ BOARD_ARGS = {
 }
 
 
-def free_udp_ports() -> tuple[int, int]:
-    """Two free UDP ports (the vehicle and the io bus of one test)."""
-    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(2)]
-    try:
-        for s in socks:
-            s.bind(("127.0.0.1", 0))
-        return socks[0].getsockname()[1], socks[1].getsockname()[1]
-    finally:
-        for s in socks:
-            s.close()
-
-
 @pytest.fixture
 def specs() -> tuple[str, str]:
-    vehicle_port, io_port = free_udp_ports()
+    vehicle_port, io_port = free_ports(2)
     return (
         f"loopback:239.74.67.1,port={vehicle_port}",
         f"loopback:239.74.67.2,port={io_port}",
@@ -135,7 +123,7 @@ def test_five_processes_in_lockstep(tmp_path: Path, specs: tuple[str, str], refe
 def escooter_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
     """One `escooter run` in lock-step, shared by the tests that read its outputs."""
     log_dir = tmp_path_factory.mktemp("run")
-    vehicle_port, io_port = free_udp_ports()
+    vehicle_port, io_port = free_ports(2)
     result = subprocess.run(
         [sys.executable, "-m", "plant.cli", "run",
          "--vehicle", f"loopback:239.74.67.1,port={vehicle_port}",

@@ -13,7 +13,6 @@ import logging
 import os
 import random
 import signal
-import socket
 import threading
 import time
 import uuid
@@ -27,7 +26,7 @@ from can.interfaces.virtual import VirtualBus
 import can_db
 from can_db.codec import Codec
 from firmware.boards.base import IO, VEHICLE, Board, Frame, Mode, NmtState, Received
-from firmware.runtime.loopback import LoopbackMulticastBus
+from firmware.runtime.loopback import LoopbackMulticastBus, free_ports
 from firmware.runtime.node import Node
 from firmware.runtime.scheduler import LockstepScheduler, SchedulerError, virtual_buses
 
@@ -141,12 +140,6 @@ class FakeClock:
 
     def at(self, seconds_since_start: float) -> None:
         self.t = 1000.0 + seconds_since_start
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
 
 
 @pytest.fixture
@@ -878,7 +871,7 @@ def test_scheduler_refuses_a_runaway_and_bad_nodes() -> None:
 
 def test_poll_wakes_for_a_frame_on_a_mixed_set_of_buses(channel: str, raw: VirtualBus) -> None:
     """A bus with a descriptor (loopback) beside one without (virtual): both wake poll."""
-    group, port = f"239.74.67.{random.randint(100, 249)}", free_udp_port()
+    group, port = f"239.74.67.{random.randint(100, 249)}", free_ports()[0]
     board = Probe(node="MASTER")
     buses = {VEHICLE: VirtualBus(channel=channel), IO: LoopbackMulticastBus(group, port=port)}
     node = Node(board, buses, Mode.REALTIME, heartbeat_period_s=None)
@@ -910,7 +903,7 @@ def test_poll_wakes_for_a_frame_on_a_mixed_set_of_buses(channel: str, raw: Virtu
 
 def test_two_nodes_over_the_loopback_bus_in_threads() -> None:
     group = f"239.74.67.{random.randint(100, 249)}"
-    port = free_udp_port()
+    port = free_ports()[0]
     master_board_ = Probe(
         node="MASTER", task_periods={"cmd": 0.005}, heartbeat_timeouts={"WHEEL_L": 0.3}
     )

@@ -82,6 +82,14 @@ class Board:
         foreign and never reaches `on_frame`."""
         return frozenset()
 
+    def background_buses(self) -> frozenset[str]:
+        """Bus roles this board only records: their frames never wake it. They are read,
+        before the other buses, whenever something else does (a frame, a timer), so that
+        a recording board does not take a core from the boards acting on the same frame at
+        the moment they need it, and what it records of tick k is what came before k's
+        frames on the other bus."""
+        return frozenset()
+
     def start(self, now: float) -> list[Frame]:
         return []
 

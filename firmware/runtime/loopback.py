@@ -81,6 +81,20 @@ class LoopbackStats:
     dropped_injected: int = 0  # lost on purpose (`drop_every`)
 
 
+def free_ports(count: int = 1) -> tuple[int, ...]:
+    """`count` distinct UDP ports free on 127.0.0.1 now: a private bus per test or benchmark
+    run, so that parallel runs never hear each other. (Free when asked; a port may be taken
+    again before it is bound, which on loopback only ever costs a retry.)"""
+    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(count)]
+    try:
+        for s in socks:
+            s.bind((LOOPBACK_ADDRESS, 0))  # all held at once: the ports are distinct
+        return tuple(s.getsockname()[1] for s in socks)
+    finally:
+        for s in socks:
+            s.close()
+
+
 def _check_group(channel: str) -> ipaddress.IPv4Address:
     try:
         group = ipaddress.ip_address(channel)

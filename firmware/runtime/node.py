@@ -436,7 +436,15 @@ class Node:
                 f"{type(board).__name__}.node = {board.node!r} is no node of its buses' "
                 f"databases ({sorted(known_nodes)}): its own frames would not be recognised"
             )
+        unknown_background = set(board.background_buses()) - set(ROLE_ORDER)
+        if unknown_background:
+            raise ValueError(
+                f"{type(board).__name__}.background_buses() names unknown role(s) "
+                f"{sorted(unknown_background)}; use {list(ROLE_ORDER)}"
+            )
+        self._background = frozenset(board.background_buses())
         self._routes = self._build_routes()
+        self._routes.sort(key=self._drain_rank)
         self._info: dict[tuple[str, str], _MessageInfo] = {
             (role, name): self._message_info(codec, name)
             for role, codec in self._codecs.items()
@@ -515,6 +523,13 @@ class Node:
                 routes.append(_Route(bus, ((role, self._codecs[role]),), _fileno(bus) >= 0))
         return routes
 
+    def _in_background(self, route: _Route) -> bool:
+        return all(role in self._background for role in route.names)
+
+    def _drain_rank(self, route: _Route) -> tuple[bool, int]:
+        """Drain order: the board's background buses first, then ROLE_ORDER."""
+        return (not self._in_background(route), ROLE_ORDER.index(route.names[0]))
+
     def _message_info(self, codec: Codec, name: str) -> _MessageInfo:
         message = codec.message(name)
         names = frozenset(s.name for s in message.signals)
@@ -548,6 +563,11 @@ class Node:
             for message in codec.db.messages
             if node in message.receivers or any(node in s.receivers for s in message.signals)
         }
+        if self.mode is Mode.REALTIME:
+            # The plant's tick is the lock-step clock; in real time the wall clock rules,
+            # and a board that woke for it each period would take a core from the master
+            # at the moment the tick's samples come. Listening to it still gets it.
+            listened.discard((IO, TICK_FRAME))
         if VEHICLE in self._codecs:
             listened.update((VEHICLE, name) for name in self._heartbeat_by_name)
         extra = set(listens)
@@ -1079,7 +1099,7 @@ class Node:
         _program_acceptance_filters(route)
         self._dead.remove(dead)
         self._routes.append(route)
-        self._routes.sort(key=lambda r: ROLE_ORDER.index(r.names[0]))
+        self._routes.sort(key=self._drain_rank)
         for role in loss.roles:
             self._buses[role] = bus
         log.info("%s: reopened the %s bus: %s", self, "+".join(loss.roles), bus.channel_info)
@@ -1137,8 +1157,10 @@ class Node:
         descriptor can only be asked by receiving).
         """
         routes = list(self._routes)
-        selectable = [r.bus for r in routes if r.selectable]
-        polled = [r for r in routes if not r.selectable]
+        # Background buses wake nothing, unless nothing else could.
+        waking = [r for r in routes if not self._in_background(r)] or routes
+        selectable = [r.bus for r in waking if r.selectable]
+        polled = [r for r in waking if not r.selectable]
         end = None if wait is None else time.monotonic() + max(0.0, wait)
         while not self._stop_requested.is_set():
             remaining = None if end is None else end - time.monotonic()
