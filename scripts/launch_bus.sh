@@ -39,8 +39,13 @@ else
 fi
 
 mkdir -p "$log_dir"
+# The HMI's LCD on this terminal; with the output redirected it goes into $log_dir/hmi.out,
+# and stdout carries only what `escooter run` prints (e.g. --json).
+hmi=()
+[ -t 1 ] && hmi=(--hmi-terminal)
 status=0
-"$escooter" run --mode realtime --scenario "$scenario" --log-dir "$log_dir" --hmi-terminal \
+# An option given later (--mode lockstep, say) overrides the default before it.
+"$escooter" run --mode realtime --scenario "$scenario" --log-dir "$log_dir" "${hmi[@]}" \
     "${buses[@]}" "${args[@]}" || status=$?
-echo "logs: $log_dir/vehicle.log $log_dir/io.log (cantools decode can_db/escooter.dbc < $log_dir/vehicle.log; python -m can.player $log_dir/vehicle.log)"
+echo "logs: $log_dir/vehicle.log $log_dir/io.log (cantools decode can_db/escooter.dbc < $log_dir/vehicle.log; python -m can.player $log_dir/vehicle.log)" >&2
 exit "$status"

@@ -251,3 +251,24 @@ def test_run_rejects_unknown_nodes(tmp_path: Path, specs) -> None:
     )  # fmt: skip
     assert result.returncode == 1
     assert "bogus" in result.stderr.decode()
+
+
+def test_the_four_node_bus_script_runs_and_keeps_stdout_for_the_metrics(tmp_path: Path) -> None:
+    """scripts/launch_bus.sh, the README's main job, short: vcan0/vcan1 where they can be
+    made, else the fallback said in one line (private ports here, as a later option wins)."""
+    vehicle_port, io_port = free_ports(2)
+    result = subprocess.run(
+        ["scripts/launch_bus.sh", "--scenario", "push", "--duration", "0.5",
+         "--log-dir", str(tmp_path), "--json",
+         "--vehicle", f"loopback:239.74.67.61,port={vehicle_port}",
+         "--io", f"loopback:239.74.67.62,port={io_port}"],
+        cwd=ROOT, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    metrics = json.loads(result.stdout)  # the HMI went to hmi.out: stdout is not a terminal
+    assert not metrics["fell"] and metrics["deadline_misses"] is not None
+    assert "MASTER:up" in (tmp_path / "hmi.out").read_text()
+    assert f"logs: {tmp_path}/vehicle.log" in result.stderr
+    if not Path("/sys/class/net/vcan0").exists():
+        assert "loopback multicast fallback" in result.stderr
+    assert (tmp_path / "vehicle.log").stat().st_size > 0

@@ -1,6 +1,7 @@
 #!/bin/bash
 # Runs inside the VM, chrooted into the host's root (shared over 9p): vcan up, candump on
-# both buses, the lock-step run on socketcan, candump stopped. Writes $VM_OUT/guest_rc.
+# both buses, the four-node bus script in lock-step (on socketcan, found by itself),
+# candump stopped. Writes $VM_OUT/guest_rc.
 # Console lines starting with VMSTAGE/VMFAIL are read by scripts/vcan_vm.sh on the host.
 set -u
 cd "$VM_REPO" || { echo "VMFAIL no repo at $VM_REPO in the guest"; exit 1; }
@@ -24,9 +25,9 @@ sleep 0.5
 echo "VMSTAGE run-start $(up)"
 t0=$(up)
 date +%s.%N > "$out/run_start.epoch"
-.venv/bin/escooter run --mode lockstep --scenario "$VM_SCENARIO" --duration "$VM_DURATION" \
-    --vehicle socketcan:vcan0 --io socketcan:vcan1 --log-dir "$out" --json \
-    > "$out/run.json" 2> "$out/run.err"
+# The four-node bus script itself, with no bus flags: it must find vcan0/vcan1 on its own.
+scripts/launch_bus.sh --mode lockstep --scenario "$VM_SCENARIO" --duration "$VM_DURATION" \
+    --log-dir "$out" --json > "$out/run.json" 2> "$out/run.err"
 rc=$?
 echo "VMSTAGE run-end $(up) rc=$rc started=$t0"
 kill "$ticker" 2>/dev/null
