@@ -898,6 +898,58 @@ def test_poll_wakes_for_a_frame_on_a_mixed_set_of_buses(channel: str, raw: Virtu
         node.stop_node()
 
 
+@dataclass
+class Recorder(Probe):
+    """A board that only records the vehicle bus, as the plant does."""
+
+    def background_buses(self) -> frozenset[str]:
+        return frozenset({VEHICLE})
+
+
+def test_a_background_bus_never_wakes_poll_and_is_read_first(channel: str, raw: VirtualBus) -> None:
+    group, port = f"239.74.67.{random.randint(100, 249)}", free_ports()[0]
+    board = Recorder(node="MASTER")
+    buses = {VEHICLE: VirtualBus(channel=channel), IO: LoopbackMulticastBus(group, port=port)}
+    node = Node(board, buses, Mode.REALTIME, heartbeat_period_s=None)
+    node.start()
+    io_sender = LoopbackMulticastBus(group, port=port)
+    try:
+        timer = threading.Timer(0.02, lambda: inject(raw, VEH, "WHEEL_POS_L"))
+        timer.start()
+        started = time.monotonic()
+        assert node.poll(0.5) == 1  # read once the wait was over...
+        assert time.monotonic() - started >= 0.45  # ...which the frame did not cut short
+        timer.join()
+        # Both queued: the background bus is read before the io bus.
+        inject(io_sender, IOC, "IMU_GYRO")
+        inject(raw, VEH, "WHEEL_POS_R")
+        time.sleep(0.05)
+        assert node.poll(0) == 2
+        assert [rx.frame.name for rx in board.received] == [
+            "WHEEL_POS_L",
+            "WHEEL_POS_R",
+            "IMU_GYRO",
+        ]
+        with pytest.raises(ValueError, match="unknown role"):
+            Node(type("Bad", (Recorder,), {"background_buses": lambda self: frozenset({"can9"})})(
+                node="MASTER"), {VEHICLE: VirtualBus(channel=channel)}, Mode.REALTIME)  # fmt: skip
+    finally:
+        io_sender.shutdown()
+        node.stop_node()
+
+
+def test_the_plant_tick_reaches_a_board_in_lock_step_only(channel: str, raw: VirtualBus) -> None:
+    """In real time the wall clock rules: the tick would only wake the board."""
+    for mode, expected in ((Mode.REALTIME, []), (Mode.LOCKSTEP, ["PLANT_TICK"])):
+        board = Probe(node="WHEEL_L")
+        node = Node(board, {IO: VirtualBus(channel=channel)}, mode, heartbeat_period_s=None)
+        node.start()
+        inject(raw, IOC, "PLANT_TICK", TICK=1, TICK_PERIOD_US=5000)
+        node.drain()
+        assert [rx.frame.name for rx in board.received] == expected, mode
+        node.stop_node()
+
+
 # -- over the loopback fallback bus, two nodes in two threads ------------------------------
 
 
