@@ -1,9 +1,10 @@
 """The bench: the scooter's boards and the plant node, wired over CAN buses.
 
 `make_boards` builds the five boards of a scenario exactly as they run in their own
-processes; `run_lockstep` runs them in this process on python-can `virtual` buses under
-the deterministic `LockstepScheduler`: the same frames, codecs and board logic as the
-multi-process run, one tick per scheduler round.
+processes; `LockstepBench` (and `run_lockstep`, to the end) runs them in this process on
+python-can `virtual` buses under the deterministic `LockstepScheduler`: the same frames,
+codecs and board logic as the multi-process run. This is the one closed loop of the code:
+`escooter sim` is this bench, `escooter run` the same boards as processes.
 """
 
 from __future__ import annotations
