@@ -156,9 +156,10 @@ def _add_sim(subparsers: argparse._SubParsersAction) -> None:
         "sim",
         help="run a scenario in-process and write its trajectory, metrics and figures",
         description=(
-            "Run a scenario (a built-in or a TOML file) through the plant and the master's "
-            "and wheel drivers' logic in one process (no bus), print a summary, and write "
-            "trajectory.csv, metrics.json and PNG figures."
+            "Run a scenario (a built-in or a TOML file) with the plant and the four boards "
+            "in one process, exchanging their DBC frames on python-can's virtual bus under a "
+            "deterministic scheduler (the same as a lock-step `escooter run`, float for "
+            "float), print a summary, and write trajectory.csv, metrics.json and PNG figures."
         ),
     )
     _add_scenario_choice(p)
