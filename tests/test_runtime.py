@@ -9,6 +9,7 @@ the wall clock (with stated tolerances) only where the timing itself is the subj
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import random
@@ -869,19 +870,30 @@ def test_scheduler_refuses_a_runaway_and_bad_nodes() -> None:
     realtime.stop_node()
 
 
-def test_poll_wakes_for_a_frame_on_a_mixed_set_of_buses(channel: str, raw: VirtualBus) -> None:
-    """A bus with a descriptor (loopback) beside one without (virtual): both wake poll."""
+@contextlib.contextmanager
+def mixed_node(board: Board, channel: str) -> Iterator[tuple[Node, LoopbackMulticastBus]]:
+    """A real-time node on a bus with a descriptor (loopback, io) beside one without
+    (virtual, vehicle), and a sender on its io bus."""
     group, port = f"239.74.67.{random.randint(100, 249)}", free_ports()[0]
-    board = Probe(node="MASTER")
     buses = {VEHICLE: VirtualBus(channel=channel), IO: LoopbackMulticastBus(group, port=port)}
     node = Node(board, buses, Mode.REALTIME, heartbeat_period_s=None)
     node.start()
     io_sender = LoopbackMulticastBus(group, port=port)
-    senders = [
-        lambda: inject(raw, VEH, "WHEEL_POS_L"),
-        lambda: inject(io_sender, IOC, "IMU_GYRO"),
-    ]
     try:
+        yield node, io_sender
+    finally:
+        io_sender.shutdown()
+        node.stop_node()
+
+
+def test_poll_wakes_for_a_frame_on_a_mixed_set_of_buses(channel: str, raw: VirtualBus) -> None:
+    """Both kinds of bus wake poll."""
+    board = Probe(node="MASTER")
+    with mixed_node(board, channel) as (node, io_sender):
+        senders = [
+            lambda: inject(raw, VEH, "WHEEL_POS_L"),
+            lambda: inject(io_sender, IOC, "IMU_GYRO"),
+        ]
         for send in senders:
             timer = threading.Timer(0.02, send)
             timer.start()
@@ -893,27 +905,21 @@ def test_poll_wakes_for_a_frame_on_a_mixed_set_of_buses(channel: str, raw: Virtu
         started = time.monotonic()
         assert node.poll(0.03) == 0  # and a quiet poll lasts its timeout, not longer
         assert 0.025 < time.monotonic() - started < 0.5
-    finally:
-        io_sender.shutdown()
-        node.stop_node()
 
 
 @dataclass
 class Recorder(Probe):
     """A board that only records the vehicle bus, as the plant does."""
 
+    background: frozenset[str] = frozenset({VEHICLE})
+
     def background_buses(self) -> frozenset[str]:
-        return frozenset({VEHICLE})
+        return self.background
 
 
 def test_a_background_bus_never_wakes_poll_and_is_read_first(channel: str, raw: VirtualBus) -> None:
-    group, port = f"239.74.67.{random.randint(100, 249)}", free_ports()[0]
     board = Recorder(node="MASTER")
-    buses = {VEHICLE: VirtualBus(channel=channel), IO: LoopbackMulticastBus(group, port=port)}
-    node = Node(board, buses, Mode.REALTIME, heartbeat_period_s=None)
-    node.start()
-    io_sender = LoopbackMulticastBus(group, port=port)
-    try:
+    with mixed_node(board, channel) as (node, io_sender):
         timer = threading.Timer(0.02, lambda: inject(raw, VEH, "WHEEL_POS_L"))
         timer.start()
         started = time.monotonic()
@@ -930,12 +936,9 @@ def test_a_background_bus_never_wakes_poll_and_is_read_first(channel: str, raw: 
             "WHEEL_POS_R",
             "IMU_GYRO",
         ]
-        with pytest.raises(ValueError, match="unknown role"):
-            Node(type("Bad", (Recorder,), {"background_buses": lambda self: frozenset({"can9"})})(
-                node="MASTER"), {VEHICLE: VirtualBus(channel=channel)}, Mode.REALTIME)  # fmt: skip
-    finally:
-        io_sender.shutdown()
-        node.stop_node()
+    bad = Recorder(node="MASTER", background=frozenset({"can9"}))
+    with pytest.raises(ValueError, match="unknown role"):
+        Node(bad, {VEHICLE: VirtualBus(channel=channel)}, Mode.REALTIME)
 
 
 def test_the_plant_tick_reaches_a_board_in_lock_step_only(channel: str, raw: VirtualBus) -> None:
