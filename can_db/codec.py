@@ -644,6 +644,11 @@ class RollingCounter:
         self._value = (value + 1) % self.modulus
         return value
 
+    def follow(self, sent: int) -> None:
+        """A frame went out with counter `sent` (maybe not this counter's value): the next
+        one follows it."""
+        self._value = (sent + 1) % self.modulus
+
 
 class CounterStatus(enum.Enum):
     FIRST = "first"  # first frame since construction or reset: nothing to compare with

@@ -13,11 +13,17 @@ IMU_GYRO, POT_SAMPLE, ENCODER_L/R (and HMI_BUTTON at its own cycle), all with TI
   counts a miss for each drive that did not arrive in time.
 
 It also listens to the vehicle bus, as a bench does, to record what the master reports
-(its estimates, ĝ, τ̂, commands) beside the true state.
+(its estimates, ĝ, τ̂, commands) beside the true state. In lock-step the row of tick k
+holds what the master had sent up to its TORQUE_CMD of tick k − 1: the wheels drive tick k
+with a command of an earlier tick, so the master may still be computing k when k's drives
+come, and "the latest" would depend on which process ran first. The row waits until that
+command has been read (the vehicle bus is read first, but two sockets are two queues).
+Real time records the latest, as a bench's logger does.
 """
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Mapping
 
 import can_db
@@ -32,6 +38,10 @@ PUBLISHED_KEPT = (
     32  # ticks of publication times kept for the latency  # HMI_BUTTON's 20 ms at 200 Hz
 )
 SATURATION_TOLERANCE_NM = 0.01  # TORQUE_CMD's resolution
+COUNTER_MODULO = 16  # TORQUE_CMD_COUNTER
+# Lock-step rows waiting for the master's command this long are recorded with the latest
+# it said (a command lost): the master is never more than d + 1 ticks behind otherwise.
+ROWS_WAITING_MAX = 8
 PLANT_MODE = {Mode.LOCKSTEP: 0, Mode.REALTIME: 1}
 
 
@@ -51,6 +61,10 @@ class PlantBoard(Board):
         self._held = {"L": 0.0, "R": 0.0}  # the motors' last command (real time)
         self._frames: list[Frame] = []
         self._master: dict[str, float] = {}  # the latest of what the master says on the bus
+        # Lock-step: what the master had said up to its TORQUE_CMD of a tick, by tick; and
+        # the rows (tick, plant columns) still waiting for the one of tick − 1.
+        self._said: dict[int, dict[str, float]] = {}
+        self._rows: deque[tuple[int, dict[str, float]]] = deque()
         self.finished = False
         # Real time: when each tick was published, and which drives answered it so far.
         self._now = 0.0
@@ -149,7 +163,29 @@ class PlantBoard(Board):
                 return self._advance(self._drives["L"], self._drives["R"])
         elif name in ("MASTER_STATUS", "MASTER_ADAPT", "TORQUE_CMD"):
             self._master.update({f"{name}.{k}": float(v) for k, v in signals.items()})
+            if name == "TORQUE_CMD" and self.mode is Mode.LOCKSTEP and rx.fault is None:
+                self._on_command(int(signals["TORQUE_CMD_COUNTER"]))
         return []
+
+    def _on_command(self, counter: int) -> None:
+        """Lock-step: TORQUE_CMD of some tick j ≤ the current one, by its counter."""
+        now = self.plant.tick
+        tick = now - (now - counter) % COUNTER_MODULO
+        self._said[tick] = dict(self._master)
+        self._said.pop(tick - COUNTER_MODULO, None)
+        self._record_rows()
+
+    def _record_rows(self, force: bool = False) -> None:
+        rows = self._rows
+        while rows:
+            tick, truth = rows[0]
+            said = self._said.get(tick - 1)
+            if said is None:
+                if not (force or len(rows) > ROWS_WAITING_MAX):
+                    return
+                said = self._master
+            rows.popleft()
+            self._record(truth, said)
 
     def _time_drive(self, tick: int, side: str, now: float) -> None:
         """Real time: once both wheels' drives answering tick k are in, the latency of k."""
@@ -169,22 +205,30 @@ class PlantBoard(Board):
 
     def _advance(self, left_nm: float, right_nm: float) -> list[Frame]:
         plant = self.plant
-        t, y = plant.t, plant.state
+        t, y, tick = plant.t, plant.state, plant.tick
         push_force, _ = self.scenario.push_at(t)
         plant.advance(left_nm, right_nm)
         if t >= 0.0:
-            self._record(t, y, push_force)
+            truth = plant.truth(t, y, push_force)
+            if self.mode is Mode.LOCKSTEP:
+                self._rows.append((tick, truth))
+                self._record_rows()
+            else:
+                self._record(truth, self._master)
         if plant.fell or plant.tick >= self.total_ticks:
             self.finished = True
             return []
         return self._publish()
 
-    def _record(self, t: float, y, push_force: float) -> None:
-        m = self._master.get
-        plant = self.plant
+    def stop(self, now: float) -> list[Frame]:
+        self._record_rows(force=True)  # the run ends: nothing more will come
+        return super().stop(now)
+
+    def _record(self, truth: Mapping[str, float], master: Mapping[str, float]) -> None:
+        m = master.get
         ghat, tauhat = m("MASTER_ADAPT.GHAT", 0.0), m("MASTER_ADAPT.TAUHAT", 0.0)
         self.trajectory.append(
-            **plant.truth(t, y, push_force),
+            **truth,
             theta_est=m("MASTER_STATUS.PITCH", 0.0),
             theta_dot_est=m("MASTER_STATUS.PITCH_RATE", 0.0),
             delta_est=m("MASTER_STATUS.YAW", 0.0),

@@ -276,6 +276,8 @@ def _run_plant_lockstep(node: Node, board: PlantBoard, stats: PlantRunStats) -> 
             node.send(board.resend())
             stats.resends += 1
             last_sent = now
+    if board.finished:
+        node.drain()  # the master's last commands, which the last rows of the record wait for
     stats.wall_s = time.monotonic() - start
     stats.simulated_s = (board.tick - first_tick) * dt
 

@@ -44,25 +44,50 @@ def names(frames: list[Frame]) -> list[str]:
     return [f.name for f in frames]
 
 
-def test_wheel_lockstep_answers_status_then_drives_with_the_delayed_command():
+def test_wheel_lockstep_drives_at_once_with_the_command_of_the_tick_before():
     w = wheel(Mode.LOCKSTEP, delay=1)
     out = w.on_frame(encoder(0), 0.0)
-    assert names(out) == ["WHEEL_STATUS_L", "WHEEL_POS_L"]
+    assert names(out) == ["WHEEL_STATUS_L", "WHEEL_POS_L", "MOTOR_DRIVE_L"]
     assert out[0].signals["WHEEL_STATUS_COUNTER"] == 0
-    drive = w.on_frame(command(0, 12.5), 0.0)
-    assert names(drive) == ["MOTOR_DRIVE_L"]
-    assert drive[0].signals["DRIVE_TORQUE"] == 0.0  # one period of bus delay
-    w.on_frame(encoder(1, 10), 0.005)
-    drive = w.on_frame(command(1, -3.0), 0.005)
-    assert drive[0].signals == {"DRIVE_TORQUE": 12.5, "TICK_LOW": 1}
+    assert out[-1].signals["DRIVE_TORQUE"] == 0.0  # nothing was commanded before tick 0
+    assert w.on_frame(command(0, 12.5), 0.0) == []  # one period of bus delay: for tick 1
+    assert not w.wake_on_background()
+    out = w.on_frame(encoder(1, 10), 0.005)
+    assert names(out) == ["WHEEL_STATUS_L", "WHEEL_POS_L", "MOTOR_DRIVE_L"]
+    assert out[-1].signals == {"DRIVE_TORQUE": 12.5, "TICK_LOW": 1}
+
+
+def test_wheel_lockstep_drive_waits_for_a_late_command_and_wakes_for_it():
+    w = wheel(Mode.LOCKSTEP, delay=1)
+    w.on_frame(encoder(0), 0.0)
+    assert names(w.on_frame(encoder(1), 0.005)) == ["WHEEL_STATUS_L", "WHEEL_POS_L"]
+    assert w.wake_on_background()  # the command of tick 0 is not in yet
+    drive = w.on_frame(command(0, -4.0), 0.005)
+    assert drive[0].signals == {"DRIVE_TORQUE": -4.0, "TICK_LOW": 1}
+    assert not w.wake_on_background()
+    # The next command is early (the master may overtake the encoder): it waits its tick.
+    assert w.on_frame(command(1, 2.0), 0.005) == []
+    assert w.on_frame(encoder(2), 0.01)[-1].signals["DRIVE_TORQUE"] == 2.0
+
+
+def test_wheel_lockstep_drives_the_latest_command_when_its_own_was_lost():
+    w = wheel(Mode.LOCKSTEP, delay=1)
+    w.on_frame(encoder(0), 0.0)
+    w.on_frame(command(0, 3.0), 0.0)
+    w.on_frame(encoder(1), 0.005)
+    assert names(w.on_frame(encoder(2), 0.01)) == ["WHEEL_STATUS_L", "WHEEL_POS_L"]
+    again = w.on_frame(encoder(2), 0.01)  # the plant re-sent tick 2: command 1 was lost
+    assert again[-1].signals == {"DRIVE_TORQUE": 3.0, "TICK_LOW": 2}
+    assert w.stale_drives == 1 and not w.wake_on_background()
 
 
 def test_wheel_answers_a_repeated_tick_from_its_cache():
     w = wheel(Mode.LOCKSTEP, delay=0)
     first = w.on_frame(encoder(0, 5), 0.0) + w.on_frame(command(0, 7.0), 0.0)
+    assert first[-1].signals["DRIVE_TORQUE"] == 7.0  # no delay: this tick's own command
     again = w.on_frame(encoder(0, 5), 0.0)
     assert again == first
-    assert w.on_frame(command(0, 7.0, fault="repeated"), 0.0) == [first[-1]]
+    assert w.on_frame(command(0, 7.0, fault="repeated"), 0.0) == []  # driven already
 
 
 def test_wheel_ignores_and_counts_a_bad_command():

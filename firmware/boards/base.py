@@ -90,6 +90,12 @@ class Board:
         frames on the other bus."""
         return frozenset()
 
+    def wake_on_background(self) -> bool:
+        """True while the board cannot go on without a frame of a background bus (a
+        lock-step wheel whose drive waits for its command): then those buses wake it too.
+        Asked before every wait."""
+        return False
+
     def start(self, now: float) -> list[Frame]:
         return []
 

@@ -6,8 +6,13 @@ wheels' status frames in, TORQUE_CMD out every control period. Wraps
 One control period runs when the three samples of a tick are in (IMU_ACCEL, IMU_GYRO,
 POT_SAMPLE with the same TICK_LOW). In lock-step it also needs both wheels' status of the
 previous tick (rolling counter k − 1 mod 16: they were sent before the plant could start
-tick k, so they are already queued — waiting for them only makes the order of reading the
-two buses irrelevant). If the plant re-sends a tick because a frame was lost, the master
+tick k, but they come on the other bus, so they may be read after k's samples). The wheels
+drive with a command of an earlier tick, so the plant may publish tick k + 1 before this
+board has read k's statuses: samples wait per tick, and the periods run in tick order,
+each with the statuses of the tick before it, whatever the order the two buses are read
+in. MASTER_STATUS and MASTER_ADAPT go out in lock-step with every fourth control period
+(their 20 ms), carrying that period's estimates, before its TORQUE_CMD; in real time they
+are a 20 ms task. If the plant re-sends a tick because a frame was lost, the master
 answers from its cache, or, still missing a status, runs with the latest it has.
 
 Safety: a wheel's heartbeat missing for 300 ms, a tilt beyond 45°, or a bus lost
@@ -34,6 +39,8 @@ from firmware.samples import STANDSTILL, ImuSample, WheelStatus
 COUNTER_MODULO = 16
 WHEEL_HEARTBEAT_TIMEOUT_S = 0.3
 STATUS_PERIOD_S = 0.02  # MASTER_STATUS and MASTER_ADAPT (their GenMsgCycleTime)
+HEARD_KEPT = 6  # ticks of wheel status kept, below half the counter's 16
+STATUS_EVERY_TICKS = 4  # lock-step: the same 20 ms at the 200 Hz control rate
 MODE_OFF, MODE_BALANCE, MODE_FAULT_STOP = 0, 1, 2
 SAMPLES = ("IMU_ACCEL", "IMU_GYRO", "POT_SAMPLE")
 BUS_FAULT = "BUS_"  # + the role, in `faults`
@@ -56,6 +63,8 @@ class MasterBoard(Board):
         self.output: MasterOutput | None = None  # of the last control period
         self._samples: dict[str, Mapping[str, float]] = {}
         self._sample_tick: int | None = None
+        # Lock-step: the samples of the ticks not run yet, by TICK_LOW, oldest first.
+        self._waiting: dict[int, dict[str, Mapping[str, float]]] = {}
         self._status: dict[str, WheelStatus] = {side: STANDSTILL for side in SIDES}
         # What each wheel reported, by rolling counter: in lock-step a wheel may answer
         # tick k before the master has read its samples of tick k, so the status of k − 1
@@ -64,14 +73,16 @@ class MasterBoard(Board):
         self._tilt_reported = False
         self._done_tick: int | None = None
         self._command: Frame | None = None
-        self._first_tick: int | None = None
         self.faults: set[str] = set()
         self.waits = 0  # control periods run without a wheel status of the previous tick
+        self.skipped = 0  # lock-step: ticks never run, a sample of theirs lost
 
     def heartbeats(self) -> Mapping[str, float]:
         return {"WHEEL_L": WHEEL_HEARTBEAT_TIMEOUT_S, "WHEEL_R": WHEEL_HEARTBEAT_TIMEOUT_S}
 
     def tasks(self) -> Mapping[str, float]:
+        if self.config.mode is Mode.LOCKSTEP:
+            return {}  # sent with the control period (`_control`)
         return {"MASTER_STATUS": STATUS_PERIOD_S}
 
     def start(self, now: float) -> list[Frame]:
@@ -104,8 +115,9 @@ class MasterBoard(Board):
         entry.update(values)
         if len(entry) == 3:
             self._status[side] = _wheel_status(entry)
-        # Keep the last few ticks only: the counter wraps every 16.
-        for old in [c for c in heard if (counter - c) % COUNTER_MODULO > 2]:
+        # Keep the last few ticks only (the counter wraps every 16): in lock-step the wheels
+        # may be up to d + 1 ticks ahead of the period that needs a status.
+        for old in [c for c in heard if (counter - c) % COUNTER_MODULO > HEARD_KEPT]:
             del heard[old]
 
     def _on_sample(self, name: str, signals: Mapping[str, float]) -> list[Frame]:
@@ -116,34 +128,56 @@ class MasterBoard(Board):
             if name == SAMPLES[0] and self._command is not None:
                 return [self._command]
             return []
+        if self.config.mode is Mode.LOCKSTEP:
+            samples = self._waiting.setdefault(tick, {})
+            repeated = name in samples
+            samples[name] = signals
+            # A repeated sample of a tick still waiting: a wheel status was lost. Run it
+            # (and any tick before it) with the latest statuses rather than hang.
+            return self._maybe_control(force=tick if repeated else None)
         if tick != self._sample_tick:
             self._sample_tick = tick
             self._samples = {}
-        elif name in self._samples and self.config.mode is Mode.LOCKSTEP:
-            # A repeated sample of a tick still waiting: a wheel status was lost. Run with
-            # the latest one rather than hang.
-            self._samples[name] = signals
-            if len(self._samples) == len(SAMPLES):
-                self.waits += 1
-                return self._control(tick)
-            return []
         self._samples[name] = signals
         return self._maybe_control()
 
-    def _maybe_control(self) -> list[Frame]:
-        tick = self._sample_tick
-        if tick is None or tick == self._done_tick or len(self._samples) < len(SAMPLES):
-            return []
-        if self.config.mode is Mode.LOCKSTEP:
-            if self._first_tick is None:
-                self._first_tick = tick
-            if tick != self._first_tick:
-                want = (tick - 1) % COUNTER_MODULO
-                entries = [self._heard[side].get(want, {}) for side in SIDES]
-                if any(len(entry) < 3 for entry in entries):
-                    return []
-                return self._control(tick, *(_wheel_status(e) for e in entries))
-        return self._control(tick)
+    def _maybe_control(self, force: int | None = None) -> list[Frame]:
+        if self.config.mode is Mode.REALTIME:
+            tick = self._sample_tick
+            if tick is None or tick == self._done_tick or len(self._samples) < len(SAMPLES):
+                return []
+            return self._control(tick)
+        out: list[Frame] = []
+        while self._waiting:
+            tick, samples = next(iter(self._waiting.items()))
+            if len(samples) < len(SAMPLES):
+                if force is None or tick == force:
+                    break
+                # A sample of this tick was lost and the plant has moved on: the tick is
+                # skipped (the wheels drive it with the latest command).
+                del self._waiting[tick]
+                self.skipped += 1
+                continue
+            if self._done_tick is None:
+                del self._waiting[tick]
+                self._samples = samples
+                out += self._control(tick)  # the first period: no status before it
+                continue
+            want = (tick - 1) % COUNTER_MODULO
+            entries = [self._heard[side].get(want, {}) for side in SIDES]
+            statuses: tuple[WheelStatus, ...] = ()
+            if all(len(entry) == 3 for entry in entries):
+                statuses = tuple(_wheel_status(e) for e in entries)
+            elif force is not None:
+                self.waits += 1
+            else:
+                break
+            del self._waiting[tick]
+            self._samples = samples
+            out += self._control(tick, *statuses)
+            if tick == force:
+                force = None
+        return out
 
     def _control(
         self, tick: int, left: WheelStatus | None = None, right: WheelStatus | None = None
@@ -176,13 +210,19 @@ class MasterBoard(Board):
         signals["TORQUE_CMD_COUNTER"] = tick % COUNTER_MODULO
         self._command = Frame(VEHICLE, "TORQUE_CMD", signals)
         self._done_tick = tick
-        out_frames = [self._command]
+        out_frames = []
+        if self.config.mode is Mode.LOCKSTEP and tick % STATUS_EVERY_TICKS == 0:
+            out_frames += self._status_frames()
+        out_frames.append(self._command)
         if "TILT_CUTOFF" in self.faults and not self._tilt_reported:
             self._tilt_reported = True
             out_frames.append(self._emergency("TILT_CUTOFF"))
         return out_frames
 
     def on_task(self, task: str, now: float) -> list[Frame]:
+        return self._status_frames()
+
+    def _status_frames(self) -> list[Frame]:
         out = self.output
         if out is None:  # no sample yet: say so, with the faults a lost wheel already set
             state = MasterState.FAULT if self.faults else MasterState.INIT

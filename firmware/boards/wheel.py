@@ -2,10 +2,14 @@
 WHEEL_STATUS and WHEEL_POS out. Wraps `firmware.wheel_driver.WheelDriver`.
 
 Lock-step protocol (the plant is the clock): the plant sends ENCODER_x(k); the board
-answers WHEEL_STATUS_x and WHEEL_POS_x with rolling counter k mod 16, then waits for the
-master's TORQUE_CMD of the same tick (counter k mod 16) before it hands MOTOR_DRIVE_x(k) to
-the plant. The torque it drives with is the command of `delay_periods` ticks before (the bus
-latency the closed loop is specified with). A repeated tick is answered from the cache.
+answers WHEEL_STATUS_x and WHEEL_POS_x with rolling counter k mod 16 and MOTOR_DRIVE_x(k).
+The torque it drives with is the master's TORQUE_CMD of `delay_periods` ticks before, k − d
+(the bus latency the closed loop is specified with). With d ≥ 1 that command came during the
+previous tick, so the drive goes out with the status at once and the master computes tick
+k's command beside the plant, not in series with it: the control chain is plant → wheels →
+plant. A drive whose command is not in yet (d = 0, or a late master) waits for it. A
+repeated tick is answered from the cache; repeated while its command is still missing (a
+TORQUE_CMD lost), it drives the latest command rather than hang the loop, and counts it.
 
 Real time: the board drives with the latest valid command whenever an encoder sample
 comes, as real firmware does.
@@ -22,7 +26,6 @@ missed this board's heartbeat, has gone to FAULT and commands zero).
 
 from __future__ import annotations
 
-from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass
 
@@ -52,23 +55,34 @@ class WheelBoard(Board):
         self.driver = WheelDriver(config.driver)
         self.suffix = "L" if config.driver.side == "left" else "R"
         self.node = f"WHEEL_{self.suffix}"
-        self._in_flight: deque[float] = deque([0.0] * config.delay_periods)
         self._tick: int | None = None  # tick of the last encoder sample
+        self._ticks = 0  # encoder ticks seen: in lock-step the first d drives are zero
+        # Lock-step: valid commands by rolling counter, for the few ticks still to drive.
+        self._commands: dict[int, float] = {}
+        self._pending = False  # lock-step: the drive of self._tick waits for its command
         self._status: list[Frame] = []
         self._drive: Frame | None = None  # MOTOR_DRIVE of self._tick, once sent
         self._command = 0.0  # latest valid command [N·m]
         self._timed_out = False
-        self._early: tuple[int, float] | None = None  # (counter, torque) ahead of its tick
         self.buses_lost: set[str] = set()
         self._bus_fault = False  # latched, as the driver's own fault bits are
         self.bad_commands = 0
         self.lost_commands = 0
+        self.stale_drives = 0  # lock-step: drives sent without their own command (loss)
 
     def watches(self) -> Mapping[str, float]:
         return {"TORQUE_CMD": COMMAND_TIMEOUT_S}
 
     def heartbeats(self) -> Mapping[str, float]:
         return {"MASTER": MASTER_HEARTBEAT_TIMEOUT_S}
+
+    def background_buses(self) -> frozenset[str]:
+        # Lock-step: a command is read when the next encoder sample wakes the board, which
+        # then drives with it at once; only a drive still waiting wakes on the vehicle bus.
+        return frozenset({VEHICLE}) if self.config.mode is Mode.LOCKSTEP else frozenset()
+
+    def wake_on_background(self) -> bool:
+        return self._pending
 
     def start(self, now: float) -> list[Frame]:
         self.nmt = NmtState.OPERATIONAL
@@ -85,6 +99,12 @@ class WheelBoard(Board):
     def _on_encoder(self, signals: Mapping[str, float]) -> list[Frame]:
         tick = int(signals["TICK_LOW"])
         if tick == self._tick:  # the plant re-sent a tick: answer it again, change nothing
+            if self._pending:
+                # Its command never came (lost): drive the latest one, as the master runs a
+                # re-sent tick with the latest wheel status, rather than hang the loop.
+                self.stale_drives += 1
+                self._pending = False
+                self._drive_frame(self._command)
             return self._status + ([self._drive] if self._drive else [])
         self._tick = tick
         status = self.driver.read_encoder(int(signals["ENCODER_COUNT"]))
@@ -116,14 +136,41 @@ class WheelBoard(Board):
         ]
         self._drive = None
         out = list(self._status)
-        if self._early is not None and self._early[0] == counter:
-            out += self._release(self._early[1])
         if (self.config.mode is Mode.REALTIME and self._timed_out) or VEHICLE in self.buses_lost:
             # No commands to answer: the ramp to zero is paced by the encoder's samples (and
             # without a vehicle bus no command can come, even in lock-step).
             self._ramp_to_zero(1.0 / self.config.driver.rate_hz)
             out.append(self._drive_frame(self._command))
+        elif self.config.mode is Mode.LOCKSTEP:
+            self._ticks += 1
+            self._forget_commands(tick)
+            out += self._drive_if_commanded()
         return out
+
+    def _wanted(self) -> int | None:
+        """The rolling counter of the command tick self._tick drives; None: zero torque
+        (the first d ticks, before any command could have been sent)."""
+        assert self._tick is not None
+        if self._ticks <= self.config.delay_periods:
+            return None
+        return (self._tick - self.config.delay_periods) % COUNTER_MODULO
+
+    def _drive_if_commanded(self) -> list[Frame]:
+        want = self._wanted()
+        if want is None:
+            self._pending = False
+            return [self._drive_frame(0.0)]
+        if want in self._commands:
+            self._pending = False
+            return [self._drive_frame(self._commands[want])]
+        self._pending = True
+        return []
+
+    def _forget_commands(self, tick: int) -> None:
+        """Keep the commands that a drive of this tick or the next may still need."""
+        keep = {(tick - back) % COUNTER_MODULO for back in range(-1, self.config.delay_periods + 2)}
+        for counter in [c for c in self._commands if c not in keep]:
+            del self._commands[counter]
 
     def _on_command(self, rx: Received) -> list[Frame]:
         if rx.fault not in (None, "repeated"):
@@ -145,22 +192,13 @@ class WheelBoard(Board):
             self._command = command
             self._timed_out = False
             return [self._drive_frame(command, self._tick_of(counter))]
-        # Lock-step: the command of this tick releases the drive of this tick.
-        if self._tick is not None and counter == self._tick % COUNTER_MODULO:
-            if self._drive is not None:
-                return [self._drive]  # the master answered a re-sent tick again
-            return self._release(command)
-        if self._tick is None or counter == (self._tick + 1) % COUNTER_MODULO:
-            # The master was quicker than this board's own encoder sample of the same tick
-            # (the two buses are two sockets): keep it for that sample.
-            self._early = (counter, command)
-        return []
-
-    def _release(self, command: float) -> list[Frame]:
+        self._command = command
         self._timed_out = False
-        self._early = None
-        self._in_flight.append(command)
-        return [self._drive_frame(self._in_flight.popleft())]
+        self._commands[counter] = command
+        if self._pending and counter == self._wanted():
+            self._pending = False
+            return [self._drive_frame(command)]
+        return []
 
     def _drive_frame(self, command: float, tick: int | None = None) -> Frame:
         demand = self.driver.command(command)
@@ -200,8 +238,8 @@ class WheelBoard(Board):
         self._bus_fault = True
         self._timed_out = True
         self._command = 0.0
-        self._early = None
-        self._in_flight = deque([0.0] * self.config.delay_periods)
+        self._commands.clear()
+        self._pending = False
         return [self._drive_frame(0.0), self._emergency("BUS_ERROR")]
 
     def on_bus_back(self, bus: str, now: float) -> list[Frame]:
@@ -211,7 +249,8 @@ class WheelBoard(Board):
     def stop(self, now: float) -> list[Frame]:
         super().stop(now)
         self._command = 0.0
-        self._in_flight = deque([0.0] * self.config.delay_periods)
+        self._commands.clear()
+        self._pending = False
         return [self._drive_frame(0.0)]
 
     def _emergency(self, code: str) -> Frame:

@@ -785,18 +785,22 @@ class Node:
                 )
                 return None
         counter = None
-        if info.counter is not None and info.counter not in given:
+        if info.counter is not None:
             counter = self._tx_counters.get(key)
             if counter is None:
                 counter = self._tx_counters[key] = RollingCounter(info.counter_bits)
-            signals = {**signals, info.counter: counter.value}
+            if info.counter not in given:
+                signals = {**signals, info.counter: counter.value}
         try:
             msg = self._codecs[frame.bus].encode(frame.name, signals)
         except (ValueError, TypeError) as error:
             self._encode_error(frame, "value", str(error))
             return None
         if counter is not None:
-            counter.next()  # only now: a frame that failed to encode must not leave a gap
+            # Only now: a frame that failed to encode must not leave a gap. A counter the
+            # board gave (a tick's) is followed, so that a frame without one (a last
+            # zero-torque command) comes next in the sequence, not as a gap.
+            counter.follow(int(signals[info.counter]))
         return msg
 
     def _refuse_unknown(self, frame: Frame) -> None:
@@ -1157,8 +1161,10 @@ class Node:
         descriptor can only be asked by receiving).
         """
         routes = list(self._routes)
-        # Background buses wake nothing, unless nothing else could.
-        waking = [r for r in routes if not self._in_background(r)] or routes
+        # Background buses wake nothing, unless nothing else could or the board waits.
+        waking = routes
+        if not self.board.wake_on_background():
+            waking = [r for r in routes if not self._in_background(r)] or routes
         selectable = [r.bus for r in waking if r.selectable]
         polled = [r for r in waking if not r.selectable]
         end = None if wait is None else time.monotonic() + max(0.0, wait)
