@@ -71,7 +71,7 @@ def make_boards(scenario: Scenario, mode: Mode, integrator: str = "rk4") -> Boar
         master=MasterBoard(MasterBoardConfig(config, mode)),
         wheel_left=wheel("left"),
         wheel_right=wheel("right"),
-        hmi=HmiBoard(),
+        hmi=HmiBoard(mode=mode),
     )
 
 

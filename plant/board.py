@@ -1,8 +1,9 @@
 """The plant as a node on the I/O bus: it publishes what the sensors read and applies the
 torque the wheel drivers' motors produce. In lock-step it is the clock.
 
-Per tick k it sends PLANT_TICK(k) first (the boards' lock-step clock), then IMU_ACCEL,
-IMU_GYRO, POT_SAMPLE, ENCODER_L/R (and HMI_BUTTON at its own cycle), all with TICK_LOW = k.
+Per tick k it sends PLANT_TICK(k) first (the boards' lock-step clock), then ENCODER_L/R and
+IMU_ACCEL, IMU_GYRO, POT_SAMPLE (in real time the samples before the encoders), and
+HMI_BUTTON at its own cycle, all with TICK_LOW = k.
 
 - Lock-step: it integrates [t_k, t_k+1] once it holds MOTOR_DRIVE_L and MOTOR_DRIVE_R of
   tick k, then publishes k + 1. If they do not come (a frame lost on the multicast
@@ -117,6 +118,8 @@ class PlantBoard(Board):
                     "PLANT_MODE": PLANT_MODE[self.mode],
                 },
             ),
+        ]
+        samples = [
             Frame(
                 IO,
                 "IMU_ACCEL",
@@ -133,11 +136,15 @@ class PlantBoard(Board):
                 {"GYRO_X": imu.gyro_x, "GYRO_Y": imu.gyro_y, "GYRO_Z": imu.gyro_z, "TICK_LOW": k},
             ),
             Frame(IO, "POT_SAMPLE", {"POT_COUNTS": s.pot_counts, "TICK_LOW": k}),
-            # The encoders last: the master's samples start the control chain, the wheels'
-            # status is only read in the next period.
+        ]
+        encoders = [
             Frame(IO, "ENCODER_L", {"ENCODER_COUNT": s.encoder_left, "TICK_LOW": k}),
             Frame(IO, "ENCODER_R", {"ENCODER_COUNT": s.encoder_right, "TICK_LOW": k}),
         ]
+        # Whoever closes the control chain comes first, right behind the tick (a board woken
+        # by the tick then finds its own frame queued, and is not woken twice): in lock-step
+        # the wheels (plant → wheels → plant), in real time the master.
+        frames += encoders + samples if self.mode is Mode.LOCKSTEP else samples + encoders
         if s.tick % BUTTON_EVERY_TICKS == 0:
             frames.append(Frame(IO, "HMI_BUTTON", {"BUTTON": 0, "TICK_LOW": k}))
         self._frames = frames

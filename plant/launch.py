@@ -58,6 +58,7 @@ POLL_S = 0.05
 # The recorder's nap between batches: ~70 frames at lock-step's fastest, well inside a
 # socket's receive buffer (4 MiB on the fallback, ~200 kB or ~250 frames on SocketCAN).
 BATCH_S = 0.005
+RECORDER_NICENESS = {"lockstep": 10}
 
 
 class LaunchError(Exception):
@@ -158,7 +159,8 @@ class Recorder:
     database that defines its ID.
     """
 
-    def __init__(self, specs: Mapping[str, BusSpec], log_dir: Path) -> None:
+    def __init__(self, specs: Mapping[str, BusSpec], log_dir: Path, niceness: int = 0) -> None:
+        self._niceness = niceness
         self._dbs = {VEHICLE: can_db.load_vehicle(), IO: can_db.load_io()}
         self._by_id = {role: {m.frame_id: m for m in db.messages} for role, db in self._dbs.items()}
         self._stop = threading.Event()
@@ -199,6 +201,11 @@ class Recorder:
         return roles[0]
 
     def _read(self, bus: can.BusABC, roles: tuple[str, ...]) -> None:
+        if self._niceness:
+            try:  # on Linux a thread has a priority of its own
+                os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), self._niceness)
+            except (OSError, AttributeError) as error:
+                log.debug("recorder: stays at normal priority (%s)", error)
         # Batched: wait for a frame, take all that are queued, then sleep a little. The
         # time stamps are the bus's (the sender's on the fallback, the kernel's on
         # SocketCAN), so the log loses nothing, while the boards' processes do not share
@@ -446,7 +453,8 @@ def launch(config: LaunchConfig) -> LaunchResult:
     for stale in (ready, config.log_dir / "plant.json"):
         stale.unlink(missing_ok=True)
     try:
-        recorder = Recorder(specs, config.log_dir)
+        # Lock-step: nobody waits for the recorder, which reads in batches anyway.
+        recorder = Recorder(specs, config.log_dir, RECORDER_NICENESS.get(config.mode, 0))
     except BusOpenError as error:
         raise LaunchError(str(error)) from error
 

@@ -403,13 +403,18 @@ def run_board(
 
 
 # Real time on a shared machine: the control chain (plant → master → wheels → plant) goes
-# before the display. Raising priority needs root; without it the nodes run as they are.
-REALTIME_NICENESS = {"plant": -10, "master": -10, "wheel_left": -10, "wheel_right": -10, "hmi": 5}
+# before the display. In lock-step the chain is plant → wheels → plant, the master runs
+# beside it and the display reads in batches. Raising priority needs root; without it the
+# nodes run as they are.
+NICENESS = {
+    Mode.REALTIME: {"plant": -10, "master": -10, "wheel_left": -10, "wheel_right": -10, "hmi": 5},
+    Mode.LOCKSTEP: {"plant": -10, "master": -5, "wheel_left": -10, "wheel_right": -10, "hmi": 10},
+}
 GC_YOUNG_THRESHOLD = 20_000  # objects allocated between young collections (CPython: 700)
 
 
-def _prioritise(name: str) -> None:
-    increment = REALTIME_NICENESS.get(name, 0)
+def _prioritise(name: str, mode: Mode) -> None:
+    increment = NICENESS[mode].get(name, 0)
     try:
         os.nice(increment)
     except OSError as exc:
@@ -417,7 +422,7 @@ def _prioritise(name: str) -> None:
 
 
 def _quiet_garbage_collector() -> None:
-    """Real time: a full collection scans every object the process holds (numpy, cantools'
+    """A full collection scans every object the process holds (numpy, cantools'
     databases, filterpy, the plant's record) and stalls the control loop for milliseconds,
     a missed deadline. What exists after start-up lives as long as the process, so it is
     frozen out of the collector's scans, and the youngest generation is collected less
@@ -461,9 +466,8 @@ def run_node(
             bus.shutdown()
         raise
     node.install_signal_handlers()
-    if mode is Mode.REALTIME:
-        _prioritise(choice.attr)
-        _quiet_garbage_collector()
+    _prioritise(choice.attr, mode)
+    _quiet_garbage_collector()
     if isinstance(board, PlantBoard):
         return run_plant(node, board, scenario, mode, expected, log_dir, ready_file, specs)
     return run_board(node, board, choice.attr, log_dir, specs)

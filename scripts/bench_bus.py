@@ -3,9 +3,10 @@
 
 1. Lock-step, five processes (plant, master, two wheels, HMI) on the loopback fallback,
    `push`: the real-time factor, next to a **bare ring** measured in the same run — five
-   processes passing the same frames (same IDs and lengths, the same chain: encoder →
-   wheel status, samples → torque command → motor drive → next tick) through the same
-   transport, with no decoding and no work.
+   processes passing the same frames (same IDs and lengths, in the same order, with the
+   same dependencies: encoder → wheel status, position and motor drive, the drive held
+   until the torque command of the tick before is in; samples → torque command; both
+   drives → next tick) through the same transport, with no decoding and no work.
 2. Real time, `ride` for --realtime-duration seconds (60 by default): deadline misses,
    latency p50/p99 (a tick's samples leaving the plant → both drives of that tick back),
    TORQUE_CMD period jitter p99, vehicle-bus load.
@@ -65,29 +66,36 @@ def _frames() -> dict[str, can.Message]:
     return out
 
 
-# Who answers what, with what: the same chain of frames as the boards.
-RING = {
-    "wheel_left": {
-        "ENCODER_L": ["WHEEL_STATUS_L", "WHEEL_POS_L"],
-        "TORQUE_CMD": ["MOTOR_DRIVE_L"],
-    },
-    "wheel_right": {
-        "ENCODER_R": ["WHEEL_STATUS_R", "WHEEL_POS_R"],
-        "TORQUE_CMD": ["MOTOR_DRIVE_R"],
-    },
-    "master": {"POT_SAMPLE": ["TORQUE_CMD"]},
-    "hmi": {},
+# Who answers what, with what: the same frames as the boards. A wheel answers its encoder
+# sample with its status, position and drive, the drive only once the torque command of
+# the tick before has come (as a lock-step wheel board with one period of delay does).
+WHEEL_FRAMES = {
+    "wheel_left": ("ENCODER_L", ["WHEEL_STATUS_L", "WHEEL_POS_L"], "MOTOR_DRIVE_L"),
+    "wheel_right": ("ENCODER_R", ["WHEEL_STATUS_R", "WHEEL_POS_R"], "MOTOR_DRIVE_R"),
 }
+MASTER_ANSWERS = {"POT_SAMPLE": ["TORQUE_CMD"]}
+RING_ROLES = ("master", *WHEEL_FRAMES, "hmi")
 PLANT_FRAMES = ["PLANT_TICK", "ENCODER_L", "ENCODER_R", "IMU_ACCEL", "IMU_GYRO", "POT_SAMPLE"]
 
 
 def ring_node(role: str, port: int) -> None:
     frames = _frames()
-    answers = {frames[k].arbitration_id: [frames[n] for n in v] for k, v in RING[role].items()}
     bus = LoopbackMulticastBus(channel=GROUP, port=port)
-    ready = frames["HEARTBEAT_HMI"]
-    bus.send(ready)
+    bus.send(frames["HEARTBEAT_HMI"])  # ready
     stop_id = frames["EMCY_MASTER"].arbitration_id
+    answers = {}
+    if role == "master":
+        answers = {
+            frames[k].arbitration_id: [frames[n] for n in v] for k, v in MASTER_ANSWERS.items()
+        }
+    wheel = WHEEL_FRAMES.get(role)
+    if wheel is not None:
+        encoder_id = frames[wheel[0]].arbitration_id
+        status = [frames[n] for n in wheel[1]]
+        drive = frames[wheel[2]]
+    command_id = frames["TORQUE_CMD"].arbitration_id
+    commanded = True  # the drive of the first tick needs no command
+    pending = False
     while True:
         msg = bus.recv(1.0)
         if msg is None:
@@ -96,6 +104,17 @@ def ring_node(role: str, port: int) -> None:
             break
         for reply in answers.get(msg.arbitration_id, ()):
             bus.send(reply)
+        if wheel is None:
+            continue
+        if msg.arbitration_id == encoder_id:
+            for reply in status:
+                bus.send(reply)
+            pending = True
+        elif msg.arbitration_id == command_id:
+            commanded = True
+        if pending and commanded:
+            bus.send(drive)
+            pending = commanded = False
     bus.shutdown()
 
 
@@ -106,13 +125,13 @@ def bare_ring(ticks: int, period_s: float) -> float:
     bus = LoopbackMulticastBus(channel=GROUP, port=port)
     procs = [
         subprocess.Popen([sys.executable, __file__, "--ring-node", role, "--port", str(port)])
-        for role in RING
+        for role in RING_ROLES
     ]
     try:
         ready_id = frames["HEARTBEAT_HMI"].arbitration_id
         seen = 0
         deadline = time.monotonic() + 30.0
-        while seen < len(RING) and time.monotonic() < deadline:
+        while seen < len(RING_ROLES) and time.monotonic() < deadline:
             msg = bus.recv(0.5)
             seen += msg is not None and msg.arbitration_id == ready_id
         drives = {frames["MOTOR_DRIVE_L"].arbitration_id, frames["MOTOR_DRIVE_R"].arbitration_id}

@@ -12,7 +12,7 @@ from firmware.boards.master import MasterBoard, MasterBoardConfig
 from firmware.boards.wheel import WheelBoard, WheelBoardConfig
 from firmware.master import MasterConfig, MasterState
 from firmware.wheel_driver import WheelDriverConfig
-from plant.bench import run_lockstep
+from plant.bench import LockstepBench, run_lockstep
 from plant.scenario import builtin
 
 
@@ -250,3 +250,93 @@ def test_master_takes_back_a_wheel_late_at_boot_but_latches_once_balancing():
     m.on_node_lost("WHEEL_R", 0.8)
     assert m.on_node_back("WHEEL_R", 0.9) == [] and m.faults == {"WHEEL_R"}
     assert feed_tick(m, 1)[0].signals["MODE"] == 2
+
+
+def lockstep_master() -> MasterBoard:
+    return MasterBoard(MasterBoardConfig(MasterConfig(calibration_s=0.005), Mode.LOCKSTEP))
+
+
+def hear_wheels(m: MasterBoard, tick: int) -> list[Frame]:
+    """Both wheels' status and position of `tick`, a speed that differs per tick."""
+    out = []
+    for side in ("L", "R"):
+        out += m.on_frame(
+            rx(
+                VEHICLE,
+                f"WHEEL_STATUS_{side}",
+                WHEEL_SPEED=0.3 * tick,
+                WHEEL_TORQUE=0.1 * tick,
+                WHEEL_STATUS_COUNTER=tick % 16,
+            ),
+            0,
+        )
+        out += m.on_frame(
+            rx(VEHICLE, f"WHEEL_POS_{side}", WHEEL_ANGLE=0.01 * tick, WHEEL_POS_COUNTER=tick % 16),
+            0,
+        )
+    return out
+
+
+def test_lockstep_master_runs_each_tick_with_the_status_of_the_tick_before_in_any_order():
+    """The plant may publish k + 1 before the master has read the wheels' status of k − 1
+    (they come on the other bus): the periods still run in order, with the same inputs."""
+
+    def commands(steps: list[tuple[str, int]]) -> tuple[list[Frame], list[Frame]]:
+        m = lockstep_master()
+        out = []
+        for kind, tick in steps:
+            if kind == "samples":
+                out += feed_tick(m, tick, accel_x=40 * tick, gyro_y=25 * tick)
+            else:
+                out += hear_wheels(m, tick)
+        return [f for f in out if f.name == "TORQUE_CMD"], out
+
+    in_order, _ = commands(
+        [("samples", 0), ("status", 0), ("samples", 1), ("status", 1), ("samples", 2)]
+    )
+    m = lockstep_master()
+    feed_tick(m, 0)
+    feed_tick(m, 1)
+    assert m.wake_on_background()  # tick 1 is in and waits for the wheels' status of 0
+    late, frames = commands(
+        [("samples", 0), ("samples", 1), ("samples", 2), ("status", 0), ("status", 1)]
+    )
+    assert [f.signals["TORQUE_CMD_COUNTER"] for f in late] == [0, 1, 2]
+    assert late == in_order
+    # Status frames go with every fourth period, before its command: tick 0 here.
+    assert names(frames)[:3] == ["MASTER_STATUS", "MASTER_ADAPT", "TORQUE_CMD"]
+
+
+def test_lockstep_master_skips_a_tick_whose_sample_was_lost_when_the_plant_moves_on():
+    m = lockstep_master()
+    feed_tick(m, 0)
+    hear_wheels(m, 0)
+    m.on_frame(rx(IO, "IMU_ACCEL", ACCEL_X=0, ACCEL_Y=0, ACCEL_Z=8192, TICK_LOW=1), 0)
+    assert feed_tick(m, 2) == []  # tick 1 lost its gyro and pot samples: 2 waits behind it
+    again = feed_tick(m, 2)  # the plant re-sent tick 2 (the wheels lacked command 1)
+    assert [f.signals["TORQUE_CMD_COUNTER"] for f in again if f.name == "TORQUE_CMD"] == [2]
+    assert m.skipped == 1 and m.waits == 1  # tick 2 ran with the latest status
+
+
+def test_the_lockstep_record_does_not_depend_on_which_board_runs_first_or_late():
+    """What a process reads first, and how far the master lags, is up to the OS: orders of
+    the scheduler and a master that runs only every third round stand for it."""
+    scenario = replace(builtin("push"), duration_s=1.0)
+
+    def record(order: list[int], master_every: int = 1) -> list[tuple[float, ...]]:
+        bench = LockstepBench(scenario)
+        nodes = [bench.nodes[i] for i in order]
+        master, plant = bench.nodes[1], bench.boards.plant
+        rounds = 0
+        while not plant.finished:
+            rounds += 1
+            for node in nodes:
+                if node is not master or rounds % master_every == 0:
+                    node.drain()
+        bench.stop()
+        return plant.trajectory.rows
+
+    reference = record([0, 1, 2, 3, 4])  # plant, master, wheels, HMI
+    assert record([4, 3, 2, 1, 0]) == reference
+    assert record([2, 0, 4, 1, 3]) == reference
+    assert record([0, 1, 2, 3, 4], master_every=3) == reference

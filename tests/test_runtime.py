@@ -28,7 +28,7 @@ import can_db
 from can_db.codec import Codec
 from firmware.boards.base import IO, VEHICLE, Board, Frame, Mode, NmtState, Received
 from firmware.runtime.loopback import LoopbackMulticastBus, free_ports
-from firmware.runtime.node import Node
+from firmware.runtime.node import BACKGROUND_BATCH_S, Node
 from firmware.runtime.scheduler import LockstepScheduler, SchedulerError, virtual_buses
 
 VEH = Codec(can_db.load_vehicle())
@@ -939,6 +939,70 @@ def test_a_background_bus_never_wakes_poll_and_is_read_first(channel: str, raw: 
     bad = Recorder(node="MASTER", background=frozenset({"can9"}))
     with pytest.raises(ValueError, match="unknown role"):
         Node(bad, {VEHICLE: VirtualBus(channel=channel)}, Mode.REALTIME)
+
+
+@dataclass
+class Waiter(Recorder):
+    """A background bus it must wake for while `waiting` (a lock-step wheel's command)."""
+
+    waiting: bool = False
+
+    def wake_on_background(self) -> bool:
+        return self.waiting
+
+
+def test_a_board_waiting_for_a_background_frame_wakes_for_it(channel: str, raw: VirtualBus) -> None:
+    board = Waiter(node="MASTER", waiting=True)
+    with mixed_node(board, channel) as (node, _):
+        timer = threading.Timer(0.02, lambda: inject(raw, VEH, "WHEEL_POS_L"))
+        timer.start()
+        started = time.monotonic()
+        assert node.poll(2.0) == 1
+        assert time.monotonic() - started < 0.5  # woken by the frame, not the timeout
+        timer.join()
+
+
+def test_a_board_with_every_bus_in_the_background_reads_them_in_batches_in_time_order(
+    channel: str, raw: VirtualBus
+) -> None:
+    board = Recorder(node="MASTER", background=frozenset({VEHICLE, IO}))
+    with mixed_node(board, channel) as (node, io_sender):
+        # Sent io, vehicle, io: read bus after bus, the vehicle frame would come last.
+        inject(io_sender, IOC, "IMU_GYRO")
+        time.sleep(0.002)
+        inject(raw, VEH, "WHEEL_POS_L")
+        time.sleep(0.002)
+        inject(io_sender, IOC, "IMU_ACCEL")
+        time.sleep(0.05)
+        assert node.poll(0) == 3
+        assert [rx.frame.name for rx in board.received] == [
+            "IMU_GYRO",
+            "WHEEL_POS_L",
+            "IMU_ACCEL",
+        ]
+        # Nothing wakes it: a frame waits for the next batch, a poll no longer than that.
+        timer = threading.Timer(0.002, lambda: inject(io_sender, IOC, "IMU_GYRO"))
+        timer.start()
+        started = time.monotonic()
+        assert node.poll(2.0) == 1
+        waited = time.monotonic() - started
+        timer.join()
+        assert BACKGROUND_BATCH_S * 0.9 <= waited < 0.5
+
+
+def test_a_counter_the_board_gives_is_followed_by_the_nodes_own(
+    channel: str, raw: VirtualBus
+) -> None:
+    """A last zero-torque command after the tick-numbered ones comes next in sequence, so
+    the wheels count no frame lost."""
+    node = vehicle_node(Probe(node="MASTER"), channel)
+    node.start()
+    numbered = torque_cmd(1.0, 1.0)
+    node.send([Frame(VEHICLE, "TORQUE_CMD", {**numbered.signals, "TORQUE_CMD_COUNTER": 9})])
+    node.send([torque_cmd()])
+    counters = [values["TORQUE_CMD_COUNTER"] for _, values in sniff(raw, VEH)]
+    assert counters == [9, 10]
+    node.stop_node()
 
 
 def test_the_plant_tick_reaches_a_board_in_lock_step_only(channel: str, raw: VirtualBus) -> None:

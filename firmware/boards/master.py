@@ -85,6 +85,16 @@ class MasterBoard(Board):
             return {}  # sent with the control period (`_control`)
         return {"MASTER_STATUS": STATUS_PERIOD_S}
 
+    def background_buses(self) -> frozenset[str]:
+        # The wheels' frames are read when the samples wake the board (before them): the
+        # statuses a period needs came before its samples, and the master need not take a
+        # core from the plant and the wheels for each of them.
+        return frozenset({VEHICLE})
+
+    def wake_on_background(self) -> bool:
+        # Lock-step: a tick whose samples are in waits for a status not read yet.
+        return any(len(samples) == len(SAMPLES) for samples in self._waiting.values())
+
     def start(self, now: float) -> list[Frame]:
         self.nmt = NmtState.OPERATIONAL
         return []

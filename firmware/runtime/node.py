@@ -109,6 +109,8 @@ TIME_EPSILON_S = 1e-9
 MAX_WAIT_S = 0.05  # longest single wait, so that an external stop Event is seen promptly
 POLL_SLICE_S = 0.001  # how often buses without a file descriptor are polled
 MAX_FRAMES_PER_POLL = 1000  # per bus: a flooded bus must not starve the timers
+# A board that only records (every bus in the background) reads its buses this often.
+BACKGROUND_BATCH_S = 0.02
 
 BUS_GRACE_S = 2.0  # default: how long a lost bus may take to come back before the node stops
 REOPEN_INTERVAL_S = 0.1  # between attempts to reopen a failed bus
@@ -993,14 +995,39 @@ class Node:
         return count
 
     def drain(self, limit_per_bus: int | None = None) -> int:
-        """Process every frame queued on the buses now, without waiting, io bus first.
+        """Process every frame queued on the buses now, without waiting: the background
+        buses first, then io, then vehicle; for a board with every bus in the background,
+        all of them in the order of their time stamps.
 
         No real-time timers run here (`poll` runs them); in lock-step the ticks in the
         frames drive the timers. Returns the frames taken off the buses.
         """
         self._require_running("drain")
+        if len(self._routes) > 1 and self._only_background():
+            return self._drain_merged(limit_per_bus)
         # A copy: a bus that fails here leaves the list.
         return sum(self._drain_route(route, limit_per_bus) for route in list(self._routes))
+
+    def _only_background(self) -> bool:
+        return all(self._in_background(r) for r in self._routes)
+
+    def _drain_merged(self, limit: int | None) -> int:
+        """A batch off several buses, processed in time-stamp order: read one bus after
+        the other, a lock-step tick on the io bus would otherwise run the timers before
+        the vehicle frames sent before it are seen (a status watchdog would lapse)."""
+        batch: list[tuple[float, int, can.Message, _Route]] = []
+        for route in list(self._routes):
+            count = 0
+            while limit is None or count < limit:
+                msg = self._take(route)
+                if msg is None:
+                    break
+                batch.append((msg.timestamp, len(batch), msg, route))
+                count += 1
+        batch.sort(key=lambda item: item[:2])
+        for _, _, msg, route in batch:
+            self._on_message(msg, route)
+        return len(batch)
 
     # -- lost buses ---------------------------------------------------------------------
 
@@ -1161,10 +1188,15 @@ class Node:
         descriptor can only be asked by receiving).
         """
         routes = list(self._routes)
-        # Background buses wake nothing, unless nothing else could or the board waits.
+        # Background buses wake nothing, unless the board waits for one of them; where all
+        # are, they are read in batches.
         waking = routes
         if not self.board.wake_on_background():
-            waking = [r for r in routes if not self._in_background(r)] or routes
+            waking = [r for r in routes if not self._in_background(r)]
+            if not waking:
+                batch = BACKGROUND_BATCH_S if wait is None else min(wait, BACKGROUND_BATCH_S)
+                self._select([], batch)
+                return 0
         selectable = [r.bus for r in waking if r.selectable]
         polled = [r for r in waking if not r.selectable]
         end = None if wait is None else time.monotonic() + max(0.0, wait)
