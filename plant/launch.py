@@ -58,6 +58,7 @@ POLL_S = 0.05
 # The recorder's nap between batches: ~70 frames at lock-step's fastest, well inside a
 # socket's receive buffer (4 MiB on the fallback, ~200 kB or ~250 frames on SocketCAN).
 BATCH_S = 0.005
+CLOSE_DRAIN_S = 5.0  # at most, to read what the recorder had not read yet when it stops
 RECORDER_NICENESS = {"lockstep": 10}
 
 
@@ -181,11 +182,12 @@ class Recorder:
         except BusOpenError:
             self.close()
             raise
+        self._roles = [tuple(roles) for roles in groups.values()]
         self._threads = [
             threading.Thread(
-                target=self._read, args=(bus, tuple(roles)), name=f"recorder-{'+'.join(roles)}"
+                target=self._read, args=(bus, roles), name=f"recorder-{'+'.join(roles)}"
             )
-            for bus, roles in zip(self._buses, groups.values(), strict=True)
+            for bus, roles in zip(self._buses, self._roles, strict=True)
         ]
 
     def start(self) -> None:
@@ -241,9 +243,16 @@ class Recorder:
     def close(self) -> None:
         """Stop the threads, shut the buses down, flush the logs; safe to call twice."""
         self._stop.set()
-        for thread in getattr(self, "_threads", []):
+        threads = getattr(self, "_threads", [])
+        for thread in threads:
             if thread.is_alive():
                 thread.join(2.0)
+        # What is still queued was on the bus before the nodes stopped: it goes in the log.
+        for bus, roles in zip(self._buses, getattr(self, "_roles", []), strict=False):
+            with contextlib.suppress(can.CanError, OSError):
+                deadline = time.monotonic() + CLOSE_DRAIN_S
+                while time.monotonic() < deadline and (msg := bus.recv(0)) is not None:
+                    self._file(msg, roles)
         for bus in self._buses:
             with contextlib.suppress(can.CanError, OSError):
                 bus.shutdown()

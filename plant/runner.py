@@ -402,19 +402,32 @@ def run_board(
     return EXIT_OK
 
 
-# Real time on a shared machine: the control chain (plant → master → wheels → plant) goes
-# before the display. In lock-step the chain is plant → wheels → plant, the master runs
-# beside it and the display reads in batches. Raising priority needs root; without it the
+# Real time on a shared machine: the control chain (plant → master → wheels → plant) runs
+# under SCHED_FIFO, as a HIL rig runs its real-time tasks: a display, a recorder or any other
+# program then never delays a frame on its way (they get the rest, and the kernel's RT
+# throttling keeps 5 % of each second for them whatever happens). In lock-step the chain is
+# plant → wheels → plant, the master runs beside it and the display reads in batches: plain
+# priorities, so that the recorder and the display keep up. Both need root; without it the
 # nodes run as they are.
+REALTIME_FIFO_PRIORITY = {"plant": 10, "master": 10, "wheel_left": 10, "wheel_right": 10}
 NICENESS = {
-    Mode.REALTIME: {"plant": -10, "master": -10, "wheel_left": -10, "wheel_right": -10, "hmi": 5},
+    Mode.REALTIME: {"hmi": 5},
     Mode.LOCKSTEP: {"plant": -10, "master": -5, "wheel_left": -10, "wheel_right": -10, "hmi": 10},
 }
 GC_YOUNG_THRESHOLD = 20_000  # objects allocated between young collections (CPython: 700)
 
 
 def _prioritise(name: str, mode: Mode) -> None:
-    increment = NICENESS[mode].get(name, 0)
+    fifo = REALTIME_FIFO_PRIORITY.get(name) if mode is Mode.REALTIME else None
+    if fifo is not None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo))
+            return
+        except (OSError, AttributeError) as exc:
+            log.info("%s: no SCHED_FIFO (%s), a raised priority instead", name, exc)
+            increment = -10
+    else:
+        increment = NICENESS[mode].get(name, 0)
     try:
         os.nice(increment)
     except OSError as exc:

@@ -13,11 +13,15 @@ import sys
 import time
 from pathlib import Path
 
+import can
 import cantools
 import pytest
 
+from firmware.boards.base import IO, VEHICLE
+from firmware.runtime.bus import open_bus, parse_spec
 from firmware.runtime.loopback import free_ports
 from plant.bench import run_lockstep
+from plant.launch import Recorder
 from plant.scenario import load, with_overrides
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -272,3 +276,50 @@ def test_the_four_node_bus_script_runs_and_keeps_stdout_for_the_metrics(tmp_path
     if not Path("/sys/class/net/vcan0").exists():
         assert "loopback multicast fallback" in result.stderr
     assert (tmp_path / "vehicle.log").stat().st_size > 0
+
+
+def test_the_recorder_logs_what_is_still_queued_when_it_stops(
+    tmp_path: Path, specs: tuple[str, str]
+) -> None:
+    """A recorder that lags (it reads in batches, at a low priority) loses nothing."""
+    vehicle, io = (parse_spec(s) for s in specs)
+    recorder = Recorder({VEHICLE: vehicle, IO: io}, tmp_path)
+    recorder.start()
+    sender = open_bus(vehicle, VEHICLE)
+    try:
+        time.sleep(0.1)
+        for counter in range(200):
+            sender.send(
+                can.Message(arbitration_id=0x110, data=bytes([counter]), is_extended_id=False)
+            )
+        recorder.close()  # at once: most of them are still in the socket
+    finally:
+        sender.shutdown()
+    lines = (tmp_path / "vehicle.log").read_text().splitlines()
+    assert [bytes.fromhex(line.split("#")[1])[0] for line in lines] == list(range(200))
+
+
+def test_real_time_chain_runs_fifo_or_else_at_a_raised_priority(monkeypatch) -> None:
+    from firmware.boards.base import Mode
+    from plant import runner
+
+    calls: list[tuple] = []
+
+    def fifo(pid: int, policy: int, param: os.sched_param) -> None:
+        calls.append(("fifo", policy, param.sched_priority))
+        if refuse:
+            raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(runner.os, "sched_setscheduler", fifo)
+    monkeypatch.setattr(runner.os, "nice", lambda increment: calls.append(("nice", increment)))
+    refuse = False
+    runner._prioritise("master", Mode.REALTIME)
+    assert calls == [("fifo", os.SCHED_FIFO, 10)]
+    calls.clear()
+    refuse = True
+    runner._prioritise("wheel_left", Mode.REALTIME)
+    assert calls == [("fifo", os.SCHED_FIFO, 10), ("nice", -10)]
+    calls.clear()
+    runner._prioritise("hmi", Mode.REALTIME)  # the display: below the chain, never FIFO
+    runner._prioritise("wheel_left", Mode.LOCKSTEP)
+    assert calls == [("nice", 5), ("nice", -10)]

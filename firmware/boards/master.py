@@ -86,10 +86,11 @@ class MasterBoard(Board):
         return {"MASTER_STATUS": STATUS_PERIOD_S}
 
     def background_buses(self) -> frozenset[str]:
-        # The wheels' frames are read when the samples wake the board (before them): the
-        # statuses a period needs came before its samples, and the master need not take a
-        # core from the plant and the wheels for each of them.
-        return frozenset({VEHICLE})
+        # Lock-step: the wheels' frames are read when the samples wake the board (before
+        # them): the statuses a period needs came before its samples, and the master need
+        # not take a core from the plant and the wheels for each. In real time they are
+        # read as they come, off the chain, not when the next samples are in a hurry.
+        return frozenset({VEHICLE}) if self.config.mode is Mode.LOCKSTEP else frozenset()
 
     def wake_on_background(self) -> bool:
         # Lock-step: a tick whose samples are in waits for a status not read yet.

@@ -492,6 +492,7 @@ class Node:
             self.stats.period_jitter[task.name] = deque(maxlen=JITTER_HISTORY)
 
         self._t0 = clock()
+        self._backlog = True  # a drain stopped at its cap: frames may wait unseen by select
         self._lockstep_now = 0.0
         self._ticked = False  # lock-step: a first tick has set the time
         self._advancing = False
@@ -989,9 +990,10 @@ class Node:
         while limit is None or count < limit:
             msg = take(route)
             if msg is None:
-                break
+                return count
             count += 1
             on_message(msg, route)
+        self._backlog = True  # capped: the next poll looks before it waits
         return count
 
     def drain(self, limit_per_bus: int | None = None) -> int:
@@ -1003,6 +1005,7 @@ class Node:
         frames drive the timers. Returns the frames taken off the buses.
         """
         self._require_running("drain")
+        self._backlog = False
         if len(self._routes) > 1 and self._only_background():
             return self._drain_merged(limit_per_bus)
         # A copy: a bus that fails here leaves the list.
@@ -1018,7 +1021,10 @@ class Node:
         batch: list[tuple[float, int, can.Message, _Route]] = []
         for route in list(self._routes):
             count = 0
-            while limit is None or count < limit:
+            while True:
+                if limit is not None and count >= limit:
+                    self._backlog = True
+                    break
                 msg = self._take(route)
                 if msg is None:
                     break
@@ -1261,7 +1267,9 @@ class Node:
         In real time the wait never extends past the next deadline.
         """
         self._require_running("poll")
-        processed = self.drain(MAX_FRAMES_PER_POLL)
+        # Each poll ends with every bus read empty: the wait's select sees anything new, so
+        # a first look (one empty receive per bus) is needed only after a capped drain.
+        processed = self.drain(MAX_FRAMES_PER_POLL) if self._backlog else 0
         if processed == 0:
             wait = timeout
             if self.mode is Mode.REALTIME:
