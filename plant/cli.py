@@ -419,7 +419,8 @@ def _add_run(subparsers: argparse._SubParsersAction) -> None:
         epilog=(
             "Boards left out of --nodes may be real hardware on the vehicle bus: the plant "
             "waits only for the boot-up of the boards launched here. --json prints the "
-            "scenario metrics plus frames (per message, from the recorder), lost_frames, "
+            "scenario metrics plus frames (per message, from the recorder), recorder_dropped "
+            "(frames the kernel dropped before the recorder read them), lost_frames, "
             "bad_frames (CRC/range/length/choice faults; 'repeated' counters, the echo of a "
             "lock-step resend, are in repeated_frames), deadline_misses, latency_ms (lock-step: "
             "publication of a tick to both drives in), period_jitter_ms (real time: p99 of "
@@ -470,7 +471,8 @@ def _run_summary(m: dict[str, Any], log_dir: Path) -> str:
             f"{_fmt(m.get('bus_load_percent'), '.1f', ' %')} @ {m['bus_bitrate']} bit/s, "
             f"TORQUE_CMD jitter p99 {_fmt(m.get('period_jitter_ms'), '.3f', ' ms')}",
             f"faults       lost {m['lost_frames']}, bad {m['bad_frames']}, repeated "
-            f"{m['repeated_frames']}, deadline misses {m['deadline_misses']}",
+            f"{m['repeated_frames']}, deadline misses {m['deadline_misses']}, not recorded "
+            f"{m.get('recorder_dropped', 0)}",
             f"nodes        {nodes}",
             f"files        {log_dir}/: vehicle.log, io.log, trajectory.csv, metrics.json, "
             "plant.json, <node>.json, <node>.out",

@@ -151,6 +151,9 @@ class Recording:
     first: dict[str, float] = field(default_factory=dict)
     last: dict[str, float] = field(default_factory=dict)
     torque_cmd_times: list[float] = field(default_factory=list)
+    # role → frames the kernel dropped before the recorder read them (a full socket buffer;
+    # only where the interface says, as the loopback fallback does)
+    dropped: Counter[str] = field(default_factory=Counter)
 
 
 class Recorder:
@@ -253,6 +256,16 @@ class Recorder:
                 deadline = time.monotonic() + CLOSE_DRAIN_S
                 while time.monotonic() < deadline and (msg := bus.recv(0)) is not None:
                     self._file(msg, roles)
+            drops = getattr(bus, "kernel_drops", lambda: None)()
+            if drops:
+                self.recording.dropped["+".join(roles)] += drops
+                log.warning(
+                    "recorder: the kernel dropped %d frame(s) on %s before the recorder read "
+                    "them (its receive buffer was full): %s is incomplete",
+                    drops,
+                    bus.channel_info,
+                    " and ".join(str(self.paths[role]) for role in roles),
+                )
         for bus in self._buses:
             with contextlib.suppress(can.CanError, OSError):
                 bus.shutdown()
@@ -416,6 +429,7 @@ def run_metrics(
         mode=config.mode,
         frames=dict(sorted(recording.frames.items())),
         unknown_frames=sum(recording.unknown.values()),
+        recorder_dropped=sum(recording.dropped.values()),
         lost_frames=lost,
         bad_frames=bad,
         repeated_frames=repeated,

@@ -323,3 +323,22 @@ def test_real_time_chain_runs_fifo_or_else_at_a_raised_priority(monkeypatch) -> 
     runner._prioritise("hmi", Mode.REALTIME)  # the display: below the chain, never FIFO
     runner._prioritise("wheel_left", Mode.LOCKSTEP)
     assert calls == [("nice", 5), ("nice", -10)]
+
+
+def test_the_recorder_says_when_the_kernel_dropped_frames_it_was_too_slow_for(
+    tmp_path: Path, specs: tuple[str, str], caplog
+) -> None:
+    vehicle, io = (parse_spec(s) for s in specs)
+    recorder = Recorder({VEHICLE: vehicle, IO: io}, tmp_path)  # never started: it lags
+    sender = open_bus(vehicle, VEHICLE)
+    sent = 30_000  # more than the receive buffer holds
+    try:
+        for counter in range(sent):
+            sender.send(can.Message(arbitration_id=0x110, data=bytes([counter % 256])))
+        recorder.close()
+    finally:
+        sender.shutdown()
+    logged = len((tmp_path / "vehicle.log").read_text().splitlines())
+    dropped = recorder.recording.dropped["vehicle"]
+    assert dropped > 0 and logged + dropped == sent
+    assert "vehicle.log is incomplete" in caplog.text

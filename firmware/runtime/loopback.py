@@ -58,6 +58,7 @@ DEFAULT_PORT = DEFAULT_PORTS[VEHICLE_GROUP]
 
 LOOPBACK_ADDRESS = "127.0.0.1"
 RECEIVE_BUFFER_BYTES = 4 * 1024 * 1024
+_PROC_NET_UDP = "/proc/net/udp"
 _MAX_DATAGRAM = 2048  # a CAN FD frame is 88 bytes here; anything larger is not ours
 _FORMAT_VERSION = 2
 #: One datagram, one frame: this header, then the data bytes. Fixed offsets, so that the
@@ -386,6 +387,20 @@ class LoopbackMulticastBus(BusABC):
     def fileno(self) -> int:
         """The socket's descriptor, for an event loop's ``select`` (-1 once shut down)."""
         return self._socket.fileno()
+
+    def kernel_drops(self) -> int | None:
+        """Datagrams the kernel dropped because this socket's receive buffer was full (a
+        reader that fell behind), from /proc/net/udp; None where that cannot be read."""
+        try:
+            inode = str(os.fstat(self._socket.fileno()).st_ino)
+            with open(_PROC_NET_UDP, encoding="ascii") as table:
+                for line in table:
+                    fields = line.split()
+                    if len(fields) > 12 and fields[9] == inode:
+                        return int(fields[-1])  # the last column, "drops"
+        except (OSError, ValueError):
+            pass
+        return None
 
     def shutdown(self) -> None:
         """Leave the group and close the socket; safe to call twice."""
