@@ -376,7 +376,10 @@ def _mode(name: str):  # -> firmware.boards.base.Mode
 
 
 def _cmd_node(args: argparse.Namespace) -> int:
+    from plant.launch import die_with_launcher
     from plant.runner import NodeError, run_node
+
+    die_with_launcher()
 
     if args.kind == "wheel" and args.side is None:
         raise CliError("escooter node wheel needs --side left|right")

@@ -16,6 +16,7 @@ not launched may never come (real hardware cannot follow a lock-step clock at al
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import json
 import logging
 import math
@@ -58,6 +59,8 @@ POLL_S = 0.05
 # The recorder's nap between batches: ~70 frames at lock-step's fastest, well inside a
 # socket's receive buffer (4 MiB on the fallback, ~200 kB or ~250 frames on SocketCAN).
 BATCH_S = 0.005
+LAUNCHER_PID_ENV = "ESCOOTER_LAUNCHER_PID"  # set for the nodes it starts
+_PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
 CLOSE_DRAIN_S = 5.0  # at most, to read what the recorder had not read yet when it stops
 RECORDER_NICENESS = {"lockstep": 10}
 
@@ -303,9 +306,27 @@ def _node_argv(config: LaunchConfig, specs: Mapping[str, BusSpec]) -> list[str]:
     return argv
 
 
+def die_with_launcher() -> None:
+    """In a node this launcher started: be sent SIGTERM (a clean stop: zero torque, a last
+    heartbeat) when the launcher dies, even of a SIGKILL, which it cannot pass on (Linux
+    ``PR_SET_PDEATHSIG``; elsewhere nothing)."""
+    launcher = os.environ.get(LAUNCHER_PID_ENV)
+    if not launcher or not sys.platform.startswith("linux"):
+        return
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0) != 0:
+            raise OSError(ctypes.get_errno(), os.strerror(ctypes.get_errno()))
+    except (OSError, AttributeError) as error:
+        log.info("cannot follow the launcher's death (%s)", error)
+        return
+    if str(os.getppid()) != launcher:  # it died before prctl: nobody will send the signal
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
 def _spawn(config: LaunchConfig, child: Child, stdout_terminal: bool = False) -> None:
     child.output = open(config.log_dir / f"{child.name}.out", "w")  # noqa: SIM115
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    env = dict(os.environ, PYTHONUNBUFFERED="1", **{LAUNCHER_PID_ENV: str(os.getpid())})
     child.process = subprocess.Popen(
         child.argv,
         stdin=subprocess.DEVNULL,

@@ -58,6 +58,14 @@ def read_csv(path: Path) -> tuple[list[str], list[list[str]]]:
     return [h.split("[")[0] for h in rows[0]], rows[1:]
 
 
+def running(pid: int) -> bool:
+    """Neither gone nor a zombie (an orphan's zombie waits for init to reap it)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
 def assert_gone(pids: list[int]) -> None:
     for pid in pids:
         with pytest.raises(ProcessLookupError):
@@ -342,3 +350,21 @@ def test_the_recorder_says_when_the_kernel_dropped_frames_it_was_too_slow_for(
     dropped = recorder.recording.dropped["vehicle"]
     assert dropped > 0 and logged + dropped == sent
     assert "vehicle.log is incomplete" in caplog.text
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
+def test_the_nodes_stop_when_the_launcher_is_killed(tmp_path: Path, specs) -> None:
+    """A SIGKILL cannot be caught: the nodes follow their launcher's death by themselves."""
+    run, kids = start_run(tmp_path, specs)
+    end = time.monotonic() + 30.0
+    while (tmp_path / "io.log").stat().st_size < 10_000:  # ticking: every board is up
+        assert time.monotonic() < end, "the plant did not start ticking"
+        time.sleep(0.05)
+    run.kill()
+    run.communicate(timeout=30)
+    end = time.monotonic() + 10.0  # a clean stop each, by itself: no one waits for them now
+    while (alive := [pid for pid in kids if running(pid)]) and time.monotonic() < end:
+        time.sleep(0.1)
+    assert not alive
+    master = json.loads((tmp_path / "master.json").read_text())  # a clean stop: it reported
+    assert master["node"] == "master"
