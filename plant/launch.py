@@ -62,7 +62,6 @@ BATCH_S = 0.005
 LAUNCHER_PID_ENV = "ESCOOTER_LAUNCHER_PID"  # set for the nodes it starts
 _PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
 CLOSE_DRAIN_S = 5.0  # at most, to read what the recorder had not read yet when it stops
-RECORDER_NICENESS = {"lockstep": 10}
 
 
 class LaunchError(Exception):
@@ -166,8 +165,7 @@ class Recorder:
     database that defines its ID.
     """
 
-    def __init__(self, specs: Mapping[str, BusSpec], log_dir: Path, niceness: int = 0) -> None:
-        self._niceness = niceness
+    def __init__(self, specs: Mapping[str, BusSpec], log_dir: Path) -> None:
         self._dbs = {VEHICLE: can_db.load_vehicle(), IO: can_db.load_io()}
         self._by_id = {role: {m.frame_id: m for m in db.messages} for role, db in self._dbs.items()}
         self._stop = threading.Event()
@@ -209,11 +207,6 @@ class Recorder:
         return roles[0]
 
     def _read(self, bus: can.BusABC, roles: tuple[str, ...]) -> None:
-        if self._niceness:
-            try:  # on Linux a thread has a priority of its own
-                os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), self._niceness)
-            except (OSError, AttributeError) as error:
-                log.debug("recorder: stays at normal priority (%s)", error)
         # Batched: wait for a frame, take all that are queued, then sleep a little. The
         # time stamps are the bus's (the sender's on the fallback, the kernel's on
         # SocketCAN), so the log loses nothing, while the boards' processes do not share
@@ -497,8 +490,7 @@ def launch(config: LaunchConfig) -> LaunchResult:
     for stale in (ready, config.log_dir / "plant.json"):
         stale.unlink(missing_ok=True)
     try:
-        # Lock-step: nobody waits for the recorder, which reads in batches anyway.
-        recorder = Recorder(specs, config.log_dir, RECORDER_NICENESS.get(config.mode, 0))
+        recorder = Recorder(specs, config.log_dir)
     except BusOpenError as error:
         raise LaunchError(str(error)) from error
 
