@@ -83,11 +83,15 @@ class Board:
         return frozenset()
 
     def background_buses(self) -> frozenset[str]:
-        """Bus roles this board only records: their frames never wake it. They are read,
-        before the other buses, whenever something else does (a frame, a timer), so that
-        a recording board does not take a core from the boards acting on the same frame at
-        the moment they need it, and what it records of tick k is what came before k's
-        frames on the other bus."""
+        """Bus roles whose frames do not wake this board by themselves: a board that only
+        records them, or one that needs them only when a frame of another bus comes (a
+        lock-step wheel's command, read when its encoder sample comes). They are read,
+        before the other buses, whenever something else wakes it (a frame, a timer), so
+        that the board does not take a core from the boards acting on the same frame at
+        the moment they need it, and what it sees of tick k is what came before k's frames
+        on the other bus. A board with every bus in the background (it only
+        watches, as a display in lock-step) reads them all in batches, every 20 ms, in the
+        order of the frames' time stamps."""
         return frozenset()
 
     def wake_on_background(self) -> bool:
