@@ -181,5 +181,5 @@ class Plant:
                 lambda y, u=inputs: model.derivatives(y, u), self.state, self.dt_physics
             )
         self.tick += 1
-        if not np.all(np.isfinite(self.state)) or abs(self.state[THETA]) > FALL_TILT_RAD:
+        if not np.isfinite(self.state).all() or abs(self.state[THETA]) > FALL_TILT_RAD:
             self.fell = True

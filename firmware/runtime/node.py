@@ -298,13 +298,11 @@ class _Route:
     rx: dict[int, _RxEntry] = field(default_factory=dict)
     # The next queued frame or None, without waiting: `bus.recv(0)` or its fast path.
     take: Callable[[], can.Message | None] = field(init=False)
+    names: tuple[str, ...] = field(init=False)  # the roles' names
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "take", _nonblocking_receiver(self.bus))
-
-    @property
-    def names(self) -> tuple[str, ...]:
-        return tuple(role for role, _ in self.roles)
+        object.__setattr__(self, "names", tuple(role for role, _ in self.roles))
 
 
 @functools.cache
@@ -446,7 +444,7 @@ class Node:
             )
         self._background = frozenset(board.background_buses())
         self._routes = self._build_routes()
-        self._routes.sort(key=self._drain_rank)
+        self._routes_changed()
         self._info: dict[tuple[str, str], _MessageInfo] = {
             (role, name): self._message_info(codec, name)
             for role, codec in self._codecs.items()
@@ -528,6 +526,12 @@ class Node:
 
     def _in_background(self, route: _Route) -> bool:
         return all(role in self._background for role in route.names)
+
+    def _routes_changed(self) -> None:
+        """After a route came or went: the drain order, and what the hot paths ask of it."""
+        self._routes.sort(key=self._drain_rank)
+        self._waking = [r for r in self._routes if not self._in_background(r)]
+        self._all_background = len(self._routes) > 1 and not self._waking
 
     def _drain_rank(self, route: _Route) -> tuple[bool, int]:
         """Drain order: the board's background buses first, then ROLE_ORDER."""
@@ -1006,13 +1010,10 @@ class Node:
         """
         self._require_running("drain")
         self._backlog = False
-        if len(self._routes) > 1 and self._only_background():
+        if self._all_background:
             return self._drain_merged(limit_per_bus)
         # A copy: a bus that fails here leaves the list.
         return sum(self._drain_route(route, limit_per_bus) for route in list(self._routes))
-
-    def _only_background(self) -> bool:
-        return all(self._in_background(r) for r in self._routes)
 
     def _drain_merged(self, limit: int | None) -> int:
         """A batch off several buses, processed in time-stamp order: read one bus after
@@ -1062,6 +1063,7 @@ class Node:
             loss.kind, loss.cause = kind, cause
         if kind == LOST_FAILED:
             self._routes.remove(route)
+            self._routes_changed()
             self._dead.append(route)
             loss.next_attempt = now  # the first reopen at the next poll
             try:
@@ -1136,7 +1138,7 @@ class Node:
         _program_acceptance_filters(route)
         self._dead.remove(dead)
         self._routes.append(route)
-        self._routes.sort(key=self._drain_rank)
+        self._routes_changed()
         for role in loss.roles:
             self._buses[role] = bus
         log.info("%s: reopened the %s bus: %s", self, "+".join(loss.roles), bus.channel_info)
@@ -1198,7 +1200,7 @@ class Node:
         # are, they are read in batches.
         waking = routes
         if not self.board.wake_on_background():
-            waking = [r for r in routes if not self._in_background(r)]
+            waking = list(self._waking)
             if not waking:
                 batch = BACKGROUND_BATCH_S if wait is None else min(wait, BACKGROUND_BATCH_S)
                 self._select([], batch)
