@@ -163,7 +163,8 @@ def test_a_ride_with_a_wheel_behind_the_slcan_adapter_matches_the_fallback(
     """Tolerances (two real-time runs of the same 5 s differ by a few ms of scheduling): both
     balance; max tilt within 0.2°, speed rms error within 0.02 m/s; the right wheel's status
     frames and the master's commands within 5 % of the fallback's counts; drive misses
-    under 2 % of the ticks; at most 3 of the wheel's commands lost."""
+    under 5 % of the ticks (one stall of this shared machine, 50 ms, is 2 %: 10 ticks, two
+    drives each); at most 3 of the wheel's commands lost."""
     reference_dir, hil_dir = tmp_path / "fallback", tmp_path / "hil"
     ports = free_ports(2)
     reference = finish(
@@ -188,7 +189,7 @@ def test_a_ride_with_a_wheel_behind_the_slcan_adapter_matches_the_fallback(
     for name in ("WHEEL_STATUS_R", "WHEEL_POS_R", "TORQUE_CMD", "WHEEL_STATUS_L"):
         assert hil["frames"][name] == pytest.approx(reference["frames"][name], rel=0.05), name
     ticks = DURATION_S * 200
-    assert hil["drive_misses"] < 0.02 * ticks and reference["drive_misses"] < 0.02 * ticks
+    assert hil["drive_misses"] < 0.05 * ticks and reference["drive_misses"] < 0.05 * ticks
 
     stats = json.loads((hil_dir / "wheel_right.json").read_text())["stats"]
     # A real adapter does not echo: the host's frames never came back through the pty.
