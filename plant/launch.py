@@ -242,8 +242,7 @@ class Recorder:
     def close(self) -> None:
         """Stop the threads, shut the buses down, flush the logs; safe to call twice."""
         self._stop.set()
-        threads = getattr(self, "_threads", [])
-        for thread in threads:
+        for thread in getattr(self, "_threads", []):
             if thread.is_alive():
                 thread.join(2.0)
         # What is still queued was on the bus before the nodes stopped: it goes in the log.
