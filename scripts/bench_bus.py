@@ -6,7 +6,9 @@
    processes passing the same frames (same IDs and lengths, in the same order, with the
    same dependencies: encoder → wheel status, position and motor drive, the drive held
    until the torque command of the tick before is in; samples → torque command; both
-   drives → next tick) through the same transport, with no decoding and no work.
+   drives → next tick) through the same transport, in the same bursts (the plant's tick
+   and samples in one, a wheel's status and position in one), with no decoding and no
+   work.
 2. Real time, `ride` for --realtime-duration seconds (60 by default): deadline misses,
    latency p50/p99 (a tick's samples leaving the plant → both drives of that tick back),
    TORQUE_CMD period jitter p99, vehicle-bus load.
@@ -107,8 +109,7 @@ def ring_node(role: str, port: int) -> None:
         if wheel is None:
             continue
         if msg.arbitration_id == encoder_id:
-            for reply in status:
-                bus.send(reply)
+            bus.send_burst(status)  # as the wheel board's two vehicle-bus frames go
             pending = True
         elif msg.arbitration_id == command_id:
             commanded = True
@@ -136,9 +137,9 @@ def bare_ring(ticks: int, period_s: float) -> float:
             seen += msg is not None and msg.arbitration_id == ready_id
         drives = {frames["MOTOR_DRIVE_L"].arbitration_id, frames["MOTOR_DRIVE_R"].arbitration_id}
         start = time.perf_counter()
+        burst = [frames[name] for name in PLANT_FRAMES]
         for _ in range(ticks):
-            for name in PLANT_FRAMES:
-                bus.send(frames[name])
+            bus.send_burst(burst)
             got: set[int] = set()
             while got != drives:
                 msg = bus.recv(1.0)

@@ -6,6 +6,7 @@ test runs do not hear each other, and no frame leaves the host (checked below).
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import random
@@ -17,7 +18,7 @@ import textwrap
 import threading
 import time
 import types
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import can
@@ -33,7 +34,13 @@ from firmware.runtime.bus import (
     sniff_hint,
     socketcan_problem,
 )
-from firmware.runtime.loopback import IO_GROUP, VEHICLE_GROUP, LoopbackMulticastBus, free_ports
+from firmware.runtime.loopback import (
+    IO_GROUP,
+    MAX_BURST_FRAMES,
+    VEHICLE_GROUP,
+    LoopbackMulticastBus,
+    free_ports,
+)
 
 TEST_GROUP = "239.74.67.250"
 REPO = Path(__file__).resolve().parents[1]
@@ -381,10 +388,13 @@ def test_filters_and_malformed_datagrams(
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="SO_ATTACH_FILTER is Linux's")
+@pytest.mark.parametrize("burst", [1, 3, MAX_BURST_FRAMES + 2])
 def test_kernel_filters_accept_exactly_what_python_cans_filters_accept(
-    pair: tuple[LoopbackMulticastBus, LoopbackMulticastBus],
+    pair: tuple[LoopbackMulticastBus, LoopbackMulticastBus], burst: int
 ) -> None:
-    """The BPF program against `BusABC._matches_filters`, on random IDs, masks and flags."""
+    """The BPF program (and, in a burst, the Python filter of the frames the kernel's filter
+    let through with the one it found) against `BusABC._matches_filters`, on random IDs,
+    masks and flags, sent one by one or `burst` frames per `send_burst`."""
     rng = random.Random(5)
     sender, receiver = pair
     reference = types.SimpleNamespace(_filters=None)  # enough for BusABC._matches_filters
@@ -406,8 +416,12 @@ def test_kernel_filters_accept_exactly_what_python_cans_filters_accept(
             ident = rng.getrandbits(29 if extended else 11)
             frames.append(can.Message(arbitration_id=ident, is_extended_id=extended))
         frames.append(can.Message(arbitration_id=0, is_error_frame=True))
-        for frame in frames:
-            sender.send(frame)
+        rng.shuffle(frames)
+        for start in range(0, len(frames), burst):
+            if burst == 1:
+                sender.send(frames[start])
+            else:
+                sender.send_burst(frames[start : start + burst])
         expected = [
             (m.arbitration_id, m.is_extended_id)
             for m in frames
@@ -420,6 +434,102 @@ def test_kernel_filters_accept_exactly_what_python_cans_filters_accept(
     receiver.set_filters(None)
     sender.send(can.Message(arbitration_id=0x123, is_extended_id=False))
     assert receiver.recv(1.0).arbitration_id == 0x123
+
+
+def test_send_burst_delivers_each_frame_in_order(
+    pair: tuple[LoopbackMulticastBus, LoopbackMulticastBus],
+) -> None:
+    sender, receiver = pair
+    frames = [
+        can.Message(arbitration_id=0x123, data=b"\x01\x02\x03", is_extended_id=False),
+        can.Message(arbitration_id=0x1ABCDE01, data=bytes(range(8)), is_extended_id=True),
+        can.Message(arbitration_id=0x7FF, is_remote_frame=True, dlc=4, is_extended_id=False),
+        can.Message(arbitration_id=0x42, data=bytes(range(64)), is_fd=True, bitrate_switch=True),
+        can.Message(arbitration_id=0x43, data=b"", is_extended_id=False),
+    ] * 3  # 15 frames: two datagrams
+    sender.send_burst(frames)
+    for frame in frames:
+        got = receiver.recv(1.0)
+        assert got is not None
+        assert got.equals(frame, timestamp_delta=None, check_channel=False), (got, frame)
+    assert receiver.recv(0.05) is None
+    assert sender.recv(0.05) is None, "a sender hears its own burst"
+    assert sender.stats.sent == receiver.stats.received == len(frames)
+
+
+def count_datagrams(port: int, action: Callable[[], None]) -> int:
+    """Datagrams on TEST_GROUP:port while `action` runs, seen by a plain UDP socket."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+    membership = socket.inet_aton(TEST_GROUP) + socket.inet_aton("127.0.0.1")
+    sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, membership)
+    sock.bind((TEST_GROUP, port))
+    sock.setblocking(False)
+    try:
+        action()
+        time.sleep(0.05)
+        count = 0
+        with contextlib.suppress(BlockingIOError):
+            while sock.recv(4096):
+                count += 1
+        return count
+    finally:
+        sock.close()
+
+
+def test_a_burst_is_one_datagram_up_to_its_limit(port: int) -> None:
+    frames = [
+        can.Message(arbitration_id=i, data=bytes([i]), is_extended_id=False) for i in range(20)
+    ]
+    with LoopbackMulticastBus(TEST_GROUP, port=port) as sender:
+        assert count_datagrams(port, lambda: sender.send_burst(frames[:MAX_BURST_FRAMES])) == 1
+        assert count_datagrams(port, lambda: sender.send_burst(frames)) == 3
+        assert count_datagrams(port, lambda: sender.send(frames[0])) == 1
+
+
+def test_select_sees_a_burst_until_its_last_frame_is_read(
+    pair: tuple[LoopbackMulticastBus, LoopbackMulticastBus],
+) -> None:
+    """An event loop that reads one frame per readable select (python-can's asyncio
+    Notifier) must get every frame of a burst without waiting for the next datagram."""
+    sender, receiver = pair
+    sender.send_burst([can.Message(arbitration_id=i, is_extended_id=False) for i in range(3)])
+    got = []
+    while select.select([receiver.fileno()], [], [], 0.2)[0]:
+        msg = receiver.recv(0)
+        assert msg is not None, "readable, and nothing to read"
+        got.append(msg.arbitration_id)
+    assert got == [0, 1, 2]
+
+
+def test_a_burst_that_no_filter_accepts_does_not_wake_the_receiver(
+    pair: tuple[LoopbackMulticastBus, LoopbackMulticastBus],
+) -> None:
+    sender, receiver = pair
+    receiver.set_filters([{"can_id": 0x100, "can_mask": 0x7FF}])
+    if not receiver._kernel_filtered:
+        pytest.skip("no kernel filters here")
+    sender.send_burst([can.Message(arbitration_id=i, is_extended_id=False) for i in (1, 2, 3)])
+    assert select.select([receiver.fileno()], [], [], 0.1)[0] == []
+    sender.send_burst([can.Message(arbitration_id=i, is_extended_id=False) for i in (1, 0x100, 3)])
+    assert receiver.recv(1.0).arbitration_id == 0x100
+    assert receiver.recv(0.05) is None
+    assert receiver.stats.received == 1  # the others were never decoded
+
+
+def test_a_truncated_burst_keeps_its_whole_frames(
+    pair: tuple[LoopbackMulticastBus, LoopbackMulticastBus], caplog: pytest.LogCaptureFixture
+) -> None:
+    sender, receiver = pair
+    frames = [can.Message(arbitration_id=i, data=bytes(8), is_extended_id=False) for i in (1, 2)]
+    datagram = b"".join(sender._frame(msg, time.time()) for msg in frames)
+    sender._socket.sendto(datagram[:-3], (TEST_GROUP, sender.port))
+    with caplog.at_level(logging.WARNING):
+        assert receiver.recv(1.0).arbitration_id == 1
+        assert receiver.recv(0.05) is None
+    assert receiver.stats.malformed == 1
+    assert "not a whole frame" in caplog.text
 
 
 def test_burst_of_2000_frames_to_a_draining_receiver(

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 import can_db
-from firmware.runtime.loopback import free_ports
+from firmware.runtime.loopback import MAX_BURST_FRAMES, free_ports
 
 ROOT = Path(__file__).resolve().parent.parent
 pytestmark = pytest.mark.slow
@@ -95,11 +95,12 @@ def test_a_ride_on_the_fallback_stays_on_loopback(tmp_path):
     after = _tx_packets()
     frames = sum(m["frames"].values())
     assert frames > 3000
-    assert after["lo"] - before["lo"] >= frames
+    datagrams = after["lo"] - before["lo"]  # a frame each, or a burst of frames
+    assert datagrams >= frames / MAX_BURST_FRAMES
     for name in after:
         if name != "lo":
             # Other programs on the machine may send a little; the run's frames must not.
-            assert after[name] - before.get(name, 0) < 0.05 * frames, name
+            assert after[name] - before.get(name, 0) < 0.05 * datagrams, name
 
 
 @pytest.mark.parametrize(

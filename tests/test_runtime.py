@@ -433,6 +433,57 @@ def test_send_errors_are_counted_and_logged_once_per_burst(
     node.stop_node()
 
 
+class FailingBurstBus(LoopbackMulticastBus):
+    def send_burst(self, msgs: list[can.Message]) -> None:
+        raise can.CanOperationError("no buffer space")
+
+
+def test_a_handlers_frames_leave_in_one_burst_per_bus(caplog: pytest.LogCaptureFixture) -> None:
+    """On the loopback fallback, what one handler returns goes out as one datagram per bus,
+    each frame in order; a burst that fails counts every one of its frames."""
+    group, port = f"239.74.67.{random.randint(100, 249)}", free_ports()[0]
+    vehicle_frames = [torque_cmd(1.0), frame(VEHICLE, "WHEEL_POS_L"), torque_cmd(2.0)]
+    board = Probe(node="MASTER", task_periods={"out": 0.01})
+    board.task_handlers["out"] = lambda now: [*vehicle_frames[:2], tick(1), vehicle_frames[2]]
+    clock = FakeClock()
+    buses = {
+        VEHICLE: LoopbackMulticastBus(group, port=port),
+        IO: LoopbackMulticastBus(group, port=port + 1),
+    }
+    node = Node(board, buses, Mode.REALTIME, heartbeat_period_s=None, clock=clock)
+    vehicle_sniffer = LoopbackMulticastBus(group, port=port)
+    io_sniffer = LoopbackMulticastBus(group, port=port + 1)
+    sent_before = buses[VEHICLE].stats.sent
+    try:
+        node.start()
+        clock.at(0.01)
+        node.poll(0)
+        first = vehicle_sniffer.recv(1.0)
+        assert len(vehicle_sniffer._burst) == 2, "the three frames came in one datagram"
+        rest = list(iter(lambda: vehicle_sniffer.recv(0.2), None))
+        names = [VEH.decode(m)[0] for m in [first, *rest]]
+        assert names == ["TORQUE_CMD", "WHEEL_POS_L", "TORQUE_CMD"]
+        assert [IOC.decode(m)[0] for m in iter(lambda: io_sniffer.recv(0.2), None)] == [
+            "PLANT_TICK"
+        ]
+        assert node.stats.frames_tx["TORQUE_CMD"] == 2
+        assert buses[VEHICLE].stats.sent - sent_before == 3
+    finally:
+        node.stop_node()
+        vehicle_sniffer.shutdown()
+        io_sniffer.shutdown()
+
+    failing = {VEHICLE: FailingBurstBus(group, port=port)}
+    node = Node(Probe(node="MASTER"), failing, Mode.REALTIME, heartbeat_period_s=None)
+    node.start()
+    with caplog.at_level(logging.WARNING, logger="firmware.runtime.node"):
+        node.send(vehicle_frames)
+    assert node.stats.send_errors == {"TORQUE_CMD": 2, "WHEEL_POS_L": 1}
+    assert "TORQUE_CMD+WHEEL_POS_L+TORQUE_CMD" in caplog.text
+    assert not node.stats.frames_tx
+    node.stop_node()
+
+
 def test_a_bad_frame_from_the_board_is_refused_not_fatal(
     channel: str, raw: VirtualBus, caplog: pytest.LogCaptureFixture
 ) -> None:

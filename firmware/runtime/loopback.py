@@ -17,7 +17,12 @@ the LAN, and a sender hears its own frames back. This bus:
   datagram of its group, and waking up for a frame costs a Python process more than
   handling it; elsewhere the filters apply in Python;
 - uses a 4 MiB receive buffer (best effort) so a receiver that falls behind a burst
-  loses fewer frames.
+  loses fewer frames;
+- carries the frames a node sends at one moment in one datagram (`send_burst`, up to
+  `MAX_BURST_FRAMES`), as a CAN controller puts its transmit FIFO on the wire back to back.
+  A receiver is then woken once for them, not once per frame (each wake-up of a Python
+  process costs it more than the frames it reads); every frame is still received, filtered
+  and timestamped on its own.
 
 Semantics that still differ from CAN: no arbitration, and frames can be lost when a
 receiver falls behind (counted nowhere but in the gaps). Each group+port pair is one bus;
@@ -41,6 +46,7 @@ import select
 import socket
 import struct
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -60,14 +66,21 @@ LOOPBACK_ADDRESS = "127.0.0.1"
 RECEIVE_BUFFER_BYTES = 4 * 1024 * 1024
 _PROC_NET_UDP = "/proc/net/udp"
 _MAX_DATAGRAM = 2048  # a CAN FD frame is 88 bytes here; anything larger is not ours
-_FORMAT_VERSION = 2
-#: One datagram, one frame: this header, then the data bytes. Fixed offsets, so that the
-#: kernel's filter can read the ID and the sender (see `_kernel_filter`).
-_HEADER = struct.Struct("!BBBxIQd")  # version, flags, dlc, -, arbitration ID, sender, time
+_FORMAT_VERSION = 3
+#: A datagram is one frame or a burst of them, each this header then its data bytes. Fixed
+#: offsets, so that the kernel's filter can read the ID, the sender and the length of each
+#: (see `_kernel_filter`). The data length is not the DLC: a remote frame has a DLC and no
+#: data.
+_HEADER = struct.Struct("!BBBBIQd")  # version, flags, dlc, data length, ID, sender, time
+_VERSION_AT, _FLAGS_AT, _LENGTH_AT, _ID_AT, _SENDER_AT = 0, 1, 3, 4, 8
+#: Frames per datagram at most: what the kernel's filter looks at (a longer `send_burst`
+#: goes out in several datagrams).
+MAX_BURST_FRAMES = 8
 _FLAG_EXTENDED, _FLAG_REMOTE, _FLAG_ERROR = 0x01, 0x02, 0x04
 _FLAG_FD, _FLAG_BRS, _FLAG_ESI = 0x08, 0x10, 0x20
 _SO_ATTACH_FILTER = getattr(socket, "SO_ATTACH_FILTER", 26)  # Linux's value
 _DONTWAIT = getattr(socket, "MSG_DONTWAIT", 0)
+_PEEK = _DONTWAIT | socket.MSG_PEEK
 
 
 @dataclass
@@ -129,9 +142,12 @@ def _check_pinned_to_loopback(interface: str, ttl: int) -> None:
 
 
 # Classic BPF (linux/filter.h): the opcodes used, and where the datagram starts. A UDP
-# socket's filter sees the packet from the UDP header (8 bytes) on.
-_BPF_LD_W, _BPF_LD_B = 0x20, 0x30  # BPF_LD|BPF_W|BPF_ABS, BPF_LD|BPF_B|BPF_ABS
-_BPF_AND, _BPF_JEQ, _BPF_JSET, _BPF_RET = 0x54, 0x15, 0x45, 0x06  # ALU|AND|K, JMP|..|K, RET|K
+# socket's filter sees the packet from the UDP header (8 bytes) on. The loads are indexed
+# (BPF_IND: at X + k), X holding where the frame at hand starts.
+_BPF_LD_W, _BPF_LD_B, _BPF_LD_LEN = 0x40, 0x50, 0x80  # BPF_LD|BPF_W|BPF_IND, B|IND, W|LEN
+_BPF_LDX_IMM, _BPF_TAX = 0x01, 0x07  # X = k; X = A
+_BPF_ADD, _BPF_ADD_X, _BPF_AND = 0x04, 0x0C, 0x54  # A += k, A += X, A &= k
+_BPF_JEQ, _BPF_JSET, _BPF_JGT_X, _BPF_RET = 0x15, 0x45, 0x2D, 0x06  # JMP ..|K, JGT|X; RET|K
 _UDP_HEADER = 8
 _ACCEPT, _DROP = 0xFFFF_FFFF, 0
 
@@ -140,47 +156,62 @@ def _kernel_filter(
     filters: can.typechecking.CanFilters | None, own_sender: int | None
 ) -> list[tuple[int, int, int, int]]:
     """The BPF program that does in the kernel what `BusABC._matches_filters` does in Python,
-    and drops the echo of `own_sender`'s frames. Datagrams that are not frames of this
+    and drops the echo of `own_sender`'s frames: a datagram passes when one of its frames
+    would (the bus filters the others in Python). Datagrams that are not frames of this
     format pass, for `_decode` to count and report; error frames pass, as python-can's
     filters do not apply to them on SocketCAN either."""
-    at = _UDP_HEADER
-    version, flags, ident = at, at + 1, at + 4
-    sender_high, sender_low = at + 8, at + 12
     prog = [
-        (_BPF_LD_B, 0, 0, version),
+        (_BPF_LDX_IMM, 0, 0, _UDP_HEADER),
+        (_BPF_LD_B, 0, 0, _VERSION_AT),
         (_BPF_JEQ, 1, 0, _FORMAT_VERSION),
         (_BPF_RET, 0, 0, _ACCEPT),
     ]
-    if own_sender is not None:
+    if own_sender is not None:  # one sender per datagram: its first frame says who
         prog += [
-            (_BPF_LD_W, 0, 0, sender_high),
+            (_BPF_LD_W, 0, 0, _SENDER_AT),
             (_BPF_JEQ, 0, 3, own_sender >> 32),
-            (_BPF_LD_W, 0, 0, sender_low),
+            (_BPF_LD_W, 0, 0, _SENDER_AT + 4),
             (_BPF_JEQ, 0, 1, own_sender & 0xFFFF_FFFF),
             (_BPF_RET, 0, 0, _DROP),
         ]
-    prog += [(_BPF_LD_B, 0, 0, flags), (_BPF_JSET, 0, 1, _FLAG_ERROR), (_BPF_RET, 0, 0, _ACCEPT)]
     if not filters:
         return [*prog, (_BPF_RET, 0, 0, _ACCEPT)]
-    for f in filters:
-        mask = int(f["can_mask"]) & 0x1FFF_FFFF
-        match = [
-            (_BPF_LD_W, 0, 0, ident),
-            (_BPF_AND, 0, 0, mask),
-            (_BPF_JEQ, 0, 0, int(f["can_id"]) & mask),  # jf: to the next filter, below
+    for _ in range(MAX_BURST_FRAMES):  # unrolled: classic BPF jumps forward only
+        prog += [
+            (_BPF_LD_B, 0, 0, _FLAGS_AT),
+            (_BPF_JSET, 0, 1, _FLAG_ERROR),
+            (_BPF_RET, 0, 0, _ACCEPT),
         ]
-        if "extended" in f:
-            wanted = _FLAG_EXTENDED if f["extended"] else 0
-            match += [
-                (_BPF_LD_B, 0, 0, flags),
-                (_BPF_AND, 0, 0, _FLAG_EXTENDED),
-                (_BPF_JEQ, 0, 1, wanted),
+        for f in filters:
+            mask = int(f["can_mask"]) & 0x1FFF_FFFF
+            match = [
+                (_BPF_LD_W, 0, 0, _ID_AT),
+                (_BPF_AND, 0, 0, mask),
+                (_BPF_JEQ, 0, 0, int(f["can_id"]) & mask),  # jf: to the next filter, below
             ]
-        match.append((_BPF_RET, 0, 0, _ACCEPT))
-        op, jt, _, k = match[2]
-        match[2] = (op, jt, len(match) - 3, k)
-        prog += match
-    return [*prog, (_BPF_RET, 0, 0, _DROP)]
+            if "extended" in f:
+                wanted = _FLAG_EXTENDED if f["extended"] else 0
+                match += [
+                    (_BPF_LD_B, 0, 0, _FLAGS_AT),
+                    (_BPF_AND, 0, 0, _FLAG_EXTENDED),
+                    (_BPF_JEQ, 0, 1, wanted),
+                ]
+            match.append((_BPF_RET, 0, 0, _ACCEPT))
+            op, jt, _, k = match[2]
+            match[2] = (op, jt, len(match) - 3, k)
+            prog += match
+        # No filter took this frame: X moves past it, and the datagram is dropped unless
+        # another frame follows.
+        prog += [
+            (_BPF_LD_B, 0, 0, _LENGTH_AT),
+            (_BPF_ADD, 0, 0, _HEADER.size),
+            (_BPF_ADD_X, 0, 0, 0),
+            (_BPF_TAX, 0, 0, 0),
+            (_BPF_LD_LEN, 0, 0, 0),
+            (_BPF_JGT_X, 1, 0, 0),
+            (_BPF_RET, 0, 0, _DROP),
+        ]
+    return [*prog, (_BPF_RET, 0, 0, _ACCEPT)]  # longer than unrolled: Python filters it
 
 
 class LoopbackMulticastBus(BusABC):
@@ -237,6 +268,9 @@ class LoopbackMulticastBus(BusABC):
         self._destination = (str(group), port)
         self._socket = self._open_socket(group, port)
         self._kernel_filtered = False  # set_filters' filters are applied by the kernel
+        self._burst: list[Message] = []  # the frames of a burst still to hand out, reversed
+        # set_filters' filters as (ID, mask, extended or None), for the frames of a burst.
+        self._rx_filters: list[tuple[int, int, bool | None]] | None = None
         self._can_protocol = CanProtocol.CAN_FD
         super().__init__(channel=self.channel, can_filters=can_filters, **kwargs)
 
@@ -271,8 +305,7 @@ class LoopbackMulticastBus(BusABC):
             ) from error
         return sock
 
-    def send(self, msg: Message, timeout: float | None = None) -> None:
-        """Put one frame on the bus (``timeout`` is unused: a loopback send never waits)."""
+    def _frame(self, msg: Message, wire_time: float) -> bytes:
         flags = (
             _FLAG_EXTENDED * msg.is_extended_id
             | _FLAG_REMOTE * msg.is_remote_frame
@@ -281,38 +314,147 @@ class LoopbackMulticastBus(BusABC):
             | _FLAG_BRS * msg.bitrate_switch
             | _FLAG_ESI * msg.error_state_indicator
         )
+        data = bytes(msg.data)
         header = _HEADER.pack(
-            _FORMAT_VERSION, flags, msg.dlc, msg.arbitration_id, self.sender_id, time.time()
+            _FORMAT_VERSION,
+            flags,
+            msg.dlc,
+            len(data),
+            msg.arbitration_id,
+            self.sender_id,
+            wire_time,
         )
-        datagram = header + bytes(msg.data)
+        return header + data
+
+    def _send_datagram(self, datagram: bytes) -> None:
         try:
             self._socket.sendto(datagram, self._destination)
         except OSError as error:
             raise can.CanOperationError(
                 f"could not send on {self.channel_info}: {error}"
             ) from error
+
+    def send(self, msg: Message, timeout: float | None = None) -> None:
+        """Put one frame on the bus (``timeout`` is unused: a loopback send never waits)."""
+        self._send_datagram(self._frame(msg, time.time()))
         self.stats.sent += 1
+
+    def send_burst(self, msgs: Sequence[Message]) -> None:
+        """Put frames on the bus back to back, in this order, in as few datagrams as
+        `MAX_BURST_FRAMES` allows: what `send` of each would do, with one wake-up of each
+        receiver instead of one per frame. Raises `can.CanOperationError` when a datagram
+        cannot be sent; the frames of the datagrams before it are on the bus."""
+        wire_time = time.time()
+        for start in range(0, len(msgs), MAX_BURST_FRAMES):
+            chunk = msgs[start : start + MAX_BURST_FRAMES]
+            self._send_datagram(b"".join(self._frame(msg, wire_time) for msg in chunk))
+            self.stats.sent += len(chunk)
 
     def _recv_internal(self, timeout: float | None) -> tuple[Message | None, bool]:
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
+            if self._burst:
+                msg = self._next_of_burst()
+                if msg is not None:
+                    return msg, True  # filtered by `_split`
+                continue
             # Try first, wait only when nothing is queued: an event loop that drains the
             # bus after its own select then costs one system call per frame, not two.
             try:
                 if not _DONTWAIT and not select.select([self._socket], [], [], 0)[0]:
                     raise BlockingIOError  # no MSG_DONTWAIT (Windows): ask first
-                datagram, (source, _) = self._socket.recvfrom(_MAX_DATAGRAM, _DONTWAIT)
+                # Peeked: a burst's datagram stays queued, and the descriptor readable, until
+                # its last frame has been handed out, so that an event loop that reads one
+                # frame per readable `select` (python-can's asyncio Notifier) gets them all.
+                datagram, (source, _) = self._socket.recvfrom(_MAX_DATAGRAM, _PEEK)
             except BlockingIOError:  # nothing queued, or another reader of this bus took it
                 datagram = None
             if datagram is not None:
-                msg = self._decode(datagram, source)
-                if msg is not None and not self._inject_loss():
-                    return msg, self._kernel_filtered
+                end = len(datagram)
+                if end < _HEADER.size or _HEADER.size + datagram[_LENGTH_AT] >= end:
+                    self._discard_datagram()  # one frame (or not one of ours)
+                    msg = self._decode(datagram, source)
+                    if msg is not None and not self._inject_loss():
+                        return msg, self._kernel_filtered
+                    continue
+                frames = self._split(datagram, source)
+                if not frames:
+                    self._discard_datagram()
+                    continue
+                frames.reverse()
+                self._burst = frames
                 continue
             remaining = None if deadline is None else deadline - time.monotonic()
             if remaining is not None and remaining <= 0:
                 return None, False
             select.select([self._socket], [], [], remaining)
+
+    def recv_nowait(self) -> Message | None:
+        """What ``recv(0)`` returns, without python-can's generic timeout loop around it (an
+        event loop's drain asks once per frame and once more to find the bus empty)."""
+        while True:
+            msg, filtered = self._recv_internal(0.0)
+            if msg is None or filtered or self._matches_filters(msg):
+                return msg
+
+    def _discard_datagram(self) -> None:
+        # Not contextlib.suppress: this runs once per datagram, and the context manager
+        # costs more than the system call.
+        try:  # noqa: SIM105
+            self._socket.recv(1, _DONTWAIT)  # a datagram leaves whole, read or not
+        except BlockingIOError:  # already gone: another reader took it
+            pass
+
+    def _next_of_burst(self) -> Message | None:
+        """The next frame of the burst being read, or None (lost on purpose); the datagram
+        leaves the socket's queue with its last frame."""
+        burst = self._burst
+        msg = burst.pop()
+        if not burst:
+            self._discard_datagram()
+        return None if self._inject_loss() else msg
+
+    def _split(self, datagram: bytes, source: str) -> list[Message]:
+        """The frames of a burst's datagram that pass the filters (the kernel's filter
+        looked for one that does), decoded; the others are dropped unread, as the kernel
+        drops a single frame that no filter accepts."""
+        frames: list[Message] = []
+        end = len(datagram)
+        at = 0
+        while at < end:
+            stop = (
+                at + _HEADER.size + (datagram[at + _LENGTH_AT] if at + _HEADER.size <= end else 0)
+            )
+            if stop > end:
+                self.stats.malformed += 1
+                log.warning(
+                    "ignored the end of a burst on %s: %d bytes, not a whole frame",
+                    self.channel_info,
+                    end - at,
+                )
+                break
+            if self._wanted(datagram, at):
+                msg = self._decode(datagram[at:stop], source)
+                if msg is not None:
+                    frames.append(msg)
+            at = stop
+        return frames
+
+    def _wanted(self, datagram: bytes, at: int) -> bool:
+        """`BusABC._matches_filters` for the frame at `at`, read from its header; error
+        frames always pass (see `_kernel_filter`)."""
+        filters = self._rx_filters
+        if filters is None:
+            return True
+        flags = datagram[at + _FLAGS_AT]
+        if flags & _FLAG_ERROR:
+            return True
+        ident = int.from_bytes(datagram[at + _ID_AT : at + _ID_AT + 4], "big")
+        extended = bool(flags & _FLAG_EXTENDED)
+        for can_id, mask, wanted in filters:
+            if (wanted is None or wanted == extended) and (ident ^ can_id) & mask == 0:
+                return True
+        return False
 
     def _inject_loss(self) -> bool:
         if not self.drop_every:
@@ -331,9 +473,15 @@ class LoopbackMulticastBus(BusABC):
         try:
             if len(datagram) < _HEADER.size:
                 raise ValueError(f"{len(datagram)} bytes, shorter than a frame header")
-            version, flags, dlc, arbitration_id, sender, wire_time = _HEADER.unpack_from(datagram)
+            version, flags, dlc, length, arbitration_id, sender, wire_time = _HEADER.unpack_from(
+                datagram
+            )
             if version != _FORMAT_VERSION:
                 raise ValueError(f"format version {version}, expected {_FORMAT_VERSION}")
+            if len(datagram) != _HEADER.size + length:
+                raise ValueError(
+                    f"{len(datagram) - _HEADER.size} data bytes where the header says {length}"
+                )
         except (ValueError, struct.error) as problem:
             self.stats.malformed += 1
             # Logged once: a stray sender on our port would otherwise flood the log.
@@ -370,6 +518,14 @@ class LoopbackMulticastBus(BusABC):
     def _apply_filters(self, filters: can.typechecking.CanFilters | None) -> None:
         """`set_filters`: a BPF program on the socket (see `_kernel_filter`); where the
         kernel takes none, `BusABC.recv` applies the filters in Python."""
+        self._rx_filters = (
+            None
+            if not filters
+            else [
+                (int(f["can_id"]), int(f["can_mask"]), f.get("extended"))  # type: ignore[misc]
+                for f in filters
+            ]
+        )
         own = None if self.receive_own_messages else self.sender_id
         program = _kernel_filter(filters, own)
         code = b"".join(struct.pack("HBBI", *insn) for insn in program)

@@ -91,6 +91,7 @@ from can.interfaces.virtual import VirtualBus
 import can_db
 from can_db.codec import CRC_SUFFIX, Codec, CounterCheck, CounterStatus, RollingCounter
 from firmware.boards.base import IO, VEHICLE, Board, Frame, Mode, NmtState, Received
+from firmware.runtime.loopback import LoopbackMulticastBus
 
 log = logging.getLogger(__name__)
 
@@ -327,7 +328,8 @@ def _nonblocking_receiver(bus: can.BusABC) -> Callable[[], can.Message | None]:
     straight off the queue's deque: appending (the senders' `Queue.put`, in any thread)
     and popping from the other end are thread-safe on a deque, nothing waits for room in
     an unbounded queue, and the node is its bus's only reader (the same thread's `recv`
-    in `Node._wait` does not overlap this). Any other bus is asked with `recv(0)`.
+    in `Node._wait` does not overlap this). The loopback fallback has its own
+    `recv_nowait`; any other bus is asked with `recv(0)`.
     """
     rx_queue = getattr(bus, "queue", None)
     if (
@@ -343,6 +345,8 @@ def _nonblocking_receiver(bus: can.BusABC) -> Callable[[], can.Message | None]:
             return pop() if pending else None
 
         return take
+    if isinstance(bus, LoopbackMulticastBus):
+        return bus.recv_nowait
     return partial(bus.recv, 0)
 
 
@@ -827,26 +831,46 @@ class Node:
                 "check the name against the DBC",
             )
 
-    def _transmit(self, role: str, name: str, msg: can.Message) -> None:
+    def _transmit(self, role: str, batch: list[tuple[str, can.Message]]) -> None:
+        """Send (name, frame) pairs on one bus, in order: in one `send_burst` where the bus
+        has one (the loopback fallback: one datagram, one wake-up of each receiver), else
+        one `send` each."""
         loss = self._losses.get(role)
         if loss is not None and loss.kind == LOST_FAILED:
-            self.stats.dropped_bus_lost[name] += 1  # no bus object to send on until reopened
+            for name, _ in batch:  # no bus object to send on until reopened
+                self.stats.dropped_bus_lost[name] += 1
             return
         bus = self._buses[role]
-        try:
-            bus.send(msg)
-        except BUS_ERRORS as error:
-            self._send_failed(role, name, error)
-            return
+        send_burst = getattr(bus, "send_burst", None) if len(batch) > 1 else None
+        if send_burst is not None:
+            try:
+                send_burst([msg for _, msg in batch])
+            except BUS_ERRORS as error:
+                self._send_failed(role, [name for name, _ in batch], error)
+                return
+            sent = batch
+        else:
+            sent = []
+            for name, msg in batch:
+                try:
+                    bus.send(msg)
+                except BUS_ERRORS as error:
+                    self._send_failed(role, [name], error)
+                    continue
+                sent.append((name, msg))
+            if not sent:
+                return
         if role in self._send_failing:
             del self._send_failing[role]
             log.info("%s: sending on the %s bus works again", self, role)
             if loss is not None and loss.kind == LOST_NO_ACK:
                 self._bus_back(loss)
-        self.stats.frames_tx[name] += 1
+        for name, _ in sent:
+            self.stats.frames_tx[name] += 1
 
-    def _send_failed(self, role: str, name: str, error: Exception) -> None:
-        self.stats.send_errors[name] += 1
+    def _send_failed(self, role: str, names: list[str], error: Exception) -> None:
+        for name in names:
+            self.stats.send_errors[name] += 1
         now = self._clock()
         first, count = self._send_failing.get(role, (now, 0))
         self._send_failing[role] = (first, count + 1)
@@ -855,7 +879,7 @@ class Node:
                 "%s: cannot send %s on the %s bus (%s); counting further failures "
                 "silently until a send succeeds",
                 self,
-                name,
+                "+".join(names),
                 role,
                 error,
             )
@@ -868,19 +892,24 @@ class Node:
             self._bus_lost(self._route_of(role), LOST_NO_ACK, cause)
 
     def _emit(self, frames: Iterable[Frame] | None) -> None:
-        """Encode and send what a board handler returned (None is taken as nothing)."""
+        """Encode what a board handler returned (None is taken as nothing), then send it, the
+        frames of each bus together (see `_transmit`), the buses in the order of their first
+        frame."""
         if not frames:
             return
         own_tick: float | None = None
+        by_bus: dict[str, list[tuple[str, can.Message]]] = {}
         for frame in frames:
             msg = self._encode(frame)
             if msg is None:
                 continue
-            self._transmit(frame.bus, frame.name, msg)
+            by_bus.setdefault(frame.bus, []).append((frame.name, msg))
             if frame.name == TICK_FRAME and frame.bus == IO and self.mode is Mode.LOCKSTEP:
                 # The PLANT is the clock: its own tick sets its time, once the whole batch
                 # (tick and samples) is out, so its timers never split a tick's frames.
                 own_tick = self._tick_time(frame.signals)
+        for role, batch in by_bus.items():
+            self._transmit(role, batch)
         if own_tick is not None:
             self._set_lockstep_time(own_tick)
 
