@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import functools
 import json
 import logging
 import math
@@ -211,33 +212,38 @@ class Recorder:
         # time stamps are the bus's (the sender's on the fallback, the kernel's on
         # SocketCAN), so the log loses nothing, while the boards' processes do not share
         # the two cores with a recorder that wakes up for every frame.
+        take = getattr(bus, "recv_nowait", None) or functools.partial(bus.recv, 0)
         while not self._stop.is_set():
+            batch: list[can.Message] = []
             try:
                 msg = bus.recv(POLL_S)
                 while msg is not None:
-                    self._file(msg, roles)
-                    msg = bus.recv(0)
+                    batch.append(msg)
+                    msg = take()
             except (can.CanError, OSError) as error:
+                self._file(batch, roles)
                 log.warning("recorder: reading %s failed: %s", bus.channel_info, error)
                 return
+            self._file(batch, roles)
             self._stop.wait(BATCH_S)
 
-    def _file(self, msg: can.Message, roles: tuple[str, ...]) -> None:
-        role = self._role_of(msg, roles)
-        message = self._by_id[role].get(msg.arbitration_id)
+    def _file(self, msgs: list[can.Message], roles: tuple[str, ...]) -> None:
+        rec = self.recording
         with self._lock:
-            self._writers[role].write(candump_line(msg, LOG_CHANNELS[role]))
-            rec = self.recording
-            rec.first.setdefault(role, msg.timestamp)
-            rec.last[role] = msg.timestamp
-            if message is None:
-                rec.unknown[role] += 1
-                return
-            rec.frames[message.name] += 1
-            if role == VEHICLE and not msg.is_error_frame:
-                rec.vehicle_bits += frame_bits_worst_case(msg.dlc, msg.is_extended_id)
-            if message.name == "TORQUE_CMD":
-                rec.torque_cmd_times.append(msg.timestamp)
+            for msg in msgs:
+                role = self._role_of(msg, roles)
+                message = self._by_id[role].get(msg.arbitration_id)
+                self._writers[role].write(candump_line(msg, LOG_CHANNELS[role]))
+                rec.first.setdefault(role, msg.timestamp)
+                rec.last[role] = msg.timestamp
+                if message is None:
+                    rec.unknown[role] += 1
+                    continue
+                rec.frames[message.name] += 1
+                if role == VEHICLE and not msg.is_error_frame:
+                    rec.vehicle_bits += frame_bits_worst_case(msg.dlc, msg.is_extended_id)
+                if message.name == "TORQUE_CMD":
+                    rec.torque_cmd_times.append(msg.timestamp)
 
     def close(self) -> None:
         """Stop the threads, shut the buses down, flush the logs; safe to call twice."""
@@ -250,7 +256,7 @@ class Recorder:
             with contextlib.suppress(can.CanError, OSError):
                 deadline = time.monotonic() + CLOSE_DRAIN_S
                 while time.monotonic() < deadline and (msg := bus.recv(0)) is not None:
-                    self._file(msg, roles)
+                    self._file([msg], roles)
             drops = getattr(bus, "kernel_drops", lambda: None)()
             if drops:
                 self.recording.dropped["+".join(roles)] += drops
