@@ -405,11 +405,13 @@ def run_board(
 # Real time on a shared machine: the control chain (plant → master → wheels → plant) runs
 # under SCHED_FIFO, as a HIL rig runs its real-time tasks: a display, a recorder or any other
 # program then never delays a frame on its way (they get the rest, and the kernel's RT
-# throttling keeps 5 % of each second for them whatever happens). In lock-step the chain is
+# throttling keeps 5 % of each second for them whatever happens). The master, one step
+# above: the plant's samples wake it and both wheels at once (one burst of frames), and the
+# tick's chain goes through the master first. In lock-step the chain is
 # plant → wheels → plant, the master runs beside it and the display reads in batches: plain
 # priorities, so that the recorder and the display keep up. Both need root; without it the
 # nodes run as they are.
-REALTIME_FIFO_PRIORITY = {"plant": 10, "master": 10, "wheel_left": 10, "wheel_right": 10}
+REALTIME_FIFO_PRIORITY = {"plant": 10, "master": 11, "wheel_left": 10, "wheel_right": 10}
 NICENESS = {
     Mode.REALTIME: {"hmi": 5},
     Mode.LOCKSTEP: {"plant": -10, "master": -5, "wheel_left": -10, "wheel_right": -10, "hmi": 10},

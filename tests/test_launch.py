@@ -322,7 +322,7 @@ def test_real_time_chain_runs_fifo_or_else_at_a_raised_priority(monkeypatch) -> 
     monkeypatch.setattr(runner.os, "nice", lambda increment: calls.append(("nice", increment)))
     refuse = False
     runner._prioritise("master", Mode.REALTIME)
-    assert calls == [("fifo", os.SCHED_FIFO, 10)]
+    assert calls == [("fifo", os.SCHED_FIFO, 11)]  # the chain's first link, above the rest
     calls.clear()
     refuse = True
     runner._prioritise("wheel_left", Mode.REALTIME)
