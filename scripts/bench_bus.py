@@ -8,7 +8,9 @@
    until the torque command of the tick before is in; samples → torque command; both
    drives → next tick) through the same transport, in the same bursts (the plant's tick
    and samples in one, a wheel's status and position in one), with no decoding and no
-   work.
+   work; and the floor of the work: the same five boards in one process on the same
+   transport, visited in turn, so that no frame waits for a process to wake up (CPU per
+   tick).
 2. Real time, `ride` for --realtime-duration seconds (60 by default): deadline misses,
    latency p50/p99 (a tick's samples leaving the plant → both drives of that tick back),
    TORQUE_CMD period jitter p99, vehicle-bus load.
@@ -32,7 +34,11 @@ import can
 
 import can_db
 from can_db.codec import STANDARD_BITRATES, Codec, bus_load_percent
+from firmware.boards.base import IO, VEHICLE, Mode
 from firmware.runtime.loopback import LoopbackMulticastBus, free_ports
+from firmware.runtime.node import Node
+from plant.bench import make_boards
+from plant.scenario import load
 
 ROOT = Path(__file__).resolve().parent.parent
 GROUP = "239.74.67.9"
@@ -159,6 +165,41 @@ def bare_ring(ticks: int, period_s: float) -> float:
     return ticks * period_s / wall
 
 
+def work_floor(ticks: int) -> float:
+    """CPU seconds per tick of the five boards in one process on loopback buses, each node
+    drained in turn until the plant has published `ticks` more ticks."""
+    scenario = load("push")
+    boards = make_boards(scenario, Mode.LOCKSTEP)
+    vehicle_port, io_port = free_ports(2)
+
+    def buses() -> dict[str, can.BusABC]:
+        return {
+            VEHICLE: LoopbackMulticastBus("239.74.67.13", port=vehicle_port),
+            IO: LoopbackMulticastBus("239.74.67.14", port=io_port),
+        }
+
+    nodes = [Node(board, buses(), Mode.LOCKSTEP) for board in boards.in_order()]
+    plant = boards.plant
+
+    def run_to(tick: int) -> None:
+        idle = 0
+        while plant.tick < tick and not plant.finished:
+            idle = 0 if sum(node.drain() for node in nodes) else idle + 1
+            if idle > 100:  # nothing moved for 100 rounds: a frame was lost
+                raise SystemExit("bench_bus: the one-process floor stalled; run it again")
+
+    try:
+        for node in nodes:
+            node.start()
+        run_to(200)  # past start-up and the first filter steps
+        start_tick, start_cpu = plant.tick, time.process_time()
+        run_to(start_tick + ticks)
+        return (time.process_time() - start_cpu) / (plant.tick - start_tick)
+    finally:
+        for node in nodes:
+            node.stop_node()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--duration", type=float, default=5.0, help="lock-step push [s]")
@@ -181,6 +222,11 @@ def main() -> None:
     print(
         f"  latency p50 {lock['latency_ms']['p50']:.2f} ms, p99 {lock['latency_ms']['p99']:.2f}"
         f" ms; resends {lock['resends']}, lost {lock['lost_frames']}, bad {lock['bad_frames']}"
+    )
+    floor = work_floor(800)
+    print(
+        f"  the boards in one process, same transport, no wake-ups: {1e3 * floor:.2f} ms of CPU "
+        f"per tick (the bare ring takes {1e3 * 0.005 / ring:.2f} ms of wall time per tick)"
     )
 
     if args.realtime_duration > 0:
