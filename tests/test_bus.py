@@ -322,18 +322,26 @@ def test_entry_point_line_registers_the_plug_in(tmp_path: Path, port: int) -> No
 # --- the loopback bus ----------------------------------------------------------------
 
 
+@pytest.mark.parametrize("burst", [False, True])
 def test_frames_arrive_intact_and_the_sender_does_not_hear_itself(
-    pair: tuple[LoopbackMulticastBus, LoopbackMulticastBus],
+    pair: tuple[LoopbackMulticastBus, LoopbackMulticastBus], burst: bool
 ) -> None:
+    """Sent one by one, or all in `send_burst` (15 frames: two datagrams), each frame
+    arrives on its own, in order."""
     sender, receiver = pair
     frames = [
         can.Message(arbitration_id=0x123, data=b"\x01\x02\x03", is_extended_id=False),
         can.Message(arbitration_id=0x1ABCDE01, data=bytes(range(8)), is_extended_id=True),
         can.Message(arbitration_id=0x7FF, is_remote_frame=True, dlc=4, is_extended_id=False),
         can.Message(arbitration_id=0x42, data=bytes(range(64)), is_fd=True, bitrate_switch=True),
+        can.Message(arbitration_id=0x43, data=b"", is_extended_id=False),
     ]
-    for frame in frames:
-        sender.send(frame)
+    if burst:
+        frames *= 3
+        sender.send_burst(frames)
+    else:
+        for frame in frames:
+            sender.send(frame)
     for frame in frames:
         got = receiver.recv(1.0)
         assert got is not None
@@ -343,7 +351,8 @@ def test_frames_arrive_intact_and_the_sender_does_not_hear_itself(
     assert sender.recv(0.05) is None
     assert sender.stats.sent == len(frames)
     # The kernel's filter drops the echo before it reaches Python (Linux).
-    assert sender.stats.dropped_own == (0 if sender._kernel_filtered else len(frames))
+    echoes = 0 if sender._kernel_filtered else len(frames)
+    assert sender.stats.dropped_own == echoes
     assert receiver.stats.received == len(frames)
 
 
@@ -434,27 +443,6 @@ def test_kernel_filters_accept_exactly_what_python_cans_filters_accept(
     receiver.set_filters(None)
     sender.send(can.Message(arbitration_id=0x123, is_extended_id=False))
     assert receiver.recv(1.0).arbitration_id == 0x123
-
-
-def test_send_burst_delivers_each_frame_in_order(
-    pair: tuple[LoopbackMulticastBus, LoopbackMulticastBus],
-) -> None:
-    sender, receiver = pair
-    frames = [
-        can.Message(arbitration_id=0x123, data=b"\x01\x02\x03", is_extended_id=False),
-        can.Message(arbitration_id=0x1ABCDE01, data=bytes(range(8)), is_extended_id=True),
-        can.Message(arbitration_id=0x7FF, is_remote_frame=True, dlc=4, is_extended_id=False),
-        can.Message(arbitration_id=0x42, data=bytes(range(64)), is_fd=True, bitrate_switch=True),
-        can.Message(arbitration_id=0x43, data=b"", is_extended_id=False),
-    ] * 3  # 15 frames: two datagrams
-    sender.send_burst(frames)
-    for frame in frames:
-        got = receiver.recv(1.0)
-        assert got is not None
-        assert got.equals(frame, timestamp_delta=None, check_channel=False), (got, frame)
-    assert receiver.recv(0.05) is None
-    assert sender.recv(0.05) is None, "a sender hears its own burst"
-    assert sender.stats.sent == receiver.stats.received == len(frames)
 
 
 def count_datagrams(port: int, action: Callable[[], None]) -> int:

@@ -3,7 +3,9 @@
 A `Node` owns everything a board must not touch (`firmware.boards.base`): the clock, the
 codecs, the event loop, the periodic tasks, the heartbeat producer and consumer and the
 command watchdogs. It decodes and checks every frame before the board sees it and encodes
-what the board returns, filling the rolling counter when the board leaves it out.
+what the board returns, filling the rolling counter when the board leaves it out; the
+frames one handler returns for one bus go out together, in one `send_burst` where the bus
+has one (the loopback fallback), else one `send` each.
 
 Receive path
     A frame is decoded with the codec of the bus it came on (where one bus object serves
