@@ -65,7 +65,7 @@ DEFAULT_PORT = DEFAULT_PORTS[VEHICLE_GROUP]
 LOOPBACK_ADDRESS = "127.0.0.1"
 RECEIVE_BUFFER_BYTES = 4 * 1024 * 1024
 _PROC_NET_UDP = "/proc/net/udp"
-_MAX_DATAGRAM = 2048  # a CAN FD frame is 88 bytes here; anything larger is not ours
+_MAX_DATAGRAM = 2048  # a burst of 8 CAN FD frames is 704 bytes here; anything larger is not ours
 _FORMAT_VERSION = 3
 #: A datagram is one frame or a burst of them, each this header then its data bytes. Fixed
 #: offsets, so that the kernel's filter can read the ID, the sender and the length of each
