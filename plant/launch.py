@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
-import functools
 import json
 import logging
 import math
@@ -40,6 +39,7 @@ import can_db
 from can_db.codec import frame_bits_worst_case
 from firmware.boards.base import IO, VEHICLE
 from firmware.runtime.bus import BusOpenError, BusSpec, SpecError, open_bus, resolve_spec
+from firmware.runtime.node import nonblocking_receiver
 
 log = logging.getLogger(__name__)
 
@@ -212,7 +212,7 @@ class Recorder:
         # time stamps are the bus's (the sender's on the fallback, the kernel's on
         # SocketCAN), so the log loses nothing, while the boards' processes do not share
         # the two cores with a recorder that wakes up for every frame.
-        take = getattr(bus, "recv_nowait", None) or functools.partial(bus.recv, 0)
+        take = nonblocking_receiver(bus)
         while not self._stop.is_set():
             batch: list[can.Message] = []
             try:

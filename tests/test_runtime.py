@@ -381,14 +381,14 @@ def test_plant_board_listens_to_what_it_records() -> None:
 
 
 def test_virtual_bus_fast_receive_takes_what_recv_would(channel: str, raw: VirtualBus) -> None:
-    from firmware.runtime.node import _nonblocking_receiver
+    from firmware.runtime.node import nonblocking_receiver
 
     plain = VirtualBus(channel=channel)
-    fast = _nonblocking_receiver(plain)
+    fast = nonblocking_receiver(plain)
     filtered = VirtualBus(channel=channel, can_filters=[{"can_id": 0x110, "can_mask": 0x7FF}])
-    slow = _nonblocking_receiver(filtered)  # a filter: python-can's recv applies it
+    slow = nonblocking_receiver(filtered)  # a filter: python-can's recv applies it
     subclass = FailingBus(channel=channel)
-    by_recv = _nonblocking_receiver(subclass)
+    by_recv = nonblocking_receiver(subclass)
     try:
         assert fast() is None and slow() is None and by_recv() is None
         sent = [
@@ -937,6 +937,21 @@ def mixed_node(board: Board, channel: str) -> Iterator[tuple[Node, LoopbackMulti
         node.stop_node()
 
 
+def poll_while_sending(
+    node: Node, send: Callable[[], object], timeout: float, after_s: float = 0.02
+) -> tuple[int, float]:
+    """`node.poll(timeout)` while a timer calls `send` after `after_s`: (frames processed,
+    seconds the poll took)."""
+    timer = threading.Timer(after_s, send)
+    timer.start()
+    started = time.monotonic()
+    try:
+        processed = node.poll(timeout)
+        return processed, time.monotonic() - started
+    finally:
+        timer.join()
+
+
 def test_poll_wakes_for_a_frame_on_a_mixed_set_of_buses(channel: str, raw: VirtualBus) -> None:
     """Both kinds of bus wake poll."""
     board = Probe(node="MASTER")
@@ -946,12 +961,9 @@ def test_poll_wakes_for_a_frame_on_a_mixed_set_of_buses(channel: str, raw: Virtu
             lambda: inject(io_sender, IOC, "IMU_GYRO"),
         ]
         for send in senders:
-            timer = threading.Timer(0.02, send)
-            timer.start()
-            started = time.monotonic()
-            assert node.poll(2.0) == 1
-            assert time.monotonic() - started < 0.5
-            timer.join()
+            processed, waited = poll_while_sending(node, send, 2.0)
+            assert processed == 1
+            assert waited < 0.5
         assert [rx.frame.name for rx in board.received] == ["WHEEL_POS_L", "IMU_GYRO"]
         started = time.monotonic()
         assert node.poll(0.03) == 0  # and a quiet poll lasts its timeout, not longer
@@ -971,12 +983,9 @@ class Recorder(Probe):
 def test_a_background_bus_never_wakes_poll_and_is_read_first(channel: str, raw: VirtualBus) -> None:
     board = Recorder(node="MASTER")
     with mixed_node(board, channel) as (node, io_sender):
-        timer = threading.Timer(0.02, lambda: inject(raw, VEH, "WHEEL_POS_L"))
-        timer.start()
-        started = time.monotonic()
-        assert node.poll(0.5) == 1  # read once the wait was over...
-        assert time.monotonic() - started >= 0.45  # ...which the frame did not cut short
-        timer.join()
+        processed, waited = poll_while_sending(node, lambda: inject(raw, VEH, "WHEEL_POS_L"), 0.5)
+        assert processed == 1  # read once the wait was over...
+        assert waited >= 0.45  # ...which the frame did not cut short
         # Both queued: the background bus is read before the io bus.
         inject(io_sender, IOC, "IMU_GYRO")
         inject(raw, VEH, "WHEEL_POS_R")
@@ -1005,12 +1014,9 @@ class Waiter(Recorder):
 def test_a_board_waiting_for_a_background_frame_wakes_for_it(channel: str, raw: VirtualBus) -> None:
     board = Waiter(node="MASTER", waiting=True)
     with mixed_node(board, channel) as (node, _):
-        timer = threading.Timer(0.02, lambda: inject(raw, VEH, "WHEEL_POS_L"))
-        timer.start()
-        started = time.monotonic()
-        assert node.poll(2.0) == 1
-        assert time.monotonic() - started < 0.5  # woken by the frame, not the timeout
-        timer.join()
+        processed, waited = poll_while_sending(node, lambda: inject(raw, VEH, "WHEEL_POS_L"), 2.0)
+        assert processed == 1
+        assert waited < 0.5  # woken by the frame, not the timeout
 
 
 def test_a_board_with_every_bus_in_the_background_reads_them_in_batches_in_time_order(
@@ -1032,12 +1038,10 @@ def test_a_board_with_every_bus_in_the_background_reads_them_in_batches_in_time_
             "IMU_ACCEL",
         ]
         # Nothing wakes it: a frame waits for the next batch, a poll no longer than that.
-        timer = threading.Timer(0.002, lambda: inject(io_sender, IOC, "IMU_GYRO"))
-        timer.start()
-        started = time.monotonic()
-        assert node.poll(2.0) == 1
-        waited = time.monotonic() - started
-        timer.join()
+        processed, waited = poll_while_sending(
+            node, lambda: inject(io_sender, IOC, "IMU_GYRO"), 2.0, after_s=0.002
+        )
+        assert processed == 1
         assert BACKGROUND_BATCH_S * 0.9 <= waited < 0.5
 
 

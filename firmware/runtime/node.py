@@ -304,7 +304,7 @@ class _Route:
     names: tuple[str, ...] = field(init=False)  # the roles' names
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "take", _nonblocking_receiver(self.bus))
+        object.__setattr__(self, "take", nonblocking_receiver(self.bus))
         object.__setattr__(self, "names", tuple(role for role, _ in self.roles))
 
 
@@ -319,7 +319,7 @@ def _default_codec(role: str) -> Codec:
     raise ValueError(f"unknown bus role {role!r}: use {VEHICLE!r} or {IO!r}, or pass its codec")
 
 
-def _nonblocking_receiver(bus: can.BusABC) -> Callable[[], can.Message | None]:
+def nonblocking_receiver(bus: can.BusABC) -> Callable[[], can.Message | None]:
     """What `bus.recv(0)` returns, as a function.
 
     A python-can `VirtualBus` (exactly that class, no filters set, an unbounded receive
@@ -329,8 +329,9 @@ def _nonblocking_receiver(bus: can.BusABC) -> Callable[[], can.Message | None]:
     variables, which together cost more than decoding the frame. So the frame is popped
     straight off the queue's deque: appending (the senders' `Queue.put`, in any thread)
     and popping from the other end are thread-safe on a deque, nothing waits for room in
-    an unbounded queue, and the node is its bus's only reader (the same thread's `recv`
-    in `Node._wait` does not overlap this). The loopback fallback has its own
+    an unbounded queue, and the caller (a node, the launcher's recorder) is its bus's only
+    reader, its own blocking `recv` in the same thread (`Node._wait`, the recorder's wait
+    for a batch) never overlapping this. The loopback fallback has its own
     `recv_nowait`; any other bus is asked with `recv(0)`.
     """
     rx_queue = getattr(bus, "queue", None)
