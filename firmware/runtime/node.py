@@ -504,7 +504,10 @@ class Node:
         self._target: float | None = None
         self._started = False
         self._stopped = False
-        self._stop_requested = threading.Event()
+        # A plain flag, not a threading.Event: a signal handler sets it, and Event.set takes a
+        # lock that the handler may have interrupted (a second signal inside the first
+        # handler's Event.set deadlocked a node for good).
+        self._stop_requested = False
         # Lets request_stop (another thread, a signal handler) wake the select at once.
         self._wake_r, self._wake_w = socket.socketpair()
         self._wake_r.setblocking(False)
@@ -1240,7 +1243,7 @@ class Node:
         selectable = [r.bus for r in waking if r.selectable]
         polled = [r for r in waking if not r.selectable]
         end = None if wait is None else time.monotonic() + max(0.0, wait)
-        while not self._stop_requested.is_set():
+        while not self._stop_requested:
             remaining = None if end is None else end - time.monotonic()
             if (remaining is not None and remaining <= 0) or len(self._routes) != len(routes):
                 return 0  # the time is up, or a bus was lost: the caller looks again
@@ -1331,23 +1334,23 @@ class Node:
         if not self._started:
             self.start()
         try:
-            while not self._stop_requested.is_set() and not (stop is not None and stop.is_set()):
+            while not self._stop_requested and not (stop is not None and stop.is_set()):
                 self.poll(MAX_WAIT_S)
-            if self._stop_requested.is_set() and self.failure is None:
+            if self._stop_requested and self.failure is None:
                 log.info("%s: stop requested", self)
         finally:
             self.stop_node()
 
     def request_stop(self) -> None:
         """Ask `run` to stop soon; safe from another thread and from a signal handler."""
-        self._stop_requested.set()
+        self._stop_requested = True
         # OSError: the buffer is full (a wake-up is pending anyway) or the node stopped.
         with contextlib.suppress(OSError):
             self._wake_w.send(b"\0")
 
     @property
     def stop_requested(self) -> bool:
-        return self._stop_requested.is_set()
+        return self._stop_requested
 
     def install_signal_handlers(self) -> None:
         """SIGINT/SIGTERM request a clean stop of `run`; a second one raises
@@ -1357,7 +1360,7 @@ class Node:
 
     def _on_signal(self, signum: int, frame: FrameType | None) -> None:
         # No logging here: the handler may interrupt the main thread inside logging.
-        if self._stop_requested.is_set():
+        if self._stop_requested:
             raise KeyboardInterrupt
         self.request_stop()
 
