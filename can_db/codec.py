@@ -1,47 +1,30 @@
-"""The one place where frames are encoded and decoded, all through cantools.
+"""The one place where frames are encoded and decoded: the DBC's messages, by name.
 
-End-to-end protection
----------------------
-A message is *protected* when it has a signal named ``*_CRC`` (8 bits, byte-aligned); it
-also carries a ``*_COUNTER`` (rolling, 4 bits). The CRC is CRC-8 SAE J1850 (`crc8_j1850`)
-over every payload byte except the CRC's own byte, in byte order 0, 1, …, DLC−1. In the
-vehicle DBC the CRC is always the last byte, so the CRC covers bytes 0 … DLC−2. The codec
-encodes with the CRC at 0, computes the CRC over those bytes, and encodes again with it.
-
-The sender owns a `RollingCounter` per message and passes its value; the receiver owns a
-`CounterCheck` per message and feeds it the decoded counter of every frame that passed
-`Codec.check`.
-
-Bus load
---------
-`bus_load_percent` uses the worst-case length of a classic CAN frame with bit stuffing,
-Davis, Burns, Bril & Lukkien, "Controller Area Network (CAN) schedulability analysis:
-Refuted, revisited and revised", Real-Time Systems 35 (2007), eq. (1):
-
-    C = g + 8 s + 13 + ⌊(g + 8 s − 1) / 4⌋   bits,
-
-with s the data bytes and g = 34 (11-bit ID) or 54 (29-bit ID) the header and CRC bits
-exposed to stuffing; the 13 are the CRC delimiter, ACK, end of frame and the 3-bit
-interframe space, which are never stuffed. An 8-byte standard frame is 135 bits.
+`Codec` encodes physical values (or choice names) to frames and decodes frames to
+physical values, checking each against the DBC (length, range, VAL_ tables) and filling
+and checking the end-to-end protection of `can_db.e2e` (CRC-8, rolling counters). The bit
+layout of every message is read from cantools' objects once and compiled to code
+(`can_db.compiled`); messages it cannot compile (multiplexed ones) go through cantools.
+The CRC is encoded at 0, computed over the other bytes, then patched into its byte.
 """
 
 from __future__ import annotations
 
 import copy
-import enum
 import logging
 import math
-from collections.abc import Iterable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass
+from functools import partial
 
 import can
 from cantools.database.can import Database, Message, Signal
 
+from can_db.compiled import MessagePlan, compile_message
+from can_db.e2e import COUNTER_SUFFIX, CRC_SUFFIX, crc8_j1850
+
 log = logging.getLogger(__name__)
 
-CRC_SUFFIX = "_CRC"
-COUNTER_SUFFIX = "_COUNTER"
-STANDARD_BITRATES: tuple[int, ...] = (125_000, 250_000, 500_000, 1_000_000)
 TICK_LOW_BITS = 16  # the sample and drive frames of plant_io.dbc carry tick mod 2**16
 
 SignalValues = dict[str, float | int]
@@ -51,31 +34,6 @@ REASON_LENGTH = "length"
 REASON_CRC = "crc"
 REASON_RANGE = "range"
 REASON_CHOICE = "choice"
-
-
-def _crc8_j1850_table() -> tuple[int, ...]:
-    table = []
-    for byte in range(256):
-        crc = byte
-        for _ in range(8):
-            crc = ((crc << 1) ^ 0x1D) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
-        table.append(crc)
-    return tuple(table)
-
-
-_CRC8_TABLE = _crc8_j1850_table()
-
-
-def crc8_j1850(data: bytes) -> int:
-    """CRC-8 SAE J1850: poly 0x1D, init 0xFF, not reflected, xor-out 0xFF.
-
-    Check value: crc8_j1850(b"123456789") == 0x4B. Table-driven (one lookup per byte).
-    """
-    crc = 0xFF
-    table = _CRC8_TABLE
-    for byte in data:
-        crc = table[crc ^ byte]
-    return crc ^ 0xFF
 
 
 class EncodedMessage(can.Message):
@@ -207,6 +165,8 @@ class _Spec:
     choices: tuple[tuple[str, frozenset[int], int, int], ...]
     # Enumerated signals whose raw value must come from a raw decode (non-integral ones).
     raw_choices: tuple[tuple[str, frozenset[int]], ...]
+    # The compiled bit-field codec (`can_db.compiled`); None: cantools does the work.
+    plan: MessagePlan | None
 
 
 def _raw_extremes(signal: Signal) -> tuple[int, int] | None:
@@ -317,6 +277,7 @@ def _build_spec(message: Message, crc: tuple[str, int] | None) -> _Spec:
         ranges=tuple(ranges),
         choices=tuple(choices),
         raw_choices=tuple(raw_choices),
+        plan=compile_message(message),
     )
 
 
@@ -483,13 +444,14 @@ class Codec:
                     continue
             values[tx.name] = self._physical(message, tx.signal, value, clamp)
         # The ranges are checked above (the codec's own, stricter than cantools' strict
-        # mode) and the signal set too: cantools need not check them again.
+        # mode) and the signal set too: the bit packing need not check them again.
+        pack = spec.plan.encode if spec.plan is not None else partial(message.encode, strict=False)
         crc_name = spec.crc_name
         if crc_name is None:
-            data: bytes | bytearray = message.encode(values, strict=False)
+            data: bytes | bytearray = pack(values)
         else:
             values[crc_name] = 0
-            first = message.encode(values, strict=False)
+            first = pack(values)
             crc_byte = spec.crc_byte
             crc = crc8_j1850(
                 first[:crc_byte] + first[crc_byte + 1 :] if spec.crc_inner else first[:crc_byte]
@@ -501,7 +463,7 @@ class Codec:
                 data[crc_byte] |= crc
             else:
                 values[crc_name] = crc
-                data = message.encode(values, strict=False)
+                data = pack(values)
         return EncodedMessage.standard(spec.frame_id, data)
 
     def name_of(self, msg: can.Message) -> str | None:
@@ -567,6 +529,8 @@ class Codec:
 
     @staticmethod
     def _values(spec: _Spec, data: bytes) -> SignalValues:
+        if spec.plan is not None:
+            return spec.plan.decode(data)
         message = spec.message
         decoded = message.decode(data, decode_choices=False, scaling=True, allow_excess=False)
         if spec.as_decoded:
@@ -623,83 +587,6 @@ class Codec:
         return self._value_fault(spec, data, self._values(spec, data))
 
 
-class RollingCounter:
-    """Sender side: the value for the next frame's ``*_COUNTER``, wrapping at 2**bits."""
-
-    def __init__(self, bits: int = 4, start: int = 0) -> None:
-        if not 1 <= bits <= 32:
-            raise ValueError(f"RollingCounter bits must be 1..32, got {bits}")
-        self.modulus = 1 << bits
-        if not 0 <= start < self.modulus:
-            raise ValueError(f"RollingCounter start must be 0..{self.modulus - 1}, got {start}")
-        self._value = start
-
-    @property
-    def value(self) -> int:
-        """The value the next call to `next` returns."""
-        return self._value
-
-    def next(self) -> int:
-        value = self._value
-        self._value = (value + 1) % self.modulus
-        return value
-
-    def follow(self, sent: int) -> None:
-        """A frame went out with counter `sent` (maybe not this counter's value): the next
-        one follows it."""
-        self._value = (sent + 1) % self.modulus
-
-
-class CounterStatus(enum.Enum):
-    FIRST = "first"  # first frame since construction or reset: nothing to compare with
-    OK = "ok"  # counter advanced by one
-    LOST = "lost"  # counter jumped: `last_gap` frames went missing; this frame is fresh
-    REPEATED = "repeated"  # same counter as the previous frame: stale data, reject it
-
-
-class CounterCheck:
-    """Receiver side: counts lost and repeated frames from the rolling counter.
-
-    With n bits a gap of exactly 2**n frames looks like no gap (80 ms for 4 bits at 5 ms),
-    so a receiver also needs a timeout shorter than that; `reset` after the timeout makes
-    the next frame start a new sequence.
-    """
-
-    def __init__(self, bits: int = 4) -> None:
-        if not 1 <= bits <= 32:
-            raise ValueError(f"CounterCheck bits must be 1..32, got {bits}")
-        self.modulus = 1 << bits
-        self.received = 0  # frames that were not repeats
-        self.lost = 0  # frames missing, summed over all gaps
-        self.gaps = 0  # number of jumps
-        self.repeats = 0
-        self.last_gap = 0  # frames missing just before the latest frame
-        self._last: int | None = None
-
-    def reset(self) -> None:
-        self._last = None
-
-    def update(self, counter: int) -> CounterStatus:
-        if not 0 <= counter < self.modulus:
-            raise ValueError(f"counter {counter} is outside 0..{self.modulus - 1}")
-        last, self._last = self._last, counter
-        self.last_gap = 0
-        if last is None:
-            self.received += 1
-            return CounterStatus.FIRST
-        step = (counter - last) % self.modulus
-        if step == 0:
-            self.repeats += 1
-            return CounterStatus.REPEATED
-        self.received += 1
-        if step == 1:
-            return CounterStatus.OK
-        self.last_gap = step - 1
-        self.lost += self.last_gap
-        self.gaps += 1
-        return CounterStatus.LOST
-
-
 def tick_low(tick: int) -> int:
     """The TICK_LOW a frame of `tick` carries."""
     return tick % (1 << TICK_LOW_BITS)
@@ -714,59 +601,3 @@ def extend_tick(low: int, reference: int) -> int:
     if diff >= modulus // 2:
         diff -= modulus
     return reference + diff
-
-
-def frame_bits_worst_case(dlc: int, extended: bool = False) -> int:
-    """Bits on the wire of a classic CAN data frame with worst-case stuffing (Davis 2007, eq. 1),
-    interframe space included."""
-    if not 0 <= dlc <= 8:
-        raise ValueError(f"classic CAN carries 0..8 data bytes, got {dlc}")
-    g = 54 if extended else 34
-    return g + 8 * dlc + 13 + (g + 8 * dlc - 1) // 4
-
-
-def bus_load_percent(
-    db: Database | Iterable[Database],
-    bitrate: int,
-    periods_override: Mapping[str, float | None] | None = None,
-) -> float:
-    """Worst-case share of the bus the periodic messages of `db` take at `bitrate`, in %.
-
-    `db` may be several databases sharing one bus. `periods_override` maps message names to
-    a period in ms (replacing GenMsgCycleTime, or giving an event message a rate to assume)
-    or to None (leave the message out).
-    """
-    if bitrate <= 0:
-        raise ValueError(f"bitrate must be positive bit/s, got {bitrate}")
-    databases = [db] if isinstance(db, Database) else list(db)
-    messages = [m for d in databases for m in d.messages]
-    overrides = dict(periods_override or {})
-    unknown = set(overrides) - {m.name for m in messages}
-    if unknown:
-        raise KeyError(f"periods_override names unknown message(s) {sorted(unknown)}")
-    bits_per_s = 0.0
-    for message in messages:
-        period_ms = overrides.get(message.name, message.cycle_time)
-        if message.name in overrides and period_ms is None:
-            continue
-        if not period_ms:
-            continue  # event-driven: no cycle time
-        if period_ms < 0:
-            raise ValueError(f"period of {message.name} must be positive ms, got {period_ms}")
-        bits = frame_bits_worst_case(message.length, message.is_extended_frame)
-        bits_per_s += bits * 1000.0 / period_ms
-    return 100.0 * bits_per_s / bitrate
-
-
-def lowest_bitrate(
-    db: Database | Iterable[Database],
-    limit_percent: float = 50.0,
-    bitrates: Iterable[int] = STANDARD_BITRATES,
-    periods_override: Mapping[str, float | None] | None = None,
-) -> int | None:
-    """The lowest of `bitrates` at which `bus_load_percent` stays under `limit_percent`."""
-    databases = [db] if isinstance(db, Database) else list(db)
-    for bitrate in sorted(bitrates):
-        if bus_load_percent(databases, bitrate, periods_override) < limit_percent:
-            return bitrate
-    return None

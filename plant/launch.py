@@ -36,7 +36,7 @@ from typing import Any, TextIO
 import can
 
 import can_db
-from can_db.codec import frame_bits_worst_case
+from can_db.bus_load import frame_bits_worst_case
 from firmware.boards.base import IO, VEHICLE
 from firmware.runtime.bus import BusOpenError, BusSpec, SpecError, open_bus, resolve_spec
 from firmware.runtime.node import nonblocking_receiver

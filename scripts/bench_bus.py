@@ -33,7 +33,8 @@ from pathlib import Path
 import can
 
 import can_db
-from can_db.codec import STANDARD_BITRATES, Codec, bus_load_percent
+from can_db.bus_load import STANDARD_BITRATES, bus_load_percent
+from can_db.codec import Codec
 from firmware.boards.base import IO, VEHICLE, Mode
 from firmware.runtime.loopback import LoopbackMulticastBus, free_ports
 from firmware.runtime.node import Node

@@ -22,19 +22,9 @@ from can_db import (
     load_io,
     load_vehicle,
 )
-from can_db.codec import (
-    Codec,
-    CounterCheck,
-    CounterStatus,
-    FrameError,
-    RollingCounter,
-    bus_load_percent,
-    crc8_j1850,
-    extend_tick,
-    frame_bits_worst_case,
-    lowest_bitrate,
-    tick_low,
-)
+from can_db.bus_load import bus_load_percent, frame_bits_worst_case, lowest_bitrate
+from can_db.codec import Codec, FrameError, extend_tick, tick_low
+from can_db.e2e import CounterCheck, CounterStatus, RollingCounter, crc8_j1850
 
 BOTH = pytest.mark.parametrize("load", [load_vehicle, load_io], ids=["vehicle", "io"])
 

@@ -91,8 +91,10 @@ import can
 from can.interfaces.virtual import VirtualBus
 
 import can_db
-from can_db.codec import CRC_SUFFIX, Codec, CounterCheck, CounterStatus, RollingCounter
+from can_db.codec import Codec
+from can_db.e2e import CRC_SUFFIX, CounterCheck, CounterStatus, RollingCounter
 from firmware.boards.base import IO, VEHICLE, Board, Frame, Mode, NmtState, Received
+from firmware.runtime.inproc import InProcBus
 from firmware.runtime.loopback import LoopbackMulticastBus
 
 log = logging.getLogger(__name__)
@@ -332,7 +334,8 @@ def nonblocking_receiver(bus: can.BusABC) -> Callable[[], can.Message | None]:
     an unbounded queue, and the caller (a node, the launcher's recorder) is its bus's only
     reader, its own blocking `recv` in the same thread (`Node._wait`, the recorder's wait
     for a batch) never overlapping this. The loopback fallback has its own
-    `recv_nowait`; any other bus is asked with `recv(0)`.
+    `recv_nowait`, the in-process bus its `receiver()`; any other bus is asked with
+    `recv(0)`.
     """
     rx_queue = getattr(bus, "queue", None)
     if (
@@ -350,6 +353,8 @@ def nonblocking_receiver(bus: can.BusABC) -> Callable[[], can.Message | None]:
         return take
     if isinstance(bus, LoopbackMulticastBus):
         return bus.recv_nowait
+    if type(bus) is InProcBus:
+        return bus.receiver()
     return partial(bus.recv, 0)
 
 

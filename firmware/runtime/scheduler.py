@@ -1,13 +1,15 @@
 """Every node in one process, in lock-step, deterministically (`escooter sim`, tests).
 
-The nodes run on python-can ``virtual`` buses: one channel per role per run, each node
-with its own bus objects on those channels. In python-can 4.6
-(``can/interfaces/virtual.py``) a channel is a module-level list of per-bus queues, and
-``VirtualBus.send`` puts a copy of the frame into every other queue on the channel before
-it returns, in the sender's thread; ``recv(0)`` takes from the bus's own queue without
-blocking. So a frame sent by one node is waiting in every other node's queue the moment
-`send` returns, and the only ordering left to fix is the order in which the nodes read
-their queues: the order given to `LockstepScheduler`.
+The nodes run on in-process buses (`firmware.runtime.inproc.InProcBus`, `inproc_buses`)
+or on python-can ``virtual`` buses (`virtual_buses`, for tests that put their own virtual
+bus objects on the same channels): one channel per role per run, each node with its own
+bus objects on those channels. Both queue a frame at every other bus object of the channel
+before `send` returns, in the sender's thread (python-can 4.6's ``VirtualBus.send`` puts a
+copy into every other queue; `InProcBus.send` appends one shared read-only frame to every
+other deque), and ``recv(0)`` takes from the bus's own queue without blocking. So a frame
+sent by one node is waiting for every other node the moment `send` returns, and the only
+ordering left to fix is the order in which the nodes read their queues: the order given to
+`LockstepScheduler`.
 
 Time is the plant's (`Mode.LOCKSTEP`): the PLANT node's own PLANT_TICK frames set its time
 and every other node's, so the run is as deterministic as the boards are.
@@ -24,6 +26,7 @@ import can
 from can.interfaces.virtual import VirtualBus
 
 from firmware.boards.base import IO, VEHICLE, Mode
+from firmware.runtime.inproc import InProcBus
 from firmware.runtime.node import Node
 
 log = logging.getLogger(__name__)
@@ -68,8 +71,26 @@ def virtual_buses(
     return VirtualBusFactory(tuple(roles), run_id if run_id is not None else uuid.uuid4().hex)
 
 
+@dataclass
+class InProcBusFactory(VirtualBusFactory):
+    """As `VirtualBusFactory`, with `InProcBus` objects: the lock-step run's transport."""
+
+    def __call__(self, roles: Iterable[str] | None = None) -> dict[str, can.BusABC]:
+        wanted = self.roles if roles is None else tuple(roles)
+        return {role: InProcBus(channel=self.channel(role)) for role in wanted}
+
+
+def inproc_buses(
+    roles: Sequence[str] = (VEHICLE, IO), run_id: str | None = None
+) -> InProcBusFactory:
+    """A factory of in-process buses on fresh channels (``run_id`` defaults to a new UUID)."""
+    if not roles:
+        raise ValueError("inproc_buses needs at least one role")
+    return InProcBusFactory(tuple(roles), run_id if run_id is not None else uuid.uuid4().hex)
+
+
 class LockstepScheduler:
-    """Runs lock-step nodes that share virtual buses, one round after another.
+    """Runs lock-step nodes that share in-process or virtual buses, one round after another.
 
     A round visits the nodes in the given order and lets each process every frame queued
     on its buses at that moment (`Node.drain`: io bus first, then vehicle). Frames a node
@@ -89,10 +110,11 @@ class LockstepScheduler:
                     "(build it with mode=Mode.LOCKSTEP)"
                 )
             for role, bus in node.buses.items():
-                if not isinstance(bus, VirtualBus):
+                if not isinstance(bus, (InProcBus, VirtualBus)):
                     raise ValueError(
                         f"{node}'s {role} bus is {type(bus).__name__}; the scheduler's "
-                        "determinism rests on virtual buses (see virtual_buses())"
+                        "determinism rests on buses that queue a frame at every receiver "
+                        "before send returns (see inproc_buses(), virtual_buses())"
                     )
         self._nodes = list(nodes)
         self.rounds = 0  # rounds run so far, over all calls

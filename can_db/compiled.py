@@ -1,0 +1,212 @@
+"""Per-message codecs compiled once from the DBC: the bit-field plan of cantools, as code.
+
+cantools decodes a frame through bitstruct formats and one conversion object per signal,
+which is general and costs tens of µs a frame; the lock-step run moves thousands of frames
+per simulated second. `compile_message` reads cantools' `Message` and `Signal` objects
+(start bit, length, byte order, signedness, ``is_float``, and the `conversion` with its
+scale and offset) and writes, for that message, one straight-line decode function and one
+encode function over the payload as a Python integer: shifts and masks, the sign fix, the
+IEEE conversion of float signals, then the same scaling expressions cantools evaluates,
+with the same constants. So the DBC stays the only definition of a frame; this is a
+faster way of reading it, checked bit for bit against cantools on every message of both
+databases (tests/test_compiled_codec.py).
+
+The decoded values are what `can_db.codec.Codec.decode` returns: ``raw * scale + offset``
+as cantools computes it, then ``int(round(·))`` for integral signals (integer raw, scale
+and offset) and ``float(·)`` for the others. Encoding takes physical numbers already
+checked against the DBC's limits (the codec does that) and rounds them to raw values as
+cantools' ``numeric_scaled_to_raw`` does; a raw value that does not fit its field raises
+`ValueError`. Multiplexed and container messages are not compiled (`compile_message`
+returns None) and stay with cantools.
+"""
+
+from __future__ import annotations
+
+import struct
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+
+from cantools.database.can import Message, Signal
+from cantools.database.conversion import (
+    BaseConversion,
+    IdentityConversion,
+    LinearConversion,
+    LinearIntegerConversion,
+    NamedSignalConversion,
+)
+
+__all__ = ["MessagePlan", "compile_message"]
+
+# IEEE formats by bit length, as bitstruct's f16/f32/f64 (cantools' float signals).
+_FLOAT_FORMATS = {16: struct.Struct("<e"), 32: struct.Struct("<f"), 64: struct.Struct("<d")}
+
+
+@dataclass(frozen=True)
+class MessagePlan:
+    """One message's compiled codec; `source` is the generated code, for reading."""
+
+    name: str
+    length: int
+    decode: Callable[[bytes], dict[str, int | float]]
+    encode: Callable[[Mapping[str, float]], bytes]
+    source: str
+
+
+def _shift(signal: Signal, length_bytes: int) -> tuple[bool, int]:
+    """(little-endian, shift of the field's LSB in the payload read as an integer of that
+    byte order)."""
+    if signal.byte_order == "little_endian":
+        return True, signal.start
+    # cantools' start of a big-endian signal is its MSB in the sawtooth numbering; in
+    # network order (bit 0 = MSB of byte 0) that is 8 (start // 8) + 7 − start % 8.
+    msb = 8 * (signal.start // 8) + 7 - signal.start % 8
+    return False, 8 * length_bytes - msb - signal.length
+
+
+def _linear(conversion: BaseConversion) -> BaseConversion:
+    """The numeric conversion behind a signal's (a VAL_ table wraps one)."""
+    if isinstance(conversion, NamedSignalConversion):
+        return conversion._conversion  # noqa: SLF001 - cantools keeps the numeric one there
+    return conversion
+
+
+def _literal(value: object, what: str) -> str:
+    if type(value) not in (int, float):
+        raise TypeError(f"{what} is {type(value).__name__} {value!r}; expected int or float")
+    return repr(value)
+
+
+def _is_integral(signal: Signal) -> bool:
+    return (
+        not signal.is_float
+        and float(signal.scale).is_integer()
+        and float(signal.offset).is_integer()
+    )
+
+
+def _decode_lines(index: int, signal: Signal, length_bytes: int) -> tuple[list[str], str]:
+    little, shift = _shift(signal, length_bytes)
+    word = "le" if little else "be"
+    mask = (1 << signal.length) - 1
+    raw = f"r{index}"
+    lines = [f"    {raw} = ({word} >> {shift}) & {mask:#x}"]
+    if signal.is_float:
+        if signal.length not in _FLOAT_FORMATS:
+            raise ValueError(
+                f"{signal.name}: a float signal must be 16, 32 or 64 bits, not {signal.length}"
+            )
+        lines.append(
+            f"    {raw} = _float{signal.length}({raw}.to_bytes({signal.length // 8}, 'little'))[0]"
+        )
+    elif signal.is_signed:
+        sign = 1 << (signal.length - 1)
+        lines.append(f"    if {raw} & {sign:#x}:")
+        lines.append(f"        {raw} -= {1 << signal.length:#x}")
+    conversion = signal.conversion
+    numeric = _linear(conversion)
+    if isinstance(numeric, IdentityConversion):
+        scaled = raw
+    else:
+        scale = _literal(numeric.scale, f"{signal.name}'s scale")
+        offset = _literal(numeric.offset, f"{signal.name}'s offset")
+        scaled = f"{raw} * {scale} + {offset}"
+    value = f"int(round({scaled}))" if _is_integral(signal) else f"float({scaled})"
+    return lines, value
+
+
+def _encode_lines(index: int, signal: Signal, length_bytes: int) -> tuple[list[str], str, str]:
+    """Lines computing raw value ``r<index>`` (as an unsigned field), its word and shift."""
+    little, shift = _shift(signal, length_bytes)
+    raw = f"r{index}"
+    value = f"values[{signal.name!r}]"
+    numeric = _linear(signal.conversion)
+    # cantools' numeric_scaled_to_raw of each conversion, written out.
+    if isinstance(numeric, IdentityConversion):
+        expr = value if numeric.is_float else f"round({value})"
+    elif isinstance(numeric, LinearConversion):
+        scale = _literal(numeric.scale, f"{signal.name}'s scale")
+        offset = _literal(numeric.offset, f"{signal.name}'s offset")
+        quotient = f"({value} - {offset}) / {scale}"
+        expr = quotient if numeric.is_float else f"round({quotient})"
+    elif isinstance(numeric, LinearIntegerConversion):
+        expr = f"_linear_integer({value}, {numeric.scale!r}, {numeric.offset!r})"
+    else:  # a conversion of a later cantools: ask it
+        expr = f"_conversions[{signal.name!r}].numeric_scaled_to_raw({value})"
+    lines = [f"    {raw} = {expr}"]
+    mask = (1 << signal.length) - 1
+    if signal.is_float:
+        lines.append(f"    {raw} = _from_bytes(_pack{signal.length}({raw}), 'little')")
+    else:
+        low, high = (-(1 << (signal.length - 1)), (1 << (signal.length - 1)) - 1)
+        if not signal.is_signed:
+            low, high = 0, mask
+        lines.append(f"    if not {low} <= {raw} <= {high}:")
+        lines.append(f"        _does_not_fit({signal.name!r}, {raw}, {low}, {high})")
+        if signal.is_signed:
+            lines.append(f"    {raw} &= {mask:#x}")
+    return lines, "le" if little else "be", f"({raw} << {shift})"
+
+
+def _linear_integer(value: float, scale: int, offset: int) -> int:
+    """LinearIntegerConversion.numeric_scaled_to_raw (cantools): exact where it divides."""
+    shifted = value - offset
+    quotient, remainder = divmod(shifted, scale)
+    return round(quotient if remainder == 0 else shifted / scale)
+
+
+def _does_not_fit(name: str, raw: int, low: int, high: int) -> None:
+    raise ValueError(
+        f"{name}: raw value {raw} does not fit its field ({low}..{high}): the DBC's limits "
+        "reach beyond the signal's length; fix the DBC"
+    )
+
+
+def compile_message(message: Message) -> MessagePlan | None:
+    """The compiled codec of `message`; None for a multiplexed or container message."""
+    if message.is_container or message.is_multiplexed():
+        return None
+    length = message.length
+    signals = list(message.signals)
+    decode_src = [
+        "def decode(data):",
+        "    le = _from_bytes(data, 'little')",
+    ]
+    if any(s.byte_order == "big_endian" for s in signals):
+        decode_src.append("    be = _from_bytes(data, 'big')")
+    items = []
+    for index, signal in enumerate(signals):
+        lines, value = _decode_lines(index, signal, length)
+        decode_src += lines
+        items.append(f"{signal.name!r}: {value}")
+    decode_src.append("    return {" + ", ".join(items) + "}")
+
+    encode_src = ["def encode(values):"]
+    words: dict[str, list[str]] = {"le": [], "be": []}
+    for index, signal in enumerate(signals):
+        lines, word, term = _encode_lines(index, signal, length)
+        encode_src += lines
+        words[word].append(term)
+    le = " | ".join(words["le"]) or "0"
+    encode_src.append(f"    le = {le}")
+    if words["be"]:
+        be = " | ".join(words["be"])
+        encode_src.append(f"    le |= _from_bytes(({be}).to_bytes({length}, 'big'), 'little')")
+    encode_src.append(f"    return le.to_bytes({length}, 'little')")
+
+    source = "\n".join(decode_src) + "\n\n\n" + "\n".join(encode_src) + "\n"
+    namespace: dict[str, object] = {
+        "_from_bytes": int.from_bytes,
+        "_linear_integer": _linear_integer,
+        "_does_not_fit": _does_not_fit,
+        "_conversions": {s.name: s.conversion for s in signals},
+        **{f"_float{n}": fmt.unpack for n, fmt in _FLOAT_FORMATS.items()},
+        **{f"_pack{n}": fmt.pack for n, fmt in _FLOAT_FORMATS.items()},
+    }
+    exec(compile(source, f"<can_db.compiled {message.name}>", "exec"), namespace)  # noqa: S102
+    return MessagePlan(
+        name=message.name,
+        length=length,
+        decode=namespace["decode"],  # type: ignore[arg-type]
+        encode=namespace["encode"],  # type: ignore[arg-type]
+        source=source,
+    )

@@ -1,0 +1,171 @@
+"""The compiled per-message codecs (`can_db.compiled`) against cantools, bit for bit.
+
+Every message of both databases, and a synthetic one with what those lack (big-endian,
+float, scaled integer signals), with random payloads to decode and random physical values
+to encode: the compiled code must give exactly cantools' bytes and values.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+import struct
+
+import cantools
+import pytest
+from cantools.database.can import Database, Message
+
+from can_db import load_io, load_vehicle
+from can_db.compiled import compile_message
+
+ROUNDS = 300
+
+SYNTHETIC_DBC = """VERSION ""
+NS_ :
+BS_:
+BU_: A B
+BO_ 100 MIXED: 8 A
+ SG_ BIG_SIGNED : 7|12@0- (0.5,-3) [-1027|1020.5] "" B
+ SG_ BIG_UNSIGNED : 11|9@0+ (3,7) [7|1540] "" B
+ SG_ LITTLE_FLOAT : 32|32@1- (1,0) [-1e6|1e6] "" B
+ SG_ ODD : 16|3@1+ (1,0) [0|7] "" B
+ SG_ TINY : 24|5@1- (0.25,0.125) [-3.875|3.875] "" B
+ SG_ FLAG : 29|1@1+ (1,0) [0|1] "" B
+BO_ 101 BIG_FLOAT: 8 A
+ SG_ GAIN : 7|32@0- (0.5,1) [-1e6|1e6] "" B
+ SG_ RAW_FLOAT : 39|32@0- (1,0) [-1e6|1e6] "" B
+BO_ 102 DOUBLE: 8 A
+ SG_ VALUE : 0|64@1- (1,0) [-1e9|1e9] "" B
+SIG_VALTYPE_ 100 LITTLE_FLOAT : 1;
+SIG_VALTYPE_ 101 GAIN : 1;
+SIG_VALTYPE_ 101 RAW_FLOAT : 1;
+SIG_VALTYPE_ 102 VALUE : 2;
+"""
+
+
+def synthetic() -> Database:
+    db = cantools.database.load_string(SYNTHETIC_DBC, database_format="dbc", strict=True)
+    assert isinstance(db, Database)
+    return db
+
+
+def messages() -> list[Message]:
+    return [*load_vehicle().messages, *load_io().messages, *synthetic().messages]
+
+
+def codec_value(message: Message, name: str, value: object) -> object:
+    """What `Codec.decode` makes of cantools' scaled value."""
+    signal = message.get_signal_by_name(name)
+    integral = (
+        not signal.is_float
+        and float(signal.scale).is_integer()
+        and float(signal.offset).is_integer()
+    )
+    assert isinstance(value, (int, float))
+    return int(round(value)) if integral else float(value)
+
+
+def same(a: object, b: object) -> bool:
+    """Equal in type and value, NaN equal to NaN with the same bits."""
+    if type(a) is not type(b):
+        return False
+    if isinstance(a, float):
+        assert isinstance(b, float)
+        return struct.pack("<d", a) == struct.pack("<d", b)
+    return a == b
+
+
+def random_raw(rng: random.Random, message: Message) -> dict[str, int | float]:
+    """Physical values of raw values drawn inside both the field and the DBC limits."""
+    values: dict[str, int | float] = {}
+    for signal in message.signals:
+        for _ in range(1000):
+            if signal.is_float:
+                raw: int | float = rng.uniform(-1e5, 1e5)
+                if signal.length == 32:
+                    raw = struct.unpack("<f", struct.pack("<f", raw))[0]
+            elif signal.is_signed:
+                raw = rng.randrange(-(1 << (signal.length - 1)), 1 << (signal.length - 1))
+            else:
+                raw = rng.randrange(0, 1 << signal.length)
+            value = signal.conversion.raw_to_scaled(raw, decode_choices=False)
+            assert isinstance(value, (int, float))
+            low, high = signal.minimum, signal.maximum
+            if (low is None or value >= low) and (high is None or value <= high):
+                values[signal.name] = float(value)
+                break
+        else:
+            pytest.fail(f"no raw value of {message.name}.{signal.name} inside its limits")
+    return values
+
+
+def random_physical(rng: random.Random, message: Message) -> dict[str, float]:
+    """Any physical value inside the DBC limits, off the raw grid."""
+    values = {}
+    for signal in message.signals:
+        low = signal.minimum if signal.minimum is not None else -100.0
+        high = signal.maximum if signal.maximum is not None else 100.0
+        values[signal.name] = rng.uniform(low, high)
+    return values
+
+
+@pytest.mark.parametrize("message", messages(), ids=lambda m: m.name)
+def test_decode_is_cantools_bit_for_bit(message: Message) -> None:
+    plan = compile_message(message)
+    assert plan is not None
+    rng = random.Random(f"decode {message.name}")
+    payloads = [bytes(message.length), b"\xff" * message.length]
+    payloads += [rng.randbytes(message.length) for _ in range(ROUNDS)]
+    for data in payloads:
+        expected = message.decode(data, decode_choices=False, scaling=True)
+        got = plan.decode(data)
+        assert list(got) == [s.name for s in message.signals]
+        for name, value in expected.items():
+            want = codec_value(message, name, value)
+            assert same(got[name], want), (message.name, name, data.hex(), got[name], want)
+
+
+@pytest.mark.parametrize("message", messages(), ids=lambda m: m.name)
+def test_encode_is_cantools_bit_for_bit(message: Message) -> None:
+    plan = compile_message(message)
+    assert plan is not None
+    rng = random.Random(f"encode {message.name}")
+    for draw in (random_raw, random_physical):
+        for _ in range(ROUNDS):
+            values = draw(rng, message)
+            try:
+                expected = message.encode(values, strict=False)
+            except Exception:  # noqa: BLE001 - rounded past the field: the plan must refuse too
+                with pytest.raises(ValueError, match="does not fit"):
+                    plan.encode(values)
+                continue
+            assert plan.encode(values) == expected, (message.name, values)
+
+
+def test_round_trip_of_the_synthetic_message() -> None:
+    message = synthetic().get_message_by_name("MIXED")
+    plan = compile_message(message)
+    assert plan is not None
+    values = {
+        "BIG_SIGNED": -1027.0,
+        "BIG_UNSIGNED": 1540.0,
+        "LITTLE_FLOAT": -1.5,
+        "ODD": 5.0,
+        "TINY": -3.875,
+        "FLAG": 1.0,
+    }
+    data = plan.encode(values)
+    assert data == message.encode(values, strict=False)
+    decoded = plan.decode(data)
+    assert decoded == {**values, "BIG_UNSIGNED": 1540, "ODD": 5, "FLAG": 1}
+    assert math.copysign(1.0, decoded["TINY"]) == -1.0
+
+
+def test_a_raw_value_outside_its_field_is_refused() -> None:
+    plan = compile_message(load_vehicle().get_message_by_name("TORQUE_CMD"))
+    assert plan is not None
+    values = dict.fromkeys(("TORQUE_L", "TORQUE_R", "MODE", "TORQUE_CMD_COUNTER"), 0.0)
+    values["TORQUE_CMD_CRC"] = 0.0
+    values["TORQUE_L"] = 400.0  # 40000 raw: beyond a signed 16-bit field
+    with pytest.raises(ValueError, match="TORQUE_L: raw value 40000 does not fit"):
+        plan.encode(values)
