@@ -1,2 +1,3 @@
 """The hardware the boards touch, emulated: body, rider, wheels, BLDC motors, sensors,
-pushes, scenarios, and the bench that runs them."""
+pushes, the scenarios that drive them, the trajectory and metrics of a run, and the plant
+as a board on the buses. The programs that run it all live in `escooter`."""

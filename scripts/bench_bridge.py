@@ -23,7 +23,6 @@ import json
 import os
 import select
 import signal
-import statistics
 import subprocess
 import sys
 import threading
@@ -35,6 +34,7 @@ from pathlib import Path
 import can
 
 from firmware.runtime.loopback import LoopbackMulticastBus, free_ports
+from firmware.runtime.stats import percentile
 
 ROOT = Path(__file__).resolve().parent.parent
 GROUP_A, GROUP_B = "239.74.67.20", "239.74.67.21"
@@ -99,10 +99,6 @@ def latencies_ms(sender: can.BusABC, receiver: can.BusABC, pings: int) -> list[f
     return result
 
 
-def percentile(values: list[float], q: float) -> float:
-    return statistics.quantiles(values, n=100, method="inclusive")[q - 1]
-
-
 Nodes = tuple[LoopbackMulticastBus, LoopbackMulticastBus]  # a sender and a receiver
 
 
@@ -126,7 +122,7 @@ def cpu_seconds(pid: int) -> float | None:
 
 def start_bridge(a: str, b: str) -> subprocess.Popen[str]:
     escooter = Path(sys.executable).parent / "escooter"
-    command = [str(escooter)] if escooter.exists() else [sys.executable, "-m", "plant.cli"]
+    command = [str(escooter)] if escooter.exists() else [sys.executable, "-m", "escooter"]
     proc = subprocess.Popen(
         [*command, "bridge", a, b, "--json"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
@@ -188,7 +184,7 @@ def main() -> None:
         cpu_us = 1e6 * (cpu_end - cpu_start) / forwarded
 
     def lat(values: list[float]) -> dict[str, float]:
-        return {"p50": percentile(values, 50), "p99": percentile(values, 99), "n": len(values)}
+        return {"p50": percentile(values, 0.50), "p99": percentile(values, 0.99), "n": len(values)}
 
     figures = {
         "direct_frames_per_s": direct.rate,

@@ -35,10 +35,10 @@ import can
 import can_db
 from can_db.bus_load import STANDARD_BITRATES, bus_load_percent
 from can_db.codec import Codec
+from escooter.bench import make_boards
 from firmware.boards.base import IO, VEHICLE, Mode
 from firmware.runtime.loopback import LoopbackMulticastBus, free_ports
 from firmware.runtime.node import Node
-from plant.bench import make_boards
 from plant.scenario import load
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -39,8 +39,8 @@ import can
 
 import can_db
 from can_db.codec import Codec
+from escooter.slcan_pty import SlcanPty
 from firmware.runtime.loopback import LoopbackMulticastBus, free_ports
-from firmware.runtime.slcan_pty import SlcanPty
 
 ROOT = Path(__file__).resolve().parent.parent
 VEHICLE_GROUP, IO_GROUP = "239.74.67.51", "239.74.67.52"
@@ -75,7 +75,7 @@ def ride(setup: str, duration: float) -> dict[str, Any]:
     common = ["--mode", "realtime", "--scenario", "ride", "--duration", str(duration)]
     with tempfile.TemporaryDirectory() as logs:
         wheel = subprocess.Popen(
-            [sys.executable, "-m", "plant.cli", "node", "wheel", "--side", "right",
+            [sys.executable, "-m", "escooter", "node", "wheel", "--side", "right",
              "--vehicle", wheel_vehicle, "--io", io, *common, "--log-dir", logs],
             cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
         )  # fmt: skip
@@ -87,7 +87,7 @@ def ride(setup: str, duration: float) -> dict[str, Any]:
             before = dict(vars(adapter.stats)) if adapter else {}
             start = time.monotonic()
             run = subprocess.run(
-                [sys.executable, "-m", "plant.cli", "run", "--nodes", "master,wheel_left,hmi",
+                [sys.executable, "-m", "escooter", "run", "--nodes", "master,wheel_left,hmi",
                  "--vehicle", vehicle, "--io", io, *common, "--log-dir", logs, "--json"],
                 cwd=ROOT, capture_output=True, text=True, check=False,
             )  # fmt: skip

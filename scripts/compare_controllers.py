@@ -16,10 +16,10 @@ import itertools
 import sys
 from dataclasses import replace
 
+from escooter.sim import run_scenario
 from plant.metrics import compute_metrics
 from plant.params import VehicleParams
 from plant.scenario import ControllerSpec, load
-from plant.sim import run_scenario
 
 
 def main() -> None:

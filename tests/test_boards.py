@@ -7,12 +7,12 @@ from dataclasses import replace
 
 import pytest
 
+from escooter.bench import LockstepBench, run_lockstep
 from firmware.boards.base import IO, VEHICLE, Frame, Mode, Received
 from firmware.boards.master import MasterBoard, MasterBoardConfig
 from firmware.boards.wheel import WheelBoard, WheelBoardConfig
 from firmware.master import MasterConfig, MasterState
 from firmware.wheel_driver import WheelDriverConfig
-from plant.bench import LockstepBench, run_lockstep
 from plant.scenario import builtin
 
 

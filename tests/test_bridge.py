@@ -1,4 +1,4 @@
-"""The bridge between two buses (firmware/runtime/bridge.py, `escooter bridge`).
+"""The bridge between two buses (escooter/bridge.py, `escooter bridge`).
 
 Buses are python-can `virtual` channels with names of their own, or loopback buses on
 random free ports, so nothing leaves this host and parallel runs do not hear each other.
@@ -24,7 +24,8 @@ from can.interfaces.virtual import VirtualBus
 
 import can_db
 from can_db.codec import Codec
-from firmware.runtime.bridge import (
+from escooter import cli
+from escooter.bridge import (
     Bridge,
     BridgeConfig,
     BridgeError,
@@ -35,7 +36,6 @@ from firmware.runtime.bridge import (
     run_bridge,
 )
 from firmware.runtime.loopback import LoopbackMulticastBus, free_ports
-from plant import cli
 
 ROOT = Path(__file__).resolve().parents[1]
 GROUP_A = "239.74.67.250"
@@ -383,7 +383,7 @@ def test_cli_duration_and_json(capsys: pytest.CaptureFixture[str]) -> None:
 
 def start_bridge_process(a: str, b: str) -> subprocess.Popen[str]:
     proc = subprocess.Popen(
-        [sys.executable, "-m", "plant.cli", "bridge", a, b, "--json"],
+        [sys.executable, "-m", "escooter", "bridge", a, b, "--json"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     ready, _, _ = select.select([proc.stderr], [], [], 30)

@@ -25,7 +25,7 @@ pytestmark = pytest.mark.slow
 def run(tmp_path: Path, *args: str, vehicle_opts: str = "", io_opts: str = "") -> dict:
     port = free_ports()[0]
     cmd = [
-        sys.executable, "-m", "plant.cli", "run", "--log-dir", str(tmp_path), "--json",
+        sys.executable, "-m", "escooter", "run", "--log-dir", str(tmp_path), "--json",
         "--vehicle", f"loopback:239.74.67.21,port={port}{vehicle_opts}",
         "--io", f"loopback:239.74.67.22,port={port + 1}{io_opts}", *args,
     ]  # fmt: skip
@@ -122,7 +122,7 @@ def test_sigint_commands_zero_torque_and_says_stopped(node, command, stop_frame)
     sniffers = {role: LoopbackMulticastBus(channel=g, port=p) for role, (g, p) in groups.items()}
     codecs = {"vehicle": Codec(can_db.load_vehicle()), "io": Codec(can_db.load_io())}
     cmd = [
-        sys.executable, "-m", "plant.cli", "node", *node, "--mode", "realtime",
+        sys.executable, "-m", "escooter", "node", *node, "--mode", "realtime",
         "--vehicle", f"loopback:{groups['vehicle'][0]},port={port}",
         "--io", f"loopback:{groups['io'][0]},port={port + 1}",
     ]  # fmt: skip

@@ -1,5 +1,5 @@
 """The `escooter` command, in-process with a fast fake simulator, plus one real subprocess run
-(enabled once plant/sim.py exists)."""
+(enabled once escooter/sim.py exists)."""
 
 from __future__ import annotations
 
@@ -17,7 +17,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from plant import cli
+from escooter import cli
+from escooter.cli.common import ProgressLine
 from plant.scenario import Scenario
 from plant.trajectory import COLUMNS, Trajectory
 
@@ -26,7 +27,7 @@ FIGURES = ("fig6_response.png", "fig10_tilt.png", "speed.png")
 
 
 class FakeSim:
-    """Stands in for plant.sim: a decaying tilt after each push, at the scenario's rate."""
+    """Stands in for escooter.sim: a decaying tilt after each push, at the scenario's rate."""
 
     def __init__(self) -> None:
         self.calls: list[Scenario] = []
@@ -67,9 +68,9 @@ class FakeSim:
 @pytest.fixture
 def fake_sim(monkeypatch: pytest.MonkeyPatch) -> FakeSim:
     fake = FakeSim()
-    module = types.ModuleType("plant.sim")
+    module = types.ModuleType("escooter.sim")
     module.run_scenario = fake.run_scenario
-    monkeypatch.setitem(sys.modules, "plant.sim", module)
+    monkeypatch.setitem(sys.modules, "escooter.sim", module)
     return fake
 
 
@@ -226,21 +227,21 @@ def test_heavy_rider_warns_once_on_one_line(fake_sim: FakeSim, tmp_path: Path, c
 
 
 def test_missing_simulator_is_reported(monkeypatch: pytest.MonkeyPatch, tmp_path: Path, capsys):
-    monkeypatch.setitem(sys.modules, "plant.sim", None)  # makes the import fail
+    monkeypatch.setitem(sys.modules, "escooter.sim", None)  # makes the import fail
     status, _, err = run(capsys, "sim", "--duration", "1", "--out", str(tmp_path))
     assert status == 1
     assert err.startswith("escooter: error: the simulator") and err.count("\n") == 1
 
 
 @pytest.mark.skipif(
-    not importlib.util.find_spec("plant.sim"), reason="plant/sim.py is not written yet"
+    not importlib.util.find_spec("escooter.sim"), reason="escooter/sim.py is not written yet"
 )
 def test_real_run_in_a_subprocess(tmp_path: Path) -> None:
     out_dir = tmp_path / "tmp"
     path = [str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])]
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(path)}
     proc = subprocess.run(
-        [sys.executable, "-m", "plant.cli", "sim", "--scenario", "balance", "--duration", "1"]
+        [sys.executable, "-m", "escooter", "sim", "--scenario", "balance", "--duration", "1"]
         + ["--out", str(out_dir), "--json"],
         cwd=tmp_path,
         env=env,
@@ -266,7 +267,7 @@ def test_no_progress_line_when_stderr_is_not_a_terminal(
 
 def test_progress_line_redraws_one_line_and_clears_it() -> None:
     stream = io.StringIO()
-    line = cli._ProgressLine(stream, duration_s=10.0, after_s=0.0)
+    line = ProgressLine(stream, duration_s=10.0, after_s=0.0)
     line(2.5)
     line(2.6)  # within 0.1 s of the last draw: skipped
     line.close()
@@ -275,7 +276,7 @@ def test_progress_line_redraws_one_line_and_clears_it() -> None:
     assert text.count("t =   2.50 / 10.00 s") == 1 and "2.60" not in text
     assert text.endswith("\r\033[K")
     quiet = io.StringIO()
-    short = cli._ProgressLine(quiet, duration_s=1.0, after_s=60.0)
+    short = ProgressLine(quiet, duration_s=1.0, after_s=60.0)
     short(0.5)  # a run that has not yet taken a minute stays silent
     short.close()
     assert quiet.getvalue() == ""

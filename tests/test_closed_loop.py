@@ -13,11 +13,11 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from plant.bench import LockstepBench
+from escooter.bench import LockstepBench
+from escooter.sim import run_scenario
 from plant.metrics import compute_metrics
 from plant.params import VehicleParams
 from plant.scenario import Push, builtin, with_overrides
-from plant.sim import run_scenario
 
 
 def run(scenario):

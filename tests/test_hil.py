@@ -25,8 +25,8 @@ import pytest
 
 import can_db
 from can_db.codec import Codec
+from escooter.slcan_pty import SlcanPty
 from firmware.runtime.loopback import LoopbackMulticastBus, free_ports
-from firmware.runtime.slcan_pty import SlcanPty
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = [
@@ -90,7 +90,7 @@ def adapter(buses: Buses, tmp_path: Path) -> Iterator[Adapter]:
 
 def start_wheel(adapter: Adapter, buses: Buses, log_dir: Path) -> subprocess.Popen[str]:
     return subprocess.Popen(
-        [sys.executable, "-m", "plant.cli", "node", "wheel", "--side", "right",
+        [sys.executable, "-m", "escooter", "node", "wheel", "--side", "right",
          "--vehicle", adapter.spec, "--io", buses.io, "--mode", "realtime",
          "--scenario", "ride", "--duration", str(DURATION_S), "--log-dir", str(log_dir)],
         cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
@@ -99,7 +99,7 @@ def start_wheel(adapter: Adapter, buses: Buses, log_dir: Path) -> subprocess.Pop
 
 def escooter_run(buses: Buses, log_dir: Path, nodes: str | None) -> subprocess.Popen[str]:
     return subprocess.Popen(
-        [sys.executable, "-m", "plant.cli", "run", "--mode", "realtime", "--scenario", "ride",
+        [sys.executable, "-m", "escooter", "run", "--mode", "realtime", "--scenario", "ride",
          "--duration", str(DURATION_S), "--vehicle", buses.vehicle, "--io", buses.io,
          "--log-dir", str(log_dir), "--json", *(["--nodes", nodes] if nodes else [])],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,

@@ -17,11 +17,11 @@ import can
 import cantools
 import pytest
 
+from escooter.bench import run_lockstep
+from escooter.recorder import Recorder
 from firmware.boards.base import IO, VEHICLE
 from firmware.runtime.bus import open_bus, parse_spec
 from firmware.runtime.loopback import free_ports
-from plant.bench import run_lockstep
-from plant.launch import Recorder
 from plant.scenario import load, with_overrides
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -46,7 +46,7 @@ def specs() -> tuple[str, str]:
 
 def node_cmd(kind: list[str], vehicle: str, io: str, log_dir: Path) -> list[str]:
     return [
-        sys.executable, "-m", "plant.cli", "node", *kind,
+        sys.executable, "-m", "escooter", "node", *kind,
         "--vehicle", vehicle, "--io", io, "--mode", "lockstep", "--scenario", "push",
         "--duration", str(DURATION_S), "--log-dir", str(log_dir),
     ]  # fmt: skip
@@ -137,7 +137,7 @@ def escooter_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
     log_dir = tmp_path_factory.mktemp("run")
     vehicle_port, io_port = free_ports(2)
     result = subprocess.run(
-        [sys.executable, "-m", "plant.cli", "run",
+        [sys.executable, "-m", "escooter", "run",
          "--vehicle", f"loopback:239.74.67.1,port={vehicle_port}",
          "--io", f"loopback:239.74.67.2,port={io_port}",
          "--duration", str(DURATION_S), "--log-dir", str(log_dir), "--json"],
@@ -169,7 +169,7 @@ def test_unopenable_bus_is_one_line(tmp_path: Path, specs: tuple[str, str]) -> N
 
 def test_node_help_names_buses_and_sniffing() -> None:
     result = subprocess.run(
-        [sys.executable, "-m", "plant.cli", "node", "--help"],
+        [sys.executable, "-m", "escooter", "node", "--help"],
         cwd=ROOT, capture_output=True, timeout=60, text=True,
     )  # fmt: skip
     assert result.returncode == 0
@@ -219,7 +219,7 @@ def start_run(tmp_path: Path, specs: tuple[str, str]) -> tuple[subprocess.Popen[
     """`escooter run` of a long scenario, once all five nodes are up."""
     vehicle, io = specs
     run = subprocess.Popen(
-        [sys.executable, "-m", "plant.cli", "run", "--vehicle", vehicle, "--io", io,
+        [sys.executable, "-m", "escooter", "run", "--vehicle", vehicle, "--io", io,
          "--duration", "30", "--log-dir", str(tmp_path)],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
     )  # fmt: skip
@@ -257,7 +257,7 @@ def test_run_ctrl_c_stops_everything(tmp_path: Path, specs) -> None:
 def test_run_rejects_unknown_nodes(tmp_path: Path, specs) -> None:
     vehicle, io = specs
     result = subprocess.run(
-        [sys.executable, "-m", "plant.cli", "run", "--vehicle", vehicle, "--io", io,
+        [sys.executable, "-m", "escooter", "run", "--vehicle", vehicle, "--io", io,
          "--log-dir", str(tmp_path), "--nodes", "master,bogus"],
         cwd=ROOT, capture_output=True, timeout=60,
     )  # fmt: skip
@@ -309,7 +309,7 @@ def test_the_recorder_logs_what_is_still_queued_when_it_stops(
 
 def test_real_time_chain_runs_fifo_or_else_at_a_raised_priority(monkeypatch) -> None:
     from firmware.boards.base import Mode
-    from plant import runner
+    from escooter import runner
 
     calls: list[tuple] = []
 

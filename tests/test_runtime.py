@@ -363,7 +363,7 @@ def test_listens_names_must_be_on_the_nodes_buses(channel: str) -> None:
 
 
 def test_plant_board_listens_to_what_it_records() -> None:
-    from plant.bench import make_boards
+    from escooter.bench import make_boards
     from plant.scenario import builtin
 
     plant = make_boards(builtin("push"), Mode.LOCKSTEP).plant

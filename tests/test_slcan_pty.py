@@ -21,7 +21,7 @@ import pytest
 
 import can_db
 from can_db.codec import Codec
-from firmware.runtime.slcan_pty import SlcanPty, format_frame, parse_frame
+from escooter.slcan_pty import SlcanPty, format_frame, parse_frame
 
 needs_serial = pytest.mark.skipif(
     importlib.util.find_spec("serial") is None,

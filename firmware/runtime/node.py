@@ -96,6 +96,7 @@ from can_db.e2e import CRC_SUFFIX, CounterCheck, CounterStatus, RollingCounter
 from firmware.boards.base import IO, VEHICLE, Board, Frame, Mode, NmtState, Received
 from firmware.runtime.inproc import InProcBus
 from firmware.runtime.loopback import LoopbackMulticastBus
+from firmware.runtime.stats import percentile
 
 log = logging.getLogger(__name__)
 
@@ -169,12 +170,6 @@ class NodeStats:
     def as_dict(self) -> dict[str, Any]:
         """A JSON-ready summary (jitter as count and p99 of |jitter|, not the samples)."""
 
-        def p99(samples: deque[float]) -> float | None:
-            if not samples:
-                return None
-            ordered = sorted(abs(x) for x in samples)
-            return ordered[min(len(ordered) - 1, math.ceil(0.99 * len(ordered)) - 1)]
-
         return {
             "frames_rx": dict(self.frames_rx),
             "frames_tx": dict(self.frames_tx),
@@ -184,7 +179,9 @@ class NodeStats:
             "encode_errors": dict(self.encode_errors),
             "task_runs": dict(self.task_runs),
             "deadline_misses": dict(self.deadline_misses),
-            "period_jitter_p99_s": {k: p99(v) for k, v in self.period_jitter.items()},
+            "period_jitter_p99_s": {
+                k: percentile(map(abs, v), 0.99) for k, v in self.period_jitter.items()
+            },
             "ignored_own": self.ignored_own,
             "ignored_foreign": self.ignored_foreign,
             "error_frames": self.error_frames,

@@ -1,6 +1,6 @@
 """One board in its own process: `escooter node KIND`.
 
-`run_node` builds the board a scenario asks for (`plant.bench.make_boards`, the same
+`run_node` builds the board a scenario asks for (`escooter.bench.make_boards`, the same
 objects `escooter sim` runs in-process), opens its buses, binds them with a
 `firmware.runtime.node.Node` and runs it:
 
@@ -47,18 +47,20 @@ import can
 
 import can_db
 from can_db.codec import Codec
+from escooter.bench import make_boards
+from escooter.exit_codes import EXIT_FAILURE, EXIT_OK, EXIT_USAGE
 from firmware.boards.base import IO, VEHICLE, Board, Mode
 from firmware.boards.hmi import HmiBoard
 from firmware.runtime.bus import BusOpenError, BusSpec, SpecError, open_bus, resolve_spec
 from firmware.runtime.node import BUS_ERRORS, BUS_GRACE_S, Node
-from plant.bench import make_boards
+from firmware.runtime.stats import percentiles_ms
+from firmware.wheel_driver import SIDES
 from plant.board import PlantBoard
 from plant.scenario import Scenario
 
 log = logging.getLogger(__name__)
 
 KINDS = ("master", "wheel", "hmi", "plant")
-SIDES = ("left", "right")
 BOARD_NODES = ("MASTER", "WHEEL_L", "WHEEL_R", "HMI")  # the DBC names; the plant's --expect
 # Lock-step: wall time without a new tick before it is sent again. At least this, and at
 # least RESEND_LATENCY_FACTOR times the typical tick latency so far: a slow machine (the
@@ -71,8 +73,6 @@ BOOT_TIMEOUT_S = 120.0
 LOOP_WAIT_S = 0.005  # the plant's poll slice in lock-step
 HMI_POLL_S = 0.05
 HMI_VIEW_PERIOD_S = 0.05  # how often the HMI's LCD view is built (node time)
-EXIT_OK = 0
-EXIT_FAILURE = 1
 
 
 class NodeError(Exception):
@@ -94,24 +94,12 @@ class NodeChoice:
         if self.kind not in KINDS:
             raise NodeError(f"unknown node kind {self.kind!r}: use one of {', '.join(KINDS)}", 2)
         if self.kind == "wheel" and self.side not in SIDES:
-            raise NodeError(f"a wheel node needs --side {'|'.join(SIDES)}", 2)
+            raise NodeError(f"a wheel node needs --side {'|'.join(SIDES)}", EXIT_USAGE)
 
     @property
     def attr(self) -> str:
-        """The `plant.bench.Boards` field, also the node's log name (wheel_left, ...)."""
+        """The `escooter.bench.Boards` field, also the node's log name (wheel_left, ...)."""
         return f"wheel_{self.side}" if self.kind == "wheel" else self.kind
-
-
-def percentiles_ms(samples: Sequence[float]) -> dict[str, float | None]:
-    """p50, p99 and max of wall-time samples [s], in ms (None when there are none)."""
-    if not samples:
-        return {"p50": None, "p99": None, "max": None}
-    ordered = sorted(samples)
-
-    def at(q: float) -> float:
-        return 1e3 * ordered[min(len(ordered) - 1, max(0, math.ceil(q * len(ordered)) - 1))]
-
-    return {"p50": at(0.50), "p99": at(0.99), "max": 1e3 * ordered[-1]}
 
 
 def parse_expect(text: str | None) -> tuple[str, ...]:

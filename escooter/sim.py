@@ -1,7 +1,7 @@
 """`escooter sim`: a scenario run by the scooter's boards in one process.
 
 There is one closed loop in the code: the plant node and the four boards exchanging DBC
-frames (`plant.bench`). Here they run on python-can ``virtual`` buses under the
+frames (`escooter.bench`). Here they run on python-can ``virtual`` buses under the
 deterministic lock-step scheduler, so a run is reproducible to the last float, and a
 lock-step run of the same scenario over the multi-process bus (`escooter run`) gives the
 same trajectory.
@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from plant.bench import LockstepBench
+from escooter.bench import LockstepBench
 from plant.scenario import Scenario
 from plant.trajectory import Trajectory
 

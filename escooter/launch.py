@@ -19,27 +19,21 @@ import contextlib
 import ctypes
 import json
 import logging
-import math
 import os
 import signal
 import subprocess
 import sys
-import threading
 import time
-from collections import Counter
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from types import FrameType
 from typing import Any, TextIO
 
-import can
-
-import can_db
-from can_db.bus_load import frame_bits_worst_case
+from escooter.recorder import Recorder, Recording
 from firmware.boards.base import IO, VEHICLE
-from firmware.runtime.bus import BusOpenError, BusSpec, SpecError, open_bus, resolve_spec
-from firmware.runtime.node import nonblocking_receiver
+from firmware.runtime.bus import BusOpenError, BusSpec, SpecError, resolve_spec
+from firmware.runtime.stats import percentile
 
 log = logging.getLogger(__name__)
 
@@ -51,18 +45,13 @@ BOARDS: dict[str, tuple[tuple[str, ...], str]] = {
     "hmi": (("hmi",), "HMI"),
 }
 ALIASES = {dbc.lower(): name for name, (_, dbc) in BOARDS.items()}
-LOG_CHANNELS = {VEHICLE: "vcan0", IO: "vcan1"}
 DEFAULT_BITRATE = 1_000_000
 KILL_AFTER_S = 3.0
 READY_TIMEOUT_S = 60.0
 RECORDER_SETTLE_S = 0.2  # after the last child exited: its last frames are in flight
 POLL_S = 0.05
-# The recorder's nap between batches: ~70 frames at lock-step's fastest, well inside a
-# socket's receive buffer (4 MiB on the fallback, ~200 kB or ~250 frames on SocketCAN).
-BATCH_S = 0.005
 LAUNCHER_PID_ENV = "ESCOOTER_LAUNCHER_PID"  # set for the nodes it starts
 _PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
-CLOSE_DRAIN_S = 5.0  # at most, to read what the recorder had not read yet when it stops
 
 
 class LaunchError(Exception):
@@ -115,164 +104,6 @@ class Child:
     @property
     def exit_code(self) -> int | None:
         return None if self.process is None else self.process.poll()
-
-
-# --- the recorder ---------------------------------------------------------------------------
-
-CAN_ERR_FLAG = 0x20000000
-
-
-def candump_line(msg: can.Message, channel: str) -> str:
-    """One frame as ``candump -L`` writes it: ``(1700000000.123456) vcan0 110#0011223344``.
-
-    (python-can's `CanutilsLogWriter` appends a direction flag, `` R``/`` T``, that
-    candump itself never writes; this keeps to candump's own format.)
-    """
-    if msg.is_error_frame:
-        ident = f"{CAN_ERR_FLAG:08X}"
-    elif msg.is_extended_id:
-        ident = f"{msg.arbitration_id:08X}"
-    else:
-        ident = f"{msg.arbitration_id:03X}"
-    if msg.is_remote_frame:
-        payload = "R"
-    elif msg.is_fd:
-        flags = (1 if msg.bitrate_switch else 0) | (2 if msg.error_state_indicator else 0)
-        payload = f"#{flags:X}{msg.data.hex().upper()}"
-    else:
-        payload = msg.data.hex().upper()
-    return f"({msg.timestamp:.6f}) {channel} {ident}#{payload}\n"
-
-
-@dataclass
-class Recording:
-    """What the recorder counted, per bus role."""
-
-    frames: Counter[str] = field(default_factory=Counter)
-    unknown: Counter[str] = field(default_factory=Counter)  # role → frames of no DBC
-    vehicle_bits: int = 0
-    first: dict[str, float] = field(default_factory=dict)
-    last: dict[str, float] = field(default_factory=dict)
-    torque_cmd_times: list[float] = field(default_factory=list)
-    # role → frames the kernel dropped before the recorder read them (a full socket buffer;
-    # only where the interface says, as the loopback fallback does)
-    dropped: Counter[str] = field(default_factory=Counter)
-
-
-class Recorder:
-    """A thread per bus writing candump ``-L`` logs (channel vcan0 / vcan1) and counting.
-
-    Where one SPEC carries both roles, one thread reads it and files each frame by the
-    database that defines its ID.
-    """
-
-    def __init__(self, specs: Mapping[str, BusSpec], log_dir: Path) -> None:
-        self._dbs = {VEHICLE: can_db.load_vehicle(), IO: can_db.load_io()}
-        self._by_id = {role: {m.frame_id: m for m in db.messages} for role, db in self._dbs.items()}
-        self._stop = threading.Event()
-        self._lock = threading.Lock()
-        self.recording = Recording()
-        self.paths = {role: log_dir / f"{role}.log" for role in (VEHICLE, IO)}
-        self._writers: dict[str, TextIO] = {
-            role: open(path, "w", buffering=1 << 16)  # noqa: SIM115 - closed in close()
-            for role, path in self.paths.items()
-        }
-        self._buses: list[can.BusABC] = []
-        groups: dict[str, list[str]] = {}
-        for role in (VEHICLE, IO):
-            groups.setdefault(str(specs[role]), []).append(role)
-        try:
-            for roles in groups.values():
-                self._buses.append(open_bus(specs[roles[0]], roles[0]))
-        except BusOpenError:
-            self.close()
-            raise
-        self._roles = [tuple(roles) for roles in groups.values()]
-        self._threads = [
-            threading.Thread(
-                target=self._read, args=(bus, roles), name=f"recorder-{'+'.join(roles)}"
-            )
-            for bus, roles in zip(self._buses, self._roles, strict=True)
-        ]
-
-    def start(self) -> None:
-        for thread in self._threads:
-            thread.start()
-
-    def _role_of(self, msg: can.Message, roles: tuple[str, ...]) -> str:
-        if len(roles) == 1:
-            return roles[0]
-        for role in roles:
-            if msg.arbitration_id in self._by_id[role]:
-                return role
-        return roles[0]
-
-    def _read(self, bus: can.BusABC, roles: tuple[str, ...]) -> None:
-        # Batched: wait for a frame, take all that are queued, then sleep a little. The
-        # time stamps are the bus's (the sender's on the fallback, the kernel's on
-        # SocketCAN), so the log loses nothing, while the boards' processes do not share
-        # the two cores with a recorder that wakes up for every frame.
-        take = nonblocking_receiver(bus)
-        while not self._stop.is_set():
-            batch: list[can.Message] = []
-            try:
-                msg = bus.recv(POLL_S)
-                while msg is not None:
-                    batch.append(msg)
-                    msg = take()
-            except (can.CanError, OSError) as error:
-                self._file(batch, roles)
-                log.warning("recorder: reading %s failed: %s", bus.channel_info, error)
-                return
-            self._file(batch, roles)
-            self._stop.wait(BATCH_S)
-
-    def _file(self, msgs: list[can.Message], roles: tuple[str, ...]) -> None:
-        rec = self.recording
-        with self._lock:
-            for msg in msgs:
-                role = self._role_of(msg, roles)
-                message = self._by_id[role].get(msg.arbitration_id)
-                self._writers[role].write(candump_line(msg, LOG_CHANNELS[role]))
-                rec.first.setdefault(role, msg.timestamp)
-                rec.last[role] = msg.timestamp
-                if message is None:
-                    rec.unknown[role] += 1
-                    continue
-                rec.frames[message.name] += 1
-                if role == VEHICLE and not msg.is_error_frame:
-                    rec.vehicle_bits += frame_bits_worst_case(msg.dlc, msg.is_extended_id)
-                if message.name == "TORQUE_CMD":
-                    rec.torque_cmd_times.append(msg.timestamp)
-
-    def close(self) -> None:
-        """Stop the threads, shut the buses down, flush the logs; safe to call twice."""
-        self._stop.set()
-        for thread in getattr(self, "_threads", []):
-            if thread.is_alive():
-                thread.join(2.0)
-        # What is still queued was on the bus before the nodes stopped: it goes in the log.
-        for bus, roles in zip(self._buses, getattr(self, "_roles", []), strict=False):
-            with contextlib.suppress(can.CanError, OSError):
-                deadline = time.monotonic() + CLOSE_DRAIN_S
-                while time.monotonic() < deadline and (msg := bus.recv(0)) is not None:
-                    self._file([msg], roles)
-            drops = getattr(bus, "kernel_drops", lambda: None)()
-            if drops:
-                self.recording.dropped["+".join(roles)] += drops
-                log.warning(
-                    "recorder: the kernel dropped %d frame(s) on %s before the recorder read "
-                    "them (its receive buffer was full): %s is incomplete",
-                    drops,
-                    bus.channel_info,
-                    " and ".join(str(self.paths[role]) for role in roles),
-                )
-        for bus in self._buses:
-            with contextlib.suppress(can.CanError, OSError):
-                bus.shutdown()
-        self._buses = []
-        for writer in self._writers.values():
-            writer.close()
 
 
 # --- processes ------------------------------------------------------------------------------
@@ -403,13 +234,6 @@ def _read_json(path: Path) -> dict[str, Any] | None:
         return None
 
 
-def _p99(values: Sequence[float]) -> float | None:
-    if not values:
-        return None
-    ordered = sorted(values)
-    return ordered[min(len(ordered) - 1, max(0, math.ceil(0.99 * len(ordered)) - 1))]
-
-
 def run_metrics(
     config: LaunchConfig,
     specs: Mapping[str, BusSpec],
@@ -434,7 +258,8 @@ def run_metrics(
     period = plant.get("control_period_s")
     if config.mode == "realtime" and period and len(recording.torque_cmd_times) > 1:
         times = recording.torque_cmd_times
-        jitter_s = _p99([abs(b - a - period) for a, b in zip(times, times[1:], strict=False)])
+        intervals = [b - a for a, b in zip(times, times[1:], strict=False)]
+        jitter_s = percentile([abs(dt - period) for dt in intervals], 0.99)
         jitter = None if jitter_s is None else 1e3 * jitter_s
     bus_load = None
     span = recording.last.get(VEHICLE, 0.0) - recording.first.get(VEHICLE, 0.0)
@@ -500,7 +325,7 @@ def launch(config: LaunchConfig) -> LaunchResult:
         raise LaunchError(str(error)) from error
 
     common = _node_argv(config, specs)
-    base = [config.python, "-m", "plant.cli", "node"]
+    base = [config.python, "-m", "escooter", "node"]
     expect = ",".join(BOARDS[name][1] for name in config.nodes)
     plant = Child(
         "plant", [*base, "plant", *common, "--expect", expect, "--ready-file", str(ready)]

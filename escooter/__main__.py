@@ -1,0 +1,3 @@
+from escooter.cli import main
+
+raise SystemExit(main())

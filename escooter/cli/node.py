@@ -1,0 +1,83 @@
+"""`escooter node`: one board, or the plant, as its own process on the CAN buses."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from escooter.cli.common import (
+    PROG,
+    CliError,
+    add_bus_args,
+    add_scenario_args,
+    bus_epilog,
+    clock_mode,
+    load_scenario,
+)
+from firmware.wheel_driver import SIDES
+
+
+def add_subparser(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "node",
+        help="run one board (or the plant) in this process, on CAN buses",
+        description=(
+            "Run one emulated board (master, wheel, hmi) or the plant as its own process on "
+            "the vehicle and io buses. Boards run until SIGINT/SIGTERM, then send zero torque "
+            "and a STOPPED heartbeat; the plant runs the scenario and writes trajectory.csv, "
+            "metrics.json and plant.json into --log-dir."
+        ),
+        epilog=bus_epilog(),
+    )
+    p.add_argument("kind", choices=("master", "wheel", "hmi", "plant"), help="which node")
+    p.add_argument("--side", choices=SIDES, help="the wheel's side (wheel only)")
+    add_bus_args(p)
+    add_scenario_args(p)
+    p.add_argument("--log-dir", type=Path, metavar="DIR", help="where to write <node>.json")
+    p.add_argument(
+        "--expect",
+        metavar="NODES",
+        help="plant only: the boards to wait for, comma-separated DBC names "
+        "(default MASTER,WHEEL_L,WHEEL_R,HMI; '' for none)",
+    )
+    p.add_argument(
+        "--bus-grace",
+        type=float,
+        metavar="S",
+        help="how long a lost bus (adapter unplugged, bus-off) is reopened before the node "
+        "stops with zero torque and exits 1 (default: the runtime's BUS_GRACE_S, 2 s)",
+    )
+    p.add_argument("--ready-file", type=Path, metavar="FILE", help=argparse.SUPPRESS)
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from escooter.launch import die_with_launcher
+    from escooter.runner import NodeError, run_node
+
+    die_with_launcher()
+
+    if args.kind == "wheel" and args.side is None:
+        raise CliError("escooter node wheel needs --side left|right")
+    if args.kind != "wheel" and args.side is not None:
+        raise CliError(f"--side is for wheel nodes, not {args.kind}")
+    if args.bus_grace is not None and not 0 < args.bus_grace < float("inf"):
+        raise CliError(f"--bus-grace {args.bus_grace}: give a positive number of seconds")
+    scenario = load_scenario(args)
+    try:
+        return run_node(
+            args.kind,
+            args.side,
+            args.vehicle,
+            args.io,
+            clock_mode(args.mode),
+            scenario,
+            args.log_dir,
+            args.expect,
+            ready_file=args.ready_file,
+            **({} if args.bus_grace is None else {"bus_grace_s": args.bus_grace}),
+        )
+    except NodeError as e:
+        sys.stderr.write(f"{PROG} node {args.kind}: {' '.join(str(e).split())}\n")
+        return e.status

@@ -1,0 +1,123 @@
+"""`escooter run`: the plant and the boards as processes, both buses recorded."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+from escooter.cli.common import (
+    CliError,
+    add_bus_args,
+    add_scenario_args,
+    error,
+    fmt,
+    load_scenario,
+)
+from escooter.exit_codes import EXIT_FAILURE
+
+
+def add_subparser(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "run",
+        help="run the plant and the boards as processes on CAN buses, and record both buses",
+        description=(
+            "Start the plant and the boards (--nodes) as `escooter node` processes, record "
+            "the vehicle and io buses into vehicle.log and io.log (candump -L format, channels "
+            "vcan0 and vcan1: `cantools decode`, `python -m can.player`, canplayer read them), "
+            "stop every node when the plant has run the scenario, and print a summary."
+        ),
+        epilog=(
+            "Boards left out of --nodes may be real hardware on the vehicle bus: the plant "
+            "waits only for the boot-up of the boards launched here. --json prints the "
+            "scenario metrics plus frames (per message, from the recorder), recorder_dropped "
+            "(frames the kernel dropped before the recorder read them), lost_frames, "
+            "bad_frames (CRC/range/length/choice faults; 'repeated' counters, the echo of a "
+            "lock-step resend, are in repeated_frames), deadline_misses, latency_ms (lock-step: "
+            "publication of a tick to both drives in), period_jitter_ms (real time: p99 of "
+            "|TORQUE_CMD interval - control period|), bus_load_percent (vehicle bus, worst-case "
+            "bit stuffing, at the SPEC's bitrate or 1 Mbit/s), realtime_factor and nodes."
+        ),
+    )
+    add_bus_args(p)
+    add_scenario_args(p)
+    p.add_argument(
+        "--nodes",
+        metavar="LIST",
+        help="boards to launch, comma-separated: master,wheel_left,wheel_right,hmi (default all)",
+    )
+    p.add_argument(
+        "--log-dir",
+        type=Path,
+        default=Path("out") / "bus",
+        metavar="DIR",
+        help="where the logs, trajectory and metrics go (default: out/bus)",
+    )
+    p.add_argument(
+        "--hmi-terminal",
+        action="store_true",
+        help="let the HMI draw its LCD on this terminal (else into DIR/hmi.out)",
+    )
+    p.add_argument("--json", action="store_true", help="print only the metrics, as JSON, on stdout")
+    p.set_defaults(func=run)
+
+
+def _summary(m: dict[str, Any], log_dir: Path) -> str:
+    lat = m.get("latency_ms") or {}
+    rtf = m.get("realtime_factor")
+    frames = m.get("frames") or {}
+    verdict = "n/a"
+    if "fell" in m:
+        verdict = "FELL" if m["fell"] else "balanced"
+    nodes = ", ".join(f"{n} pid {v['pid']} exit {v['exit_code']}" for n, v in m["nodes"].items())
+    return "\n".join(
+        [
+            f"run          {m['mode']}, scenario {m.get('scenario', '?')}: {verdict}, "
+            f"max tilt {fmt(m.get('max_tilt_deg'), '.2f', ' deg')}",
+            f"speed        realtime factor {fmt(rtf, '.2f')}, tick latency p50 "
+            f"{fmt(lat.get('p50'), '.2f', ' ms')} p99 {fmt(lat.get('p99'), '.2f', ' ms')} "
+            f"max {fmt(lat.get('max'), '.2f', ' ms')}, resends {m.get('resends')}, "
+            f"drive misses {m.get('drive_misses')}",
+            f"bus          {sum(frames.values())} frames, vehicle load "
+            f"{fmt(m.get('bus_load_percent'), '.1f', ' %')} @ {m['bus_bitrate']} bit/s, "
+            f"TORQUE_CMD jitter p99 {fmt(m.get('period_jitter_ms'), '.3f', ' ms')}",
+            f"faults       lost {m['lost_frames']}, bad {m['bad_frames']}, repeated "
+            f"{m['repeated_frames']}, deadline misses {m['deadline_misses']}, not recorded "
+            f"{m.get('recorder_dropped', 0)}",
+            f"nodes        {nodes}",
+            f"files        {log_dir}/: vehicle.log, io.log, trajectory.csv, metrics.json, "
+            "plant.json, <node>.json, <node>.out",
+        ]
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    from escooter.launch import LaunchConfig, LaunchError, launch, parse_nodes
+    from firmware.runtime.bus import sniff_hint
+
+    scenario = load_scenario(args)  # fails here, once, rather than in every node
+    try:
+        config = LaunchConfig(
+            log_dir=args.log_dir,
+            mode=args.mode,
+            scenario=args.scenario,
+            duration=args.duration,
+            seed=args.seed,
+            vehicle=args.vehicle,
+            io=args.io,
+            nodes=parse_nodes(args.nodes),
+            hmi_on_terminal=args.hmi_terminal,
+        )
+        result = launch(config)
+    except LaunchError as e:
+        raise CliError(f"run: {e}", EXIT_FAILURE) from e
+    if args.json:
+        print(json.dumps(result.metrics, indent=2, allow_nan=False))
+    else:
+        print(_summary({"scenario": scenario.name, **result.metrics}, args.log_dir))
+        for role, spec in result.specs.items():
+            print(f"sniff {role:7s}  {sniff_hint(spec)}")
+    if result.error is not None:
+        error(f"run: {result.error}")
+    return result.status
