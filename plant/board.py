@@ -14,22 +14,27 @@ HMI_BUTTON at its own cycle, all with TICK_LOW = k.
   counts a miss for each drive that did not arrive in time.
 
 It also listens to the vehicle bus, as a bench does, to record what the master reports
-(its estimates, ĝ, τ̂, commands) beside the true state. In lock-step the row of tick k
-holds what the master had sent up to its TORQUE_CMD of tick k − 1: the wheels drive tick k
-with a command of an earlier tick, so the master may still be computing k when k's drives
-come, and "the latest" would depend on which process ran first. The row waits until that
-command has been read (the vehicle bus is read first, but two sockets are two queues).
-Real time records the latest, as a bench's logger does.
+(its estimates, δ_ref, ĝ, τ̂, commands) beside the true state, and beside each estimate
+its truth: g(θ) and τ of eqs. (35) and (51) with the true vehicle in the true state.
+In lock-step the row of tick k holds what the master had sent up to its TORQUE_CMD of
+tick k − 1: the wheels drive tick k with a command of an earlier tick, so the master may
+still be computing k when k's drives come, and "the latest" would depend on which process
+ran first. The row waits until that command has been read (the vehicle bus is read first,
+but two sockets are two queues). MASTER_YAW goes out after the command of its period, so
+the row right after a status period still has the yaw signals of the one before (20 ms
+older). Real time records the latest, as a bench's logger does.
 """
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from collections.abc import Mapping
 
 import can_db
 from can_db.codec import tick_low
 from firmware.boards.base import IO, VEHICLE, Board, Frame, Mode, NmtState, Received
+from firmware.design_model import g_of, tau_of
 from plant.hardware import Plant, PlantSamples
 from plant.scenario import Scenario
 from plant.trajectory import Trajectory
@@ -44,6 +49,7 @@ COUNTER_MODULO = 16  # TORQUE_CMD_COUNTER
 # it said (a command lost): the master is never more than d + 1 ticks behind otherwise.
 ROWS_WAITING_MAX = 8
 PLANT_MODE = {Mode.LOCKSTEP: 0, Mode.REALTIME: 1}
+MASTER_FRAMES = ("MASTER_STATUS", "MASTER_ADAPT", "MASTER_YAW", "TORQUE_CMD")
 
 
 class PlantBoard(Board):
@@ -55,6 +61,9 @@ class PlantBoard(Board):
         self.scenario: Scenario = plant.scenario
         self.mode = mode
         self.trajectory = Trajectory(torque_limit_nm=torque_limit_nm)
+        self._true_vehicle = plant.params.vehicle.pendulum
+        # The yaw fields are wrapped to [−π, π]; the record follows them across the wrap.
+        self._unwrapped: dict[str, float] = {}
         self.total_ticks = plant.hold_ticks + round(
             self.scenario.duration_s * self.scenario.controller.rate_hz
         )
@@ -83,7 +92,7 @@ class PlantBoard(Board):
         # boards' heartbeats, whose boot-up its runner waits for before the first tick
         # (an interface with acceptance filters would drop them otherwise).
         heartbeats = {can_db.heartbeat_name(node) for node in can_db.NODE_IDS}
-        return frozenset({"MASTER_STATUS", "MASTER_ADAPT", "TORQUE_CMD", *heartbeats})
+        return frozenset({*MASTER_FRAMES, *heartbeats})
 
     def background_buses(self) -> frozenset[str]:
         # The vehicle bus is only recorded here: the wheels, not the plant, need the core
@@ -168,7 +177,7 @@ class PlantBoard(Board):
             self._held[side] = float(signals["DRIVE_TORQUE"])
             if self.mode is Mode.LOCKSTEP and len(self._drives) == 2 and not self.finished:
                 return self._advance(self._drives["L"], self._drives["R"])
-        elif name in ("MASTER_STATUS", "MASTER_ADAPT", "TORQUE_CMD"):
+        elif name in MASTER_FRAMES:
             self._master.update({f"{name}.{k}": float(v) for k, v in signals.items()})
             if name == "TORQUE_CMD" and self.mode is Mode.LOCKSTEP and rx.fault is None:
                 self._on_command(int(signals["TORQUE_CMD_COUNTER"]))
@@ -231,26 +240,41 @@ class PlantBoard(Board):
         self._record_rows(force=True)  # the run ends: nothing more will come
         return super().stop(now)
 
+    def _unwrap(self, name: str, wrapped: float) -> float:
+        """`wrapped` (in [−π, π]) on the branch nearest the previous row's value: the
+        frames come every 20 ms, far less than half a turn apart."""
+        previous = self._unwrapped.get(name, 0.0)
+        value = previous + math.remainder(wrapped - previous, 2.0 * math.pi)
+        self._unwrapped[name] = value
+        return value
+
     def _record(self, truth: Mapping[str, float], master: Mapping[str, float]) -> None:
         m = master.get
         ghat, tauhat = m("MASTER_ADAPT.GHAT", 0.0), m("MASTER_ADAPT.TAUHAT", 0.0)
+        theta, theta_dot = truth["theta"], truth["theta_dot"]
+        g_true = g_of(self._true_vehicle, theta)
+        tau_true = tau_of(self._true_vehicle, theta, theta_dot)
+        torque_l, torque_r = m("TORQUE_CMD.TORQUE_L", 0.0), m("TORQUE_CMD.TORQUE_R", 0.0)
         self.trajectory.append(
             **truth,
             theta_est=m("MASTER_STATUS.PITCH", 0.0),
             theta_dot_est=m("MASTER_STATUS.PITCH_RATE", 0.0),
-            delta_est=m("MASTER_STATUS.YAW", 0.0),
-            delta_dot_est=m("MASTER_ADAPT.YAW_RATE", 0.0),
-            delta_ref=0.0,
-            delta_dot_ref=m("MASTER_ADAPT.YAW_RATE_REF", 0.0),
-            C_theta=m("TORQUE_CMD.TORQUE_L", 0.0) + m("TORQUE_CMD.TORQUE_R", 0.0),
-            C_delta=m("TORQUE_CMD.TORQUE_L", 0.0) - m("TORQUE_CMD.TORQUE_R", 0.0),
-            C_L_cmd=m("TORQUE_CMD.TORQUE_L", 0.0),
-            C_R_cmd=m("TORQUE_CMD.TORQUE_R", 0.0),
+            delta_est=self._unwrap("delta_est", m("MASTER_STATUS.YAW", 0.0)),
+            delta_dot_est=m("MASTER_YAW.YAW_RATE", 0.0),
+            delta_ref=self._unwrap("delta_ref", m("MASTER_YAW.YAW_REF", 0.0)),
+            delta_dot_ref=m("MASTER_YAW.YAW_RATE_REF", 0.0),
+            C_theta=torque_l + torque_r,
+            C_delta=torque_l - torque_r,
+            C_L_cmd=torque_l,
+            C_R_cmd=torque_r,
             saturated=float(
-                max(abs(m("TORQUE_CMD.TORQUE_L", 0.0)), abs(m("TORQUE_CMD.TORQUE_R", 0.0)))
+                max(abs(torque_l), abs(torque_r))
                 >= self.trajectory.torque_limit_nm - SATURATION_TOLERANCE_NM
             ),
             ghat=ghat,
+            g_true=g_true,
             tauhat=tauhat,
+            tau_true=tau_true,
             hhat=ghat * tauhat,
+            h_true=g_true * tau_true,
         )

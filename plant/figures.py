@@ -1,6 +1,7 @@
 """Plots of a run, in the spirit of the paper's figures.
 
-- fig6_response.png, like Figure 6 (simulation): tilt, yaw, wheel torques, ĝ and ĥ.
+- fig6_response.png, like Figure 6 (simulation): tilt, yaw, wheel torques, ĝ, τ̂ and ĥ, each
+  estimate beside its truth.
 - fig10_tilt.png, like Figure 10 (experiment): tilt with the push shaded and the ±0.5° band.
 - speed.png: speed and yaw-rate tracking (Figure 11 rides backward and forward).
 
@@ -62,41 +63,69 @@ def _save(fig: Figure, path: Path) -> Path:
     return path
 
 
+def _truth_and_estimate(
+    ax: Axes,
+    t: np.ndarray,
+    truth: np.ndarray,
+    estimate: np.ndarray,
+    names: tuple[str, str],
+    unit: str,
+) -> None:
+    """The truth solid, the estimate dashed on top: where they agree, both still show."""
+    what, hat = names
+    ax.plot(t, truth, color="tab:gray", lw=2.0, label=f"{what} (true)")
+    # The estimate's range in the legend: τ̂ may stay far below the scale of the truth.
+    # (+ 0.0 turns a −0 into 0.)
+    span = f", {np.min(estimate) + 0.0:.3g} … {np.max(estimate) + 0.0:.3g}" if estimate.size else ""
+    ax.plot(t, estimate, "--", color="tab:blue", lw=1.2, label=f"{hat} (master{span})")
+    ax.set_ylabel(f"{what}, {hat} [{unit}]")
+    ax.legend(loc="upper right", fontsize="small")
+
+
 def _fig6(traj: Trajectory, scenario: Scenario, path: Path) -> Path:
     t = traj["t"]
-    fig, (ax_tilt, ax_yaw, ax_torque, ax_adapt) = _new_figure(4, 10.0)
+    fig, (ax_tilt, ax_yaw, ax_torque, ax_g, ax_tau, ax_h) = _new_figure(6, 15.0)
     fig.suptitle(_title(scenario, "Response (cf. Figure 6)"))
 
-    ax_tilt.plot(t, np.degrees(traj["theta"]), label="θ (true)")
-    ax_tilt.plot(t, np.degrees(traj["theta_est"]), "--", lw=1.0, label="θ estimated")
+    ax_tilt.plot(t, np.degrees(traj["theta"]), color="tab:gray", lw=2.0, label="θ (true)")
+    ax_tilt.plot(
+        t, np.degrees(traj["theta_est"]), "--", color="tab:blue", lw=1.0, label="θ̂ (master)"
+    )
     ax_tilt.axhline(0.0, color="k", lw=0.8, label="θ_ref = 0")
     _shade_pushes(ax_tilt, scenario, label=True)
     ax_tilt.set_ylabel("tilt θ [deg]")
     ax_tilt.legend(loc="upper right", fontsize="small")
 
-    ax_yaw.plot(t, np.degrees(traj["delta"]), label="δ (true)")
-    ax_yaw.plot(t, np.degrees(traj["delta_ref"]), "--", label="δ_ref")
+    ax_yaw.plot(t, np.degrees(traj["delta"]), color="tab:gray", lw=2.0, label="δ (true)")
+    ax_yaw.plot(
+        t, np.degrees(traj["delta_est"]), "--", color="tab:blue", lw=1.0, label="δ̂ (master)"
+    )
+    ax_yaw.plot(
+        t, np.degrees(traj["delta_ref"]), ":", color="tab:orange", lw=1.6, label="δ_ref (master)"
+    )
     ax_yaw.set_ylabel("yaw δ [deg]")
     ax_yaw.legend(loc="upper right", fontsize="small")
 
-    ax_torque.plot(t, traj["C_L"], lw=1.0, label="C_L applied")
-    ax_torque.plot(t, traj["C_R"], lw=1.0, label="C_R applied")
+    # C_R over C_L: different colour, dashed and thinner, so both show where they agree.
+    ax_torque.plot(t, traj["C_L"], color="tab:blue", lw=1.8, label="C_L applied")
+    ax_torque.plot(t, traj["C_R"], "--", color="tab:red", lw=1.0, label="C_R applied")
+    # Scaled to the torques, not the limit: 8 N·m on a ±80 N·m axis would be a flat line.
     limit = traj.torque_limit_nm
+    peak = float(np.max(np.abs(np.concatenate([traj["C_L"], traj["C_R"]])), initial=0.0))
+    span = max(1.15 * peak, 1.0)
+    off_scale = span < limit
     for sign in (1.0, -1.0):
-        ax_torque.axhline(
-            sign * limit, color="r", ls=":", label=f"±{limit:g} N·m limit" if sign > 0 else None
-        )
+        label = f"±{limit:g} N·m limit" + (" (off scale)" if off_scale else "")
+        ax_torque.axhline(sign * limit, color="r", ls=":", label=label if sign > 0 else None)
+    ax_torque.set_ylim(-min(span, 1.1 * limit), min(span, 1.1 * limit))
     ax_torque.set_ylabel("wheel torque [N·m]")
     ax_torque.legend(loc="upper right", fontsize="small")
 
-    ax_adapt.plot(t, traj["ghat"], color="tab:blue", label="ĝ")
-    ax_adapt.set_ylabel("ĝ [1]", color="tab:blue")
-    # ĝ and ĥ live on different scales and units: one axis each.
-    ax_h = ax_adapt.twinx()
-    ax_h.plot(t, traj["hhat"], color="tab:green", label="ĥ = ĝ τ̂")
-    ax_h.set_ylabel("ĥ = ĝ τ̂ [N·m]", color="tab:green")
-    lines = ax_adapt.get_lines() + ax_h.get_lines()
-    ax_adapt.legend(lines, [ln.get_label() for ln in lines], loc="upper right", fontsize="small")
+    # The true g, τ, h: eqs. (35) and (51) with the true vehicle in the true state.
+    g, tau, h = traj["g_true"], traj["tau_true"], traj["h_true"]
+    _truth_and_estimate(ax_g, t, g, traj["ghat"], ("g", "ĝ"), "kg·m²")
+    _truth_and_estimate(ax_tau, t, tau, traj["tauhat"], ("τ", "τ̂"), "rad/s²")
+    _truth_and_estimate(ax_h, t, h, traj["hhat"], ("h = gτ", "ĥ = ĝτ̂"), "N·m")
     return _save(fig, path)
 
 

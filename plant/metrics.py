@@ -22,6 +22,8 @@ SETTLE_BAND_DEG = 0.5  # "returns to equilibrium": the tilt stays within ±0.5°
 # settled.
 SETTLE_HOLD_S = 0.5
 RMS_TILT_SKIP_S = 2.0  # the first 2 s hold the start-up transient (Figure 10's 1.8 s)
+# ĝ started this close to the true g (relative) had nothing to learn: no error ratio.
+GHAT_START_ERROR_MIN = 0.01
 
 
 def _num(x: float | np.floating | None) -> float | None:
@@ -40,6 +42,19 @@ def _rms(a: np.ndarray) -> float | None:
 
 def _last(traj: Trajectory, name: str) -> float | None:
     return _num(traj[name][-1]) if len(traj) else None
+
+
+def ghat_error_ratio(traj: Trajectory) -> float | None:
+    """|ĝ_end − g_end| / |ĝ_start − g_end|, g the true g(θ) of the last row: 0 when ĝ
+    learned g, 1 when it ended where it began, > 1 when it went away from it. None for an
+    empty run, or when ĝ started within GHAT_START_ERROR_MIN of g."""
+    if not len(traj):
+        return None
+    g_end = float(traj["g_true"][-1])
+    start_error = abs(float(traj["ghat"][0]) - g_end)
+    if not start_error > GHAT_START_ERROR_MIN * abs(g_end):  # NaN: None too
+        return None
+    return _num(abs(float(traj["ghat"][-1]) - g_end) / start_error)
 
 
 def settle_index(t: np.ndarray, tilt_deg: np.ndarray, start_s: float) -> int | None:
@@ -130,7 +145,12 @@ def compute_metrics(traj: Trajectory, scenario: Scenario) -> dict[str, Any]:
         "saturated_fraction": saturated,
         "speed_rms_error_mps": _rms(traj["v"] - traj["speed_ref"]),
         "yaw_rate_rms_error_dps": _rms(np.degrees(traj["delta_dot"] - traj["yaw_rate_ref"])),
+        "ghat_initial": _num(traj["ghat"][0]) if n else None,
         "ghat_final": _last(traj, "ghat"),
+        "g_true_final": _last(traj, "g_true"),
+        "ghat_error_ratio": ghat_error_ratio(traj),
         "tauhat_final": _last(traj, "tauhat"),
+        "tau_true_final": _last(traj, "tau_true"),
         "hhat_final": _last(traj, "hhat"),
+        "h_true_final": _last(traj, "h_true"),
     }

@@ -8,33 +8,37 @@ from pathlib import Path
 
 import numpy as np
 
-# Column name -> unit (the CSV header carries both).
+# Column name -> unit (the CSV header carries both). An estimate sits beside its truth;
+# "est", "ref" and the hats are what the master said on the bus, the rest the plant's own.
 COLUMNS: dict[str, str] = {
     "t": "s",
     "x": "m",  # axle position, forward
     "v": "m/s",  # axle speed
-    "theta": "rad",  # true pitch (+ forward)
-    "theta_dot": "rad/s",
-    "delta": "rad",  # true yaw, eq. (6)
-    "delta_dot": "rad/s",
-    "theta_est": "rad",  # master's pitch filter
-    "theta_dot_est": "rad/s",
-    "delta_est": "rad",  # master's yaw filter
-    "delta_dot_est": "rad/s",
-    "delta_ref": "rad",  # turn demand integrated
-    "delta_dot_ref": "rad/s",  # turn demand read from the handlebar
     "speed_ref": "m/s",  # rider's target speed (scenario)
+    "theta": "rad",  # true pitch (+ forward)
+    "theta_est": "rad",  # master's pitch filter (MASTER_STATUS.PITCH)
+    "theta_dot": "rad/s",
+    "theta_dot_est": "rad/s",
+    "delta": "rad",  # true yaw, eq. (6)
+    "delta_est": "rad",  # master's yaw filter (MASTER_STATUS.YAW, unwrapped)
+    "delta_ref": "rad",  # the yaw the master's PD tracks (MASTER_YAW.YAW_REF, unwrapped)
+    "delta_dot": "rad/s",
+    "delta_dot_est": "rad/s",
+    "delta_dot_ref": "rad/s",  # turn demand the master read from the handlebar
     "yaw_rate_ref": "rad/s",  # scenario's turn profile
-    "C_theta": "N*m",  # balance law's output, eq. (52)
-    "C_delta": "N*m",  # yaw PD's output, eq. (34)
+    "C_theta": "N*m",  # C_L + C_R of the master's command
+    "C_delta": "N*m",  # C_L - C_R of the master's command
     "C_L_cmd": "N*m",  # after decoupling and saturation (Figure 4)
     "C_R_cmd": "N*m",
     "C_L": "N*m",  # torque the motors actually produce
     "C_R": "N*m",
     "saturated": "1",  # a wheel command hit its limit this period
-    "ghat": "1",  # ĝ
-    "tauhat": "1",  # τ̂
+    "ghat": "kg*m^2",  # ĝ (MASTER_ADAPT, float32)
+    "g_true": "kg*m^2",  # g(θ) = A/C1 of eq. (35), true vehicle and state
+    "tauhat": "rad/s^2",  # τ̂
+    "tau_true": "rad/s^2",  # τ = −B1/A of eq. (51), true vehicle and state
     "hhat": "N*m",  # ĥ = ĝ τ̂
+    "h_true": "N*m",  # h = g τ = −B1/C1 of eq. (35)
     "lean": "rad",  # rider's lean
     "handlebar": "rad",  # rider's handlebar angle
     "push_force": "N",

@@ -213,3 +213,45 @@ def test_empty_trajectory() -> None:
     m = compute_metrics(Trajectory(torque_limit_nm=80.0), push_scenario())
     assert m["fell"] is True and m["rows"] == 0 and m["duration_s"] is None
     assert_plain_json(m)
+
+
+def test_adaptation_is_judged_against_the_true_g() -> None:
+    """ĝ from −6.3 towards a true g of −11.1: the error ratio says how much of the way it
+    went; the truth's finals stand beside the estimates'."""
+    s = still_scenario(duration_s=10.0)
+    traj = make_traj(
+        s.duration_s,
+        lambda t: np.zeros_like(t),
+        ghat=lambda t: -6.3 - 0.48 * t,  # ends at −11.1 + 0.0: all the way
+        g_true=lambda t: np.full_like(t, -11.1),
+        tau_true=lambda t: -0.44 + 0.0 * t,
+        h_true=lambda t: np.full_like(t, 4.884),
+    )
+    m = compute_metrics(traj, s)
+    assert m["ghat_initial"] == pytest.approx(-6.3)
+    assert m["g_true_final"] == pytest.approx(-11.1)
+    assert m["ghat_error_ratio"] == pytest.approx(0.0, abs=1e-9)
+    assert m["tau_true_final"] == pytest.approx(-0.44) and m["h_true_final"] == 4.884
+    half = make_traj(
+        s.duration_s,
+        lambda t: np.zeros_like(t),
+        ghat=lambda t: -6.3 - 0.24 * t,  # half the way
+        g_true=lambda t: np.full_like(t, -11.1),
+    )
+    assert compute_metrics(half, s)["ghat_error_ratio"] == pytest.approx(0.5)
+    away = make_traj(
+        s.duration_s,
+        lambda t: np.zeros_like(t),
+        ghat=lambda t: -6.3 + 0.1 * t,  # the wrong way: further from g than it began
+        g_true=lambda t: np.full_like(t, -11.1),
+    )
+    assert compute_metrics(away, s)["ghat_error_ratio"] == pytest.approx(5.8 / 4.8)
+    # ĝ started at the truth: nothing to learn, no ratio.
+    right = make_traj(
+        s.duration_s,
+        lambda t: np.zeros_like(t),
+        ghat=lambda t: np.full_like(t, -6.3),
+        g_true=lambda t: np.full_like(t, -6.3),
+    )
+    assert compute_metrics(right, s)["ghat_error_ratio"] is None
+    assert_plain_json(compute_metrics(right, s))

@@ -10,10 +10,12 @@ tick k, but they come on the other bus, so they may be read after k's samples). 
 drive with a command of an earlier tick, so the plant may publish tick k + 1 before this
 board has read k's statuses: samples wait per tick, and the periods run in tick order,
 each with the statuses of the tick before it, whatever the order the two buses are read
-in. MASTER_STATUS and MASTER_ADAPT go out in lock-step with every fourth control period
-(their 20 ms), carrying that period's estimates, before its TORQUE_CMD; in real time they
-are a 20 ms task. If the plant re-sends a tick because a frame was lost, the master
-answers from its cache, or, still missing a status, runs with the latest it has.
+in. MASTER_STATUS goes out in lock-step with every fourth control period (its 20 ms) and
+MASTER_ADAPT with every eighth (40 ms), carrying that period's estimates, before its
+TORQUE_CMD, and MASTER_YAW (20 ms) after it (a diagnostic frame need not delay the
+command); in real time they are a 20 ms and a 40 ms task. If the plant re-sends a tick
+because a frame was lost, the master answers from its cache, or, still missing a status,
+runs with the latest it has.
 
 Safety: a wheel's heartbeat missing for 300 ms, a tilt beyond 45°, or a bus lost
 (`on_bus_lost`: no samples, or no way to command the wheels), and the master goes to FAULT:
@@ -21,8 +23,9 @@ zero torque, MODE FAULT_STOP, an emergency frame. FAULT latches once the master 
 control period: a wheel or a bus that comes back is announced (a bus with an emergency
 BUS_OFF_RECOVERED) but does not re-arm the balance loop, which would put torque on the
 wheels of a scooter left to fall. Before its first sample nothing has been commanded, so a
-wheel that boots more than 300 ms after the master is taken back when its heartbeat comes
-(an emergency NO_ERROR says the faults cleared): boards power up in any order.
+wheel that boots more than 300 ms after the master is taken back when its heartbeat comes,
+with no emergency (a board not up yet is no fault: boards power up in any order); a wheel
+still missing when the first control period runs is announced then (HEARTBEAT_LOST).
 """
 
 from __future__ import annotations
@@ -38,9 +41,11 @@ from firmware.samples import STANDSTILL, ImuSample, WheelStatus
 
 COUNTER_MODULO = 16
 WHEEL_HEARTBEAT_TIMEOUT_S = 0.3
-STATUS_PERIOD_S = 0.02  # MASTER_STATUS and MASTER_ADAPT (their GenMsgCycleTime)
+STATUS_PERIOD_S = 0.02  # MASTER_STATUS and MASTER_YAW (their GenMsgCycleTime)
+ADAPT_PERIOD_S = 0.04  # MASTER_ADAPT: ĝ and τ̂ move slowly, and the bus has little room left
 HEARD_KEPT = 6  # ticks of wheel status kept, below half the counter's 16
 STATUS_EVERY_TICKS = 4  # lock-step: the same 20 ms at the 200 Hz control rate
+ADAPT_EVERY_TICKS = 8  # lock-step: 40 ms
 MODE_OFF, MODE_BALANCE, MODE_FAULT_STOP = 0, 1, 2
 SAMPLES = ("IMU_ACCEL", "IMU_GYRO", "POT_SAMPLE")
 BUS_FAULT = "BUS_"  # + the role, in `faults`
@@ -83,7 +88,7 @@ class MasterBoard(Board):
     def tasks(self) -> Mapping[str, float]:
         if self.config.mode is Mode.LOCKSTEP:
             return {}  # sent with the control period (`_control`)
-        return {"MASTER_STATUS": STATUS_PERIOD_S}
+        return {"MASTER_STATUS": STATUS_PERIOD_S, "MASTER_ADAPT": ADAPT_PERIOD_S}
 
     def background_buses(self) -> frozenset[str]:
         # Lock-step: the wheels' frames are read when the samples wake the board (before
@@ -207,6 +212,7 @@ class MasterBoard(Board):
         out = self.controller.step(
             imu, int(pot["POT_COUNTS"]), left or self._status["L"], right or self._status["R"]
         )
+        first = self.output is None
         self.output = out
         if out.state is MasterState.FAULT and "TILT_CUTOFF" not in self.faults:
             self.faults.add("TILT_CUTOFF")
@@ -222,16 +228,25 @@ class MasterBoard(Board):
         self._command = Frame(VEHICLE, "TORQUE_CMD", signals)
         self._done_tick = tick
         out_frames = []
-        if self.config.mode is Mode.LOCKSTEP and tick % STATUS_EVERY_TICKS == 0:
+        lockstep = self.config.mode is Mode.LOCKSTEP
+        if lockstep and tick % STATUS_EVERY_TICKS == 0:
             out_frames += self._status_frames()
+        if lockstep and tick % ADAPT_EVERY_TICKS == 0:
+            out_frames += self._adapt_frames()
         out_frames.append(self._command)
+        if lockstep and tick % STATUS_EVERY_TICKS == 0:
+            out_frames += self._yaw_frames()
+        if first and self.faults & {f"WHEEL_{side}" for side in SIDES}:
+            out_frames.append(self._emergency("HEARTBEAT_LOST"))  # missing since boot
         if "TILT_CUTOFF" in self.faults and not self._tilt_reported:
             self._tilt_reported = True
             out_frames.append(self._emergency("TILT_CUTOFF"))
         return out_frames
 
     def on_task(self, task: str, now: float) -> list[Frame]:
-        return self._status_frames()
+        if task == "MASTER_ADAPT":
+            return self._adapt_frames()
+        return self._status_frames() + self._yaw_frames()
 
     def _status_frames(self) -> list[Frame]:
         out = self.output
@@ -240,18 +255,29 @@ class MasterBoard(Board):
             return [self._status_frame(state, 0.0, 0.0, 0.0, saturated=False)]
         state = MasterState.FAULT if self.faults else out.state
         yaw = math.remainder(out.delta, 2.0 * math.pi)
+        return [self._status_frame(state, out.theta, out.theta_dot, yaw, out.saturated)]
+
+    def _adapt_frames(self) -> list[Frame]:
+        out = self.output
+        if out is None:
+            return []
+        return [Frame(VEHICLE, "MASTER_ADAPT", {"GHAT": out.ghat, "TAUHAT": out.tauhat})]
+
+    def _yaw_frames(self) -> list[Frame]:
+        out = self.output
+        if out is None:
+            return []
         return [
-            self._status_frame(state, out.theta, out.theta_dot, yaw, out.saturated),
             Frame(
                 VEHICLE,
-                "MASTER_ADAPT",
+                "MASTER_YAW",
                 {
-                    "GHAT": out.ghat,
-                    "TAUHAT": out.tauhat,
                     "YAW_RATE": out.delta_dot,
                     "YAW_RATE_REF": out.delta_dot_ref,
+                    # Wrapped as MASTER_STATUS.YAW: δ_ref stays within 0.35 rad of δ̂.
+                    "YAW_REF": math.remainder(out.delta_ref, 2.0 * math.pi),
                 },
-            ),
+            )
         ]
 
     def _status_frame(
@@ -279,14 +305,15 @@ class MasterBoard(Board):
     def on_node_lost(self, node: str, now: float) -> list[Frame]:
         """A wheel driver silent for 300 ms: the scooter cannot balance on one motor."""
         self.faults.add(node)
+        if self.output is None:
+            return []  # nothing commanded yet: announced if still missing at the first period
         return [_zero_torque(MODE_FAULT_STOP), self._emergency("HEARTBEAT_LOST")]
 
     def on_node_back(self, node: str, now: float) -> list[Frame]:
         """A wheel late at boot is taken back; after the first control period, not."""
-        if self.output is not None or node not in self.faults:
-            return []
-        self.faults.discard(node)
-        return [] if self.faults else [self._emergency("NO_ERROR", register=0)]
+        if self.output is None:
+            self.faults.discard(node)  # never announced: nothing to clear on the bus
+        return []
 
     def on_bus_lost(self, bus: str, now: float) -> list[Frame]:
         """No samples (io) or no wheels to command (vehicle): FAULT, zero torque."""
