@@ -308,8 +308,8 @@ def test_the_recorder_logs_what_is_still_queued_when_it_stops(
 
 
 def test_real_time_chain_runs_fifo_or_else_at_a_raised_priority(monkeypatch) -> None:
-    from firmware.boards.base import Mode
     from escooter import runner
+    from firmware.boards.base import Mode
 
     calls: list[tuple] = []
 
