@@ -280,10 +280,24 @@ def test_encode_rejects_bad_input(vehicle: Codec) -> None:
 
 
 def test_clamp_saturates_diagnostics(vehicle: Codec) -> None:
-    values = {**vehicle.defaults("MASTER_ADAPT"), "GHAT": -5700.0, "TAUHAT": 1e6}
-    _, decoded = vehicle.decode(vehicle.encode("MASTER_ADAPT", values, clamp=True))
-    assert decoded["GHAT"] == pytest.approx(-327.68)
-    assert decoded["TAUHAT"] == pytest.approx(327.67)
+    values = {**vehicle.defaults("MASTER_YAW"), "YAW_RATE": -5700.0, "YAW_RATE_REF": 1e6}
+    _, decoded = vehicle.decode(vehicle.encode("MASTER_YAW", values, clamp=True))
+    assert decoded["YAW_RATE"] == pytest.approx(-32.768)
+    assert decoded["YAW_RATE_REF"] == pytest.approx(32.767)
+
+
+def test_adaptive_estimates_travel_as_float32(vehicle: Codec) -> None:
+    """ĝ and τ̂ at the firmware's precision: a τ̂ of 1e-4 is not 0, a drifting ĝ not cut."""
+    message = vehicle.message("MASTER_ADAPT")
+    assert all(s.is_float and s.length == 32 for s in message.signals)
+    for ghat, tauhat in ((-6.2912345, 1.234567e-4), (-5700.123, -2.5e-7), (-1e5, 37.25)):
+        _, decoded = vehicle.decode(
+            vehicle.encode("MASTER_ADAPT", {"GHAT": ghat, "TAUHAT": tauhat})
+        )
+        assert decoded["GHAT"] == pytest.approx(ghat, rel=1e-7)
+        assert decoded["TAUHAT"] == pytest.approx(tauhat, rel=1e-7)
+    with pytest.raises(ValueError, match="finite"):
+        vehicle.encode("MASTER_ADAPT", {"GHAT": math.inf, "TAUHAT": 0.0})
 
 
 def test_defaults_are_encodable(vehicle: Codec) -> None:
@@ -421,6 +435,21 @@ def test_cantools_decode_a_candump_line(vehicle: Codec) -> None:
     assert "MODE: BALANCE" in out and "TORQUE_CMD_COUNTER: 3" in out, out
 
 
+def test_cantools_decode_reads_the_float_signals(vehicle: Codec) -> None:
+    frame = vehicle.encode("MASTER_ADAPT", {"GHAT": -5700.125, "TAUHAT": 1.5e-4})
+    line = f"(1700000000.000000) vcan0 {frame.arbitration_id:03X}#{bytes(frame.data).hex().upper()}"
+    result = subprocess.run(
+        [sys.executable, "-m", "cantools", "decode", str(VEHICLE_DBC)],
+        input=line + "\n",
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert result.returncode == 0, result.stderr
+    assert "GHAT: -5700.125 kg.m^2" in result.stdout, result.stdout
+    assert "TAUHAT: 0.00015" in result.stdout, result.stdout
+
+
 # --- the codec's fast paths against the plain cantools computation -----------------------
 
 ALL_MESSAGES = [(load, m.name) for load in (load_vehicle, load_io) for m in load().messages]
@@ -461,8 +490,9 @@ def _reference_check(message: Message, data: bytes) -> str | None:
     return None
 
 
-def _typed(values: dict[str, float | int]) -> dict[str, tuple[type, float | int]]:
-    return {k: (type(v), v) for k, v in values.items()}
+def _typed(values: dict[str, float | int]) -> dict[str, tuple[type, float | int | str]]:
+    # A float signal's random payload may be a NaN, which equals nothing, not even itself.
+    return {k: (type(v), "nan" if v != v else v) for k, v in values.items()}
 
 
 def _payloads(message: Message, rng) -> list[bytes]:
