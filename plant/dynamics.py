@@ -19,6 +19,7 @@ rider's lean, the bearings' damping and the tyres' rolling resistance.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import NamedTuple, Protocol
 
 import numpy as np
@@ -150,6 +151,8 @@ class PlantModel(Protocol):
 
     def derivatives(self, state: np.ndarray, inputs: Inputs) -> np.ndarray: ...
 
+    def rates(self, state: Sequence[float], inputs: Inputs) -> tuple[float, ...]: ...
+
 
 class RigorousModel:
     """Two-wheeled inverted pendulum with pitch, forward motion and yaw (the form of Kim,
@@ -194,7 +197,13 @@ class RigorousModel:
         return self._I_psi_upright + self._I_psi_tilt * math.sin(theta) ** 2
 
     def derivatives(self, state: np.ndarray, inputs: Inputs) -> np.ndarray:
-        _, theta, _, x_dot, theta_dot, delta_dot = state.tolist()
+        """ẏ = f(y) as an array (see `rates`)."""
+        return np.array(self.rates(state.tolist(), inputs))
+
+    def rates(self, state: Sequence[float], inputs: Inputs) -> tuple[float, ...]:
+        """ẏ = f(y) on plain floats: the integrator's hot path, where numpy's per-call
+        overhead would cost more than these few multiplications."""
+        _, theta, _, x_dot, theta_dot, delta_dot = state
         s, c = math.sin(theta), math.cos(theta)
         q = self._forces.generalized(theta, s, c, x_dot, theta_dot, delta_dot, inputs)
         c_theta = q.torque_left_nm + q.torque_right_nm
@@ -213,7 +222,7 @@ class RigorousModel:
         i_psi = self._I_psi_upright + self._I_psi_tilt * s * s
         gyroscopic = (2.0 * K * s * c * theta_dot + m_b_l * s * x_dot) * delta_dot
         delta_ddot = (self._d * c_delta / r + q.q_delta - gyroscopic) / i_psi
-        return np.array([x_dot, theta_dot, delta_dot, x_ddot, theta_ddot, delta_ddot])
+        return (x_dot, theta_dot, delta_dot, x_ddot, theta_ddot, delta_ddot)
 
     def energy(self, state: np.ndarray) -> float:
         """Kinetic + potential energy (potential zero at the axle's height):
@@ -261,7 +270,13 @@ class PaperModel:
         self._S = 2.0 * p.M_W + p.M_B
 
     def derivatives(self, state: np.ndarray, inputs: Inputs) -> np.ndarray:
-        _, theta, _, x_dot, theta_dot, delta_dot = state.tolist()
+        """ẏ = f(y) as an array (see `rates`)."""
+        return np.array(self.rates(state.tolist(), inputs))
+
+    def rates(self, state: Sequence[float], inputs: Inputs) -> tuple[float, ...]:
+        """ẏ = f(y) on plain floats: the integrator's hot path, where numpy's per-call
+        overhead would cost more than these few multiplications."""
+        _, theta, _, x_dot, theta_dot, delta_dot = state
         s, c = math.sin(theta), math.cos(theta)
         q = self._forces.generalized(theta, s, c, x_dot, theta_dot, delta_dot, inputs)
         c_theta = q.torque_left_nm + q.torque_right_nm
@@ -279,7 +294,7 @@ class PaperModel:
         x_ddot += (m11 * q.q_x - m21 * q.q_theta) / det
 
         delta_ddot = self._C3 * c_delta + q.q_delta / self.yaw_inertia_28  # (30), (28)
-        return np.array([x_dot, theta_dot, delta_dot, x_ddot, theta_ddot, delta_ddot])
+        return (x_dot, theta_dot, delta_dot, x_ddot, theta_ddot, delta_ddot)
 
 
 MODEL_NAMES: tuple[str, ...] = (RigorousModel.name, PaperModel.name)

@@ -17,7 +17,7 @@ import numpy as np
 from firmware.board_config import BoardConfig
 from firmware.samples import ImuSample
 from plant.dynamics import DELTA, DELTA_DOT, THETA, THETA_DOT, X_DOT, Inputs, X, make_model
-from plant.integrator import rk4_step, solve_ivp_step
+from plant.integrator import rk4_floats, rk4_step, solve_ivp_step
 from plant.motor import WheelMotor
 from plant.params import PlantParams
 from plant.rider import Rider
@@ -166,6 +166,7 @@ class Plant:
             target_yaw_rate=sc.steer.at(t0),
         )
         model = self.model
+        state = self.state.tolist()
         for i in range(self.substeps):
             t = t0 + i * self.dt_physics
             rel_left, rel_right = self._wheel_rel_speeds()
@@ -177,9 +178,13 @@ class Plant:
                 push_height_m=push_height,
                 lean_rad=self.rider.lean_rad,
             )
-            self.state = self._step(
-                lambda y, u=inputs: model.derivatives(y, u), self.state, self.dt_physics
-            )
+            if self._step is rk4_step:  # on floats: the same step, without numpy's overhead
+                state = rk4_floats(lambda y, u=inputs: model.rates(y, u), state, self.dt_physics)
+            else:
+                state = self._step(
+                    lambda y, u=inputs: model.derivatives(y, u), np.array(state), self.dt_physics
+                ).tolist()
+            self.state = np.array(state)
         self.tick += 1
         if not np.isfinite(self.state).all() or abs(self.state[THETA]) > FALL_TILT_RAD:
             self.fell = True
