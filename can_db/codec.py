@@ -277,7 +277,11 @@ def _build_spec(message: Message, crc: tuple[str, int] | None) -> _Spec:
         ranges=tuple(ranges),
         choices=tuple(choices),
         raw_choices=tuple(raw_choices),
-        plan=compile_message(message),
+        plan=compile_message(
+            message,
+            {t.name: (t.low, t.high) for t in tx if t.bounded},
+            crc,
+        ),
     )
 
 
@@ -418,6 +422,13 @@ class Codec:
         the DBC limits (for diagnostic values such as ĝ that may drift).
         """
         spec = self._specs.get(name) or self._spec(name)
+        plan = spec.plan
+        if plan is not None and plan.encode_checked is not None and not clamp:
+            # The common case compiled whole: exactly the signals, numbers inside the DBC
+            # limits. Anything else (None) takes the general path below, with its messages.
+            data = plan.encode_checked(signals)
+            if data is not None:
+                return EncodedMessage.standard(spec.frame_id, data)
         known = spec.known
         given = signals.keys()
         if given != spec.required and given != known:

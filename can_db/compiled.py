@@ -35,6 +35,8 @@ from cantools.database.conversion import (
     NamedSignalConversion,
 )
 
+from can_db.e2e import CRC8_TABLE
+
 __all__ = ["MessagePlan", "compile_message"]
 
 # IEEE formats by bit length, as bitstruct's f16/f32/f64 (cantools' float signals).
@@ -49,6 +51,8 @@ class MessagePlan:
     length: int
     decode: Callable[[bytes], dict[str, int | float]]
     encode: Callable[[Mapping[str, float]], bytes]
+    # The checked encode of the common case (see `_checked_encoder_source`), if compiled.
+    encode_checked: Callable[[Mapping[str, object]], bytes | None] | None
     source: str
 
 
@@ -114,11 +118,13 @@ def _decode_lines(index: int, signal: Signal, length_bytes: int) -> tuple[list[s
     return lines, value
 
 
-def _encode_lines(index: int, signal: Signal, length_bytes: int) -> tuple[list[str], str, str]:
-    """Lines computing raw value ``r<index>`` (as an unsigned field), its word and shift."""
+def _encode_lines(
+    index: int, signal: Signal, length_bytes: int, value: str
+) -> tuple[list[str], str, str]:
+    """Lines computing raw value ``r<index>`` (as an unsigned field) from the physical
+    `value` (an expression), its word and shift."""
     little, shift = _shift(signal, length_bytes)
     raw = f"r{index}"
-    value = f"values[{signal.name!r}]"
     numeric = _linear(signal.conversion)
     # cantools' numeric_scaled_to_raw of each conversion, written out.
     if isinstance(numeric, IdentityConversion):
@@ -161,8 +167,16 @@ def _does_not_fit(name: str, raw: int, low: int, high: int) -> None:
     )
 
 
-def compile_message(message: Message) -> MessagePlan | None:
-    """The compiled codec of `message`; None for a multiplexed or container message."""
+def compile_message(
+    message: Message,
+    limits: Mapping[str, tuple[float, float]] | None = None,
+    crc: tuple[str, int] | None = None,
+) -> MessagePlan | None:
+    """The compiled codec of `message`; None for a multiplexed or container message.
+
+    With `limits` (signal → finite DBC [min, max]) and `crc` (the CRC signal and its byte,
+    or None for an unprotected message) it also compiles `MessagePlan.encode_checked`.
+    """
     if message.is_container or message.is_multiplexed():
         return None
     length = message.length
@@ -183,7 +197,7 @@ def compile_message(message: Message) -> MessagePlan | None:
     encode_src = ["def encode(values):"]
     words: dict[str, list[str]] = {"le": [], "be": []}
     for index, signal in enumerate(signals):
-        lines, word, term = _encode_lines(index, signal, length)
+        lines, word, term = _encode_lines(index, signal, length, f"values[{signal.name!r}]")
         encode_src += lines
         words[word].append(term)
     le = " | ".join(words["le"]) or "0"
@@ -194,6 +208,9 @@ def compile_message(message: Message) -> MessagePlan | None:
     encode_src.append(f"    return le.to_bytes({length}, 'little')")
 
     source = "\n".join(decode_src) + "\n\n\n" + "\n".join(encode_src) + "\n"
+    checked = _checked_encoder_source(message, limits, crc)
+    if checked is not None:
+        source += "\n\n" + checked
     namespace: dict[str, object] = {
         "_from_bytes": int.from_bytes,
         "_linear_integer": _linear_integer,
@@ -201,6 +218,7 @@ def compile_message(message: Message) -> MessagePlan | None:
         "_conversions": {s.name: s.conversion for s in signals},
         **{f"_float{n}": fmt.unpack for n, fmt in _FLOAT_FORMATS.items()},
         **{f"_pack{n}": fmt.pack for n, fmt in _FLOAT_FORMATS.items()},
+        "_crc_table": CRC8_TABLE,
     }
     exec(compile(source, f"<can_db.compiled {message.name}>", "exec"), namespace)  # noqa: S102
     return MessagePlan(
@@ -208,5 +226,64 @@ def compile_message(message: Message) -> MessagePlan | None:
         length=length,
         decode=namespace["decode"],  # type: ignore[arg-type]
         encode=namespace["encode"],  # type: ignore[arg-type]
+        encode_checked=namespace.get("encode_checked"),  # type: ignore[arg-type]
         source=source,
     )
+
+
+def _checked_encoder_source(
+    message: Message,
+    limits: Mapping[str, tuple[float, float]] | None,
+    crc: tuple[str, int] | None,
+) -> str | None:
+    """``encode_checked(signals)``: the whole of `Codec.encode` for the common case, or
+    None to say "not this case, take the general path". It takes exactly the signals but
+    the CRC, each an int or float inside its DBC limits (what the general path passes on
+    unchanged as ``float(value)``), packs them, and fills the CRC byte. Not compiled (None)
+    when a signal has no finite limits, or the CRC signal is not raw = physical."""
+    if limits is None:
+        return None
+    crc_name, crc_byte = crc if crc is not None else (None, -1)
+    signals = [s for s in message.signals if s.name != crc_name]
+    if any(s.name not in limits for s in signals):
+        return None
+    if crc_name is not None:
+        crc_signal = message.get_signal_by_name(crc_name)
+        if crc_signal.conversion.scale != 1 or crc_signal.conversion.offset != 0:
+            return None
+    length = message.length
+    src = [
+        "def encode_checked(signals):",
+        f"    if len(signals) != {len(signals)}:",
+        "        return None",
+        "    try:",
+    ]
+    src += [f"        v{i} = signals[{s.name!r}]" for i, s in enumerate(signals)]
+    src += ["    except KeyError:", "        return None"]
+    words: dict[str, list[str]] = {"le": [], "be": []}
+    for i, signal in enumerate(signals):
+        low, high = limits[signal.name]
+        src += [
+            f"    if v{i}.__class__ is not float:",
+            f"        if v{i}.__class__ is not int:",
+            "            return None",
+            f"        v{i} = float(v{i})",
+            f"    if not {float(low)!r} <= v{i} <= {float(high)!r}:",
+            "        return None",
+        ]
+        lines, word, term = _encode_lines(i, signal, length, f"v{i}")
+        src += lines
+        words[word].append(term)
+    src.append(f"    le = {' | '.join(words['le']) or '0'}")
+    if words["be"]:
+        be = " | ".join(words["be"])
+        src.append(f"    le |= _from_bytes(({be}).to_bytes({length}, 'big'), 'little')")
+    if crc_name is not None:
+        # CRC-8 over every byte but the CRC's own, in byte order (can_db.e2e), unrolled.
+        src.append("    crc = 0xFF")
+        for byte in range(length):
+            if byte != crc_byte:
+                src.append(f"    crc = _crc_table[crc ^ ((le >> {8 * byte}) & 0xFF)]")
+        src.append(f"    le |= (crc ^ 0xFF) << {8 * crc_byte}")
+    src.append(f"    return le.to_bytes({length}, 'little')")
+    return "\n".join(src) + "\n"

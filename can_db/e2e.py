@@ -29,7 +29,7 @@ def _crc8_j1850_table() -> tuple[int, ...]:
     return tuple(table)
 
 
-_CRC8_TABLE = _crc8_j1850_table()
+CRC8_TABLE = _crc8_j1850_table()  # crc8_j1850's lookup table
 
 
 def crc8_j1850(data: bytes) -> int:
@@ -38,7 +38,7 @@ def crc8_j1850(data: bytes) -> int:
     Check value: crc8_j1850(b"123456789") == 0x4B. Table-driven (one lookup per byte).
     """
     crc = 0xFF
-    table = _CRC8_TABLE
+    table = CRC8_TABLE
     for byte in data:
         crc = table[crc ^ byte]
     return crc ^ 0xFF

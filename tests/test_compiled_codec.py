@@ -16,6 +16,7 @@ import pytest
 from cantools.database.can import Database, Message
 
 from can_db import load_io, load_vehicle
+from can_db.codec import Codec
 from can_db.compiled import compile_message
 
 ROUNDS = 300
@@ -169,3 +170,60 @@ def test_a_raw_value_outside_its_field_is_refused() -> None:
     values["TORQUE_L"] = 400.0  # 40000 raw: beyond a signed 16-bit field
     with pytest.raises(ValueError, match="TORQUE_L: raw value 40000 does not fit"):
         plan.encode(values)
+
+
+def codec_messages() -> list[tuple[Codec, str]]:
+    return [
+        (codec, message.name)
+        for codec in (Codec(load_vehicle()), Codec(load_io()))
+        for message in codec.db.messages
+    ]
+
+
+@pytest.mark.parametrize(
+    ("codec", "name"), codec_messages(), ids=lambda x: x if isinstance(x, str) else ""
+)
+def test_the_checked_encode_is_the_general_path(codec: Codec, name: str) -> None:
+    """`Codec.encode`'s compiled common case (CRC included) gives the general path's bytes
+    (clamp=True takes it: with values inside the limits clamping changes nothing)."""
+    message = codec.message(name)
+    plan = compile_message(message)
+    assert plan is not None
+    rng = random.Random(f"checked {name}")
+    crc = next((s.name for s in message.signals if s.name.endswith("_CRC")), None)
+    for _ in range(ROUNDS):
+        values = {k: v for k, v in random_raw(rng, message).items() if k != crc}
+        if rng.random() < 0.5:  # ints where the raw grid allows, as boards send counters
+            values = {k: int(v) if float(v).is_integer() else v for k, v in values.items()}
+        fast = codec.encode(name, values)
+        assert bytes(fast.data) == bytes(codec.encode(name, values, clamp=True).data)
+        # CRC, length and range hold (a random number need not be one a VAL_ table names).
+        assert codec.check(name, bytes(fast.data)) in (None, "choice")
+
+
+def test_the_checked_encode_leaves_the_odd_cases_to_the_general_path() -> None:
+    codec = Codec(load_vehicle())
+    base = {**codec.defaults("TORQUE_CMD"), "TORQUE_L": 1.5}
+    plan = codec._spec("TORQUE_CMD").plan  # noqa: SLF001 - the compiled case itself
+    assert plan is not None and plan.encode_checked is not None
+    assert plan.encode_checked(base) is not None
+    odd = [
+        {**base, "TORQUE_L": 100.5},  # outside the DBC limits
+        {**base, "TORQUE_L": float("nan")},
+        {**base, "MODE": True},  # a bool is no plain number here
+        {**base, "TORQUE_CMD_CRC": 0},  # the CRC given too
+        {k: v for k, v in base.items() if k != "MODE"},  # one missing
+    ]
+    for values in odd:
+        assert plan.encode_checked(values) is None, values
+    with pytest.raises(ValueError, match="outside its DBC range"):
+        codec.encode("TORQUE_CMD", odd[0])
+    with pytest.raises(ValueError, match="finite"):
+        codec.encode("TORQUE_CMD", odd[1])
+    assert (
+        codec.encode("TORQUE_CMD", odd[2]).data
+        == codec.encode("TORQUE_CMD", {**base, "MODE": 1}).data
+    )
+    assert codec.encode("TORQUE_CMD", odd[3]).data == codec.encode("TORQUE_CMD", base).data
+    with pytest.raises(ValueError, match="needs signal"):
+        codec.encode("TORQUE_CMD", odd[4])
