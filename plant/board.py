@@ -15,7 +15,7 @@ HMI_BUTTON at its own cycle, all with TICK_LOW = k.
 
 It also listens to the vehicle bus, as a bench does, to record what the master reports
 (its estimates, δ_ref, ĝ, τ̂, commands) beside the true state, and beside each estimate
-its truth: g(θ) and τ of eqs. (35) and (51) with the true vehicle in the true state.
+its truth: g, τ and h of eq. (35) for the plant itself (`plant.truth.balance_truth`).
 In lock-step the row of tick k holds what the master had sent up to its TORQUE_CMD of
 tick k − 1: the wheels drive tick k with a command of an earlier tick, so the master may
 still be computing k when k's drives come, and "the latest" would depend on which process
@@ -34,10 +34,10 @@ from collections.abc import Mapping
 import can_db
 from can_db.codec import tick_low
 from firmware.boards.base import IO, VEHICLE, Board, Frame, Mode, NmtState, Received
-from firmware.design_model import g_of, tau_of
 from plant.hardware import Plant, PlantSamples
 from plant.scenario import Scenario
 from plant.trajectory import Trajectory
+from plant.truth import balance_truth
 
 BUTTON_EVERY_TICKS = 4
 PUBLISHED_KEPT = (
@@ -61,7 +61,6 @@ class PlantBoard(Board):
         self.scenario: Scenario = plant.scenario
         self.mode = mode
         self.trajectory = Trajectory(torque_limit_nm=torque_limit_nm)
-        self._true_vehicle = plant.params.vehicle.pendulum
         # The yaw fields are wrapped to [−π, π]; the record follows them across the wrap.
         self._unwrapped: dict[str, float] = {}
         self.total_ticks = plant.hold_ticks + round(
@@ -222,10 +221,12 @@ class PlantBoard(Board):
     def _advance(self, left_nm: float, right_nm: float) -> list[Frame]:
         plant = self.plant
         t, y, tick = plant.t, plant.state, plant.tick
-        push_force, _ = self.scenario.push_at(t)
+        push_force, push_height = self.scenario.push_at(t)
         plant.advance(left_nm, right_nm)
         if t >= 0.0:
             truth = plant.truth(t, y, push_force)
+            g, tau, h = balance_truth(plant.model, y, push_force, push_height, truth["lean"])
+            truth = {**truth, "g_true": g, "tau_true": tau, "h_true": h}
             if self.mode is Mode.LOCKSTEP:
                 self._rows.append((tick, truth))
                 self._record_rows()
@@ -251,9 +252,6 @@ class PlantBoard(Board):
     def _record(self, truth: Mapping[str, float], master: Mapping[str, float]) -> None:
         m = master.get
         ghat, tauhat = m("MASTER_ADAPT.GHAT", 0.0), m("MASTER_ADAPT.TAUHAT", 0.0)
-        theta, theta_dot = truth["theta"], truth["theta_dot"]
-        g_true = g_of(self._true_vehicle, theta)
-        tau_true = tau_of(self._true_vehicle, theta, theta_dot)
         torque_l, torque_r = m("TORQUE_CMD.TORQUE_L", 0.0), m("TORQUE_CMD.TORQUE_R", 0.0)
         self.trajectory.append(
             **truth,
@@ -272,9 +270,6 @@ class PlantBoard(Board):
                 >= self.trajectory.torque_limit_nm - SATURATION_TOLERANCE_NM
             ),
             ghat=ghat,
-            g_true=g_true,
             tauhat=tauhat,
-            tau_true=tau_true,
             hhat=ghat * tauhat,
-            h_true=g_true * tau_true,
         )

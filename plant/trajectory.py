@@ -34,11 +34,11 @@ COLUMNS: dict[str, str] = {
     "C_R": "N*m",
     "saturated": "1",  # a wheel command hit its limit this period
     "ghat": "kg*m^2",  # ĝ (MASTER_ADAPT, float32)
-    "g_true": "kg*m^2",  # g(θ) = A/C1 of eq. (35), true vehicle and state
+    "g_true": "kg*m^2",  # the plant's own g of eq. (35) in this state (plant.truth)
     "tauhat": "rad/s^2",  # τ̂
-    "tau_true": "rad/s^2",  # τ = −B1/A of eq. (51), true vehicle and state
+    "tau_true": "rad/s^2",  # the plant's τ = h/g (eq. 51): −θ̈ with no wheel torque
     "hhat": "N*m",  # ĥ = ĝ τ̂
-    "h_true": "N*m",  # h = g τ = −B1/C1 of eq. (35)
+    "h_true": "N*m",  # the plant's h = g τ of eq. (35)
     "lean": "rad",  # rider's lean
     "handlebar": "rad",  # rider's handlebar angle
     "push_force": "N",

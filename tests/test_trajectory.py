@@ -1,5 +1,6 @@
 """What the trajectory records of the master: δ_ref, ĝ and τ̂ as the controller had them
-(through the bus, at the DBC's precision), each beside the plant's truth."""
+(through the bus, at the DBC's precision), each beside the plant's truth; and that truth,
+g, τ, h of eq. (35) for the plant itself (plant.truth)."""
 
 from __future__ import annotations
 
@@ -12,11 +13,13 @@ import pytest
 
 from escooter.bench import LockstepBench
 from firmware.boards.master import ADAPT_EVERY_TICKS, STATUS_EVERY_TICKS
-from firmware.design_model import PendulumParams, g_of, tau_of
+from firmware.design_model import PendulumParams, g_of, h_of, tau_of
 from firmware.master import MasterOutput
+from plant.dynamics import THETA_DOT, Inputs, make_model
 from plant.params import VehicleParams
 from plant.scenario import Profile, builtin
 from plant.trajectory import COLUMNS
+from plant.truth import balance_truth
 
 YAW_REF_RESOLUTION = 1e-4  # MASTER_YAW.YAW_REF [rad]
 
@@ -89,14 +92,56 @@ def test_delta_ref_is_the_reference_the_yaw_pd_tracked(turning_run) -> None:
     assert np.max(np.abs(traj["delta_est"] - traj["delta"])) < 0.05
 
 
-def test_truth_is_the_true_vehicle_in_the_true_state(turning_run) -> None:
+def test_truth_is_the_plant_in_the_rows_state(turning_run) -> None:
     scenario, traj, _, _ = turning_run
-    true_vehicle = scenario.vehicle.pendulum
-    theta, theta_dot = traj["theta"], traj["theta_dot"]
+    model = make_model(scenario.model, scenario.vehicle)
+    names = ("x", "theta", "delta", "v", "theta_dot", "delta_dot")
     for i in range(0, len(traj), 37):
-        assert traj["g_true"][i] == g_of(true_vehicle, theta[i])
-        assert traj["tau_true"][i] == tau_of(true_vehicle, theta[i], theta_dot[i])
-        assert traj["h_true"][i] == pytest.approx(traj["g_true"][i] * traj["tau_true"][i])
+        state = [traj[name][i] for name in names]
+        truth = balance_truth(model, state, lean_rad=traj["lean"][i])  # no push here
+        assert (traj["g_true"][i], traj["tau_true"][i], traj["h_true"][i]) == truth
     # Not the design the firmware starts from: the rider is heavier and taller.
     assert np.all(traj["g_true"] < g_of(PendulumParams(), 0.0) - 1.5)
     assert traj["ghat"][0] == float32(g_of(PendulumParams(), 0.0))
+
+
+# --- plant.truth ----------------------------------------------------------------------------
+
+VEHICLE = VehicleParams(rider_mass_kg=80.0, body_cog_height_m=1.0)
+STATES = [
+    (0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
+    (1.0, math.radians(4.0), 0.3, 1.5, -0.4, 0.2),
+    (-2.0, math.radians(-11.0), -2.0, -0.8, 1.1, -0.6),
+]
+
+
+@pytest.mark.parametrize("state", STATES)
+def test_paper_model_truth_is_eqs_35_and_51_with_the_true_vehicle(state) -> None:
+    model = make_model("paper", VEHICLE.without_friction())
+    g, tau, h = balance_truth(model, state)
+    _, theta, _, _, theta_dot, _ = state
+    assert g == pytest.approx(g_of(VEHICLE.pendulum, theta), rel=1e-12)
+    assert tau == pytest.approx(tau_of(VEHICLE.pendulum, theta, theta_dot), rel=1e-9, abs=1e-12)
+    assert h == pytest.approx(h_of(VEHICLE.pendulum, theta, theta_dot), rel=1e-9, abs=1e-12)
+
+
+@pytest.mark.parametrize("model_name", ["paper", "rigorous"])
+@pytest.mark.parametrize("state", STATES)
+def test_truth_is_eq_35_of_the_plant_with_push_lean_and_friction(model_name, state) -> None:
+    """θ̈ = (C_θ − h) / g for any wheel torque, with everything else in h."""
+    model = make_model(model_name, VEHICLE)
+    outside = {"push_force_n": 150.0, "push_height_m": 1.4, "lean_rad": 0.05}
+    g, tau, h = balance_truth(model, state, **outside)
+    for c_theta in (-60.0, 7.5, 110.0):
+        inputs = Inputs(0.5 * c_theta, 0.5 * c_theta, **outside)
+        theta_ddot = model.rates(list(state), inputs)[THETA_DOT]
+        assert theta_ddot == pytest.approx((c_theta - h) / g, rel=1e-9, abs=1e-9)
+    assert h == pytest.approx(g * tau)
+
+
+def test_rigorous_g_is_not_the_papers() -> None:
+    """The rigorous plant counts the wheels' spin inertia: its torque-to-tilt gain, and g,
+    differ from the paper's model of the same vehicle by some 20 %."""
+    rigorous = balance_truth(make_model("rigorous", VEHICLE.without_friction()), STATES[0])
+    ratio = rigorous.g / g_of(VEHICLE.pendulum, 0.0)
+    assert 1.1 < ratio < 1.4
