@@ -20,7 +20,7 @@ from functools import partial
 import can
 from cantools.database.can import Database, Message, Signal
 
-from can_db.compiled import MessagePlan, compile_message
+from can_db.compiled import Checks, MessagePlan, compile_message
 from can_db.e2e import COUNTER_SUFFIX, CRC_SUFFIX, crc8_j1850
 
 log = logging.getLogger(__name__)
@@ -34,6 +34,12 @@ REASON_LENGTH = "length"
 REASON_CRC = "crc"
 REASON_RANGE = "range"
 REASON_CHOICE = "choice"
+_REASONS = {
+    "length": REASON_LENGTH,
+    "crc": REASON_CRC,
+    "range": REASON_RANGE,
+    "choice": REASON_CHOICE,
+}
 
 
 class EncodedMessage(can.Message):
@@ -281,6 +287,7 @@ def _build_spec(message: Message, crc: tuple[str, int] | None) -> _Spec:
             message,
             {t.name: (t.low, t.high) for t in tx if t.bounded},
             crc,
+            None if raw_choices else Checks(tuple(ranges), tuple(choices), _REASONS),
         ),
     )
 
@@ -526,14 +533,18 @@ class Codec:
         last = self._last_checked.get(spec.frame_id)
         if last is not None and last[0] == data:
             return spec.name, dict(last[1]), last[2]
-        fault = self._frame_fault(spec, data)
-        if fault is None:
-            values = self._values(spec, data)
-            fault = self._value_fault(spec, data, values)
-            if fault is not None:
-                values = {}
+        plan = spec.plan
+        if plan is not None and plan.decode_checked is not None:
+            values, fault = plan.decode_checked(data)
         else:
-            values = {}
+            fault = self._frame_fault(spec, data)
+            if fault is None:
+                values = self._values(spec, data)
+                fault = self._value_fault(spec, data, values)
+                if fault is not None:
+                    values = {}
+            else:
+                values = {}
         # A fresh copy for each caller: a board may keep or change the dict it was given.
         self._last_checked[spec.frame_id] = (data, dict(values), fault)
         return spec.name, values, fault

@@ -22,6 +22,7 @@ returns None) and stay with cantools.
 
 from __future__ import annotations
 
+import math
 import struct
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -53,6 +54,8 @@ class MessagePlan:
     encode: Callable[[Mapping[str, float]], bytes]
     # The checked encode of the common case (see `_checked_encoder_source`), if compiled.
     encode_checked: Callable[[Mapping[str, object]], bytes | None] | None
+    # (values, None) of a good payload, ({}, reason) of a bad one (`_checked_decoder_source`).
+    decode_checked: Callable[[bytes], tuple[dict[str, int | float], str | None]] | None
     source: str
 
 
@@ -114,7 +117,9 @@ def _decode_lines(index: int, signal: Signal, length_bytes: int) -> tuple[list[s
         scale = _literal(numeric.scale, f"{signal.name}'s scale")
         offset = _literal(numeric.offset, f"{signal.name}'s offset")
         scaled = f"{raw} * {scale} + {offset}"
-    value = f"int(round({scaled}))" if _is_integral(signal) else f"float({scaled})"
+    # An integral signal's scaled value is an int already (integer raw, scale and offset),
+    # which is what int(round(·)) would give.
+    value = scaled if _is_integral(signal) else f"float({scaled})"
     return lines, value
 
 
@@ -167,15 +172,32 @@ def _does_not_fit(name: str, raw: int, low: int, high: int) -> None:
     )
 
 
+@dataclass(frozen=True)
+class Checks:
+    """What `Codec.check` verifies of a message, for `MessagePlan.decode_checked`.
+
+    ranges: (signal, low, high) whose decoded value must not be below low or above high
+    (NaN passes). choices: (signal, raw values named, scale, offset) of integral signals
+    whose raw value (value − offset) // scale must be named. reasons: the fault names for
+    "length", "crc", "range" and "choice".
+    """
+
+    ranges: tuple[tuple[str, float, float], ...]
+    choices: tuple[tuple[str, frozenset[int], int, int], ...]
+    reasons: Mapping[str, str]
+
+
 def compile_message(
     message: Message,
     limits: Mapping[str, tuple[float, float]] | None = None,
     crc: tuple[str, int] | None = None,
+    checks: Checks | None = None,
 ) -> MessagePlan | None:
     """The compiled codec of `message`; None for a multiplexed or container message.
 
     With `limits` (signal → finite DBC [min, max]) and `crc` (the CRC signal and its byte,
-    or None for an unprotected message) it also compiles `MessagePlan.encode_checked`.
+    or None for an unprotected message) it also compiles `MessagePlan.encode_checked`;
+    with `checks` (and `crc`), `MessagePlan.decode_checked`.
     """
     if message.is_container or message.is_multiplexed():
         return None
@@ -211,6 +233,8 @@ def compile_message(
     checked = _checked_encoder_source(message, limits, crc)
     if checked is not None:
         source += "\n\n" + checked
+    if checks is not None:
+        source += "\n\n" + _checked_decoder_source(message, crc, checks, items)
     namespace: dict[str, object] = {
         "_from_bytes": int.from_bytes,
         "_linear_integer": _linear_integer,
@@ -219,6 +243,11 @@ def compile_message(
         **{f"_float{n}": fmt.unpack for n, fmt in _FLOAT_FORMATS.items()},
         **{f"_pack{n}": fmt.pack for n, fmt in _FLOAT_FORMATS.items()},
         "_crc_table": CRC8_TABLE,
+        **{
+            f"_named{i}": named
+            for i, (_, named, _, _) in enumerate(checks.choices if checks else ())
+        },
+        **{f"_reason_{k}": v for k, v in (checks.reasons if checks else {}).items()},
     }
     exec(compile(source, f"<can_db.compiled {message.name}>", "exec"), namespace)  # noqa: S102
     return MessagePlan(
@@ -227,6 +256,7 @@ def compile_message(
         decode=namespace["decode"],  # type: ignore[arg-type]
         encode=namespace["encode"],  # type: ignore[arg-type]
         encode_checked=namespace.get("encode_checked"),  # type: ignore[arg-type]
+        decode_checked=namespace.get("decode_checked"),  # type: ignore[arg-type]
         source=source,
     )
 
@@ -286,4 +316,51 @@ def _checked_encoder_source(
                 src.append(f"    crc = _crc_table[crc ^ ((le >> {8 * byte}) & 0xFF)]")
         src.append(f"    le |= (crc ^ 0xFF) << {8 * crc_byte}")
     src.append(f"    return le.to_bytes({length}, 'little')")
+    return "\n".join(src) + "\n"
+
+
+def _checked_decoder_source(
+    message: Message, crc: tuple[str, int] | None, checks: Checks, items: list[str]
+) -> str:
+    """``decode_checked(data)``: `Codec.decode_checked`'s length, CRC, range and choice
+    checks and the decode in one function, in the order `Codec.check` gives reasons."""
+    length = message.length
+    src = [
+        "def decode_checked(data):",
+        f"    if len(data) != {length}:",
+        "        return {}, _reason_length",
+        "    le = _from_bytes(data, 'little')",
+    ]
+    if any(s.byte_order == "big_endian" for s in message.signals):
+        src.append("    be = _from_bytes(data, 'big')")
+    if crc is not None:
+        _, crc_byte = crc
+        src.append("    crc = 0xFF")
+        for byte in range(length):
+            if byte != crc_byte:
+                src.append(f"    crc = _crc_table[crc ^ ((le >> {8 * byte}) & 0xFF)]")
+        src += [
+            f"    if (le >> {8 * crc_byte}) & 0xFF != crc ^ 0xFF:",
+            "        return {}, _reason_crc",
+        ]
+    for index, signal in enumerate(message.signals):
+        lines, _ = _decode_lines(index, signal, length)
+        src += lines
+    src.append("    values = {" + ", ".join(items) + "}")
+    for name, low, high in checks.ranges:
+        # An infinite limit (the DBC gives none on that side) is no test.
+        tests = [f"value < {low!r}" for _ in (0,) if math.isfinite(low)]
+        tests += [f"value > {high!r}" for _ in (0,) if math.isfinite(high)]
+        if tests:
+            src += [
+                f"    value = values[{name!r}]",
+                f"    if {' or '.join(tests)}:",
+                "        return {}, _reason_range",
+            ]
+    for i, (name, _, scale, offset) in enumerate(checks.choices):
+        src += [
+            f"    if (int(values[{name!r}]) - {offset!r}) // {scale!r} not in _named{i}:",
+            "        return {}, _reason_choice",
+        ]
+    src.append("    return values, None")
     return "\n".join(src) + "\n"

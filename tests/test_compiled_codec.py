@@ -11,6 +11,7 @@ import math
 import random
 import struct
 
+import can
 import cantools
 import pytest
 from cantools.database.can import Database, Message
@@ -227,3 +228,30 @@ def test_the_checked_encode_leaves_the_odd_cases_to_the_general_path() -> None:
     assert codec.encode("TORQUE_CMD", odd[3]).data == codec.encode("TORQUE_CMD", base).data
     with pytest.raises(ValueError, match="needs signal"):
         codec.encode("TORQUE_CMD", odd[4])
+
+
+@pytest.mark.parametrize(
+    ("codec", "name"), codec_messages(), ids=lambda x: x if isinstance(x, str) else ""
+)
+def test_the_checked_decode_is_decode_plus_check(codec: Codec, name: str) -> None:
+    """The compiled decode_checked against the general path's `check` and `decode`, on
+    random payloads (most with a bad CRC) and on good frames with random values."""
+    message = codec.message(name)
+    rng = random.Random(f"checked decode {name}")
+    crc = next((s.name for s in message.signals if s.name.endswith("_CRC")), None)
+    payloads = [rng.randbytes(message.length) for _ in range(ROUNDS)]
+    payloads += [rng.randbytes(message.length + 1), b""]
+    for _ in range(ROUNDS):
+        values = {k: v for k, v in random_raw(rng, message).items() if k != crc}
+        payloads.append(bytes(codec.encode(name, values).data))
+    for data in payloads:
+        frame = can.Message(arbitration_id=message.frame_id, data=data, is_extended_id=False)
+        got_name, values, fault = codec.decode_checked(frame)
+        assert got_name == name
+        assert fault == codec.check(name, data), data.hex()
+        if fault is None:
+            _, expected = codec.decode(frame)
+            assert list(values) == list(expected)
+            assert all(same(values[k], expected[k]) for k in expected), data.hex()
+        else:
+            assert values == {}
