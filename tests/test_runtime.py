@@ -10,6 +10,7 @@ the wall clock (with stated tolerances) only where the timing itself is the subj
 from __future__ import annotations
 
 import contextlib
+import copy
 import logging
 import os
 import random
@@ -27,6 +28,7 @@ from can.interfaces.virtual import VirtualBus
 import can_db
 from can_db.codec import Codec
 from firmware.boards.base import IO, VEHICLE, Board, Frame, Mode, NmtState, Received
+from firmware.runtime.inproc import InProcBus
 from firmware.runtime.loopback import LoopbackMulticastBus, free_ports
 from firmware.runtime.node import BACKGROUND_BATCH_S, Node
 from firmware.runtime.scheduler import LockstepScheduler, SchedulerError, virtual_buses
@@ -1347,3 +1349,90 @@ def test_sends_failing_for_a_while_lose_the_bus_but_never_stop_the_node(
     assert node.lost_buses == {} and node.stats.frames_tx["TORQUE_CMD"] == 1
     assert sniff(raw, VEH)[0][0] == "TORQUE_CMD"
     node.stop_node()
+
+
+# -- the in-process bus ---------------------------------------------------------------------
+
+
+def test_inproc_bus_hands_one_read_only_frame_to_every_receiver(channel: str) -> None:
+    sender, a, b = (InProcBus(channel=channel) for _ in range(3))
+    echo = InProcBus(channel=channel, receive_own_messages=True)
+    other = InProcBus(channel=f"{channel}-other")
+    try:
+        sent = VEH.encode("TORQUE_CMD", {**VEH.defaults("TORQUE_CMD"), "TORQUE_L": 2.5})
+        sender.send(sent)
+        got_a, got_b = a.recv(0), b.recv(0)
+        assert got_a is got_b  # one object for every receiver: no copy per receiver
+        assert got_a is not None and got_a.is_rx and got_a.channel == channel
+        assert bytes(got_a.data) == bytes(sent.data) and isinstance(got_a.data, bytes)
+        with pytest.raises(AttributeError, match="read-only"):
+            got_a.timestamp = 0.0
+        private = copy.copy(got_a)
+        private.data[0] ^= 0xFF  # a private copy is writable and changes nobody else's
+        assert bytes(got_a.data) == bytes(sent.data)
+        assert echo.recv(0) is got_a
+        assert sender.recv(0) is None and other.recv(0) is None  # not to itself, nor away
+        echo.send(sent)  # its own frame back, as its own copy marked as sent
+        own = echo.recv(0)
+        assert own is not None and not own.is_rx and own is not sender.recv(0)
+    finally:
+        for bus in (sender, a, b, echo, other):
+            bus.shutdown()
+    with pytest.raises(can.CanOperationError, match="shut down"):
+        sender.send(sent)
+
+
+def test_inproc_bus_filters_when_the_frame_is_sent(channel: str) -> None:
+    sender = InProcBus(channel=channel)
+    exact = InProcBus(
+        channel=channel, can_filters=[{"can_id": 0x110, "can_mask": 0x7FF, "extended": False}]
+    )
+    masked = InProcBus(channel=channel, can_filters=[{"can_id": 0x700, "can_mask": 0x700}])
+    try:
+        inject(sender, VEH, "TORQUE_CMD")  # 0x110
+        inject(sender, VEH, "HEARTBEAT_MASTER", NMT_STATE=5)  # 0x701
+        assert [m.arbitration_id for m in iter(exact.receiver(), None)] == [0x110]
+        assert [m.arbitration_id for m in iter(masked.receiver(), None)] == [0x701]
+        assert len(exact.queue) == len(masked.queue) == 0  # rejected ones were never queued
+    finally:
+        for bus in (sender, exact, masked):
+            bus.shutdown()
+
+
+def test_inproc_bus_wakes_a_receiver_in_another_thread(channel: str) -> None:
+    receiver, sender = InProcBus(channel=channel), InProcBus(channel=channel)
+    try:
+        assert receiver.recv(0.02) is None  # nothing: the wait times out
+        timer = threading.Timer(0.05, inject, (sender, VEH, "HEARTBEAT_MASTER"))
+        start = time.monotonic()
+        timer.start()
+        msg = receiver.recv(5.0)
+        assert msg is not None and msg.arbitration_id == 0x701
+        assert time.monotonic() - start < 2.0  # woken by the send, not by the timeout
+        timer.join()
+        stamps = []
+        for _ in range(50):  # strictly increasing, so a sort by time stamp is send order
+            inject(sender, VEH, "HEARTBEAT_MASTER")
+            stamps.append(receiver.recv(0).timestamp)
+        assert stamps == sorted(set(stamps))
+    finally:
+        receiver.shutdown()
+        sender.shutdown()
+
+
+def test_a_node_on_the_inproc_bus_programs_its_acceptance_filters(channel: str) -> None:
+    board = Probe(node="WHEEL_L")
+    raw = InProcBus(channel=channel)
+    node = Node(
+        board, {VEHICLE: InProcBus(channel=channel)}, Mode.REALTIME, heartbeat_period_s=None
+    )
+    try:
+        node.start()
+        inject(raw, VEH, "TORQUE_CMD")  # the wheel receives it
+        inject(raw, VEH, "HMI_STATUS")  # for the master only: never queued at the wheel
+        assert node.poll(0) == 1
+        assert [rx.frame.name for rx in board.received] == ["TORQUE_CMD"]
+        assert node.stats.ignored_foreign == 0
+    finally:
+        node.stop_node()
+        raw.shutdown()

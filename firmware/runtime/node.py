@@ -286,6 +286,8 @@ class _RxEntry:
     tick: bool  # lock-step and the io bus's PLANT_TICK: it sets the node's time
     watches: tuple[_Lapse, ...] = ()  # the watchdogs a good frame of it feeds
     consumer: _Lapse | None = None  # the heartbeat consumer entry it feeds
+    # Its rolling-counter check (the one in Node._rx_counters), made here, not per frame.
+    check: CounterCheck | None = None
 
 
 @dataclass(frozen=True)
@@ -627,6 +629,11 @@ class Node:
                     tick=self.mode is Mode.LOCKSTEP and role == IO and message.name == TICK_FRAME,
                     watches=tuple(w for w in self._watches if w.name == message.name),
                     consumer=self._heartbeat_by_name.get(message.name) if role == VEHICLE else None,
+                    check=(
+                        self._rx_counters.setdefault(key, CounterCheck(info.counter_bits))
+                        if info.counter is not None and not info.own
+                        else None
+                    ),
                 )
         return table
 
@@ -960,10 +967,8 @@ class Node:
         _, signals, fault = decoded
         lost = 0
         info = entry.info
-        if fault is None and info.counter is not None:
-            check = self._rx_counters.get(entry.key)
-            if check is None:
-                check = self._rx_counters[entry.key] = CounterCheck(info.counter_bits)
+        check = entry.check
+        if fault is None and check is not None:
             status = check.update(int(signals[info.counter]))
             if status is CounterStatus.REPEATED:
                 # A repeated frame is intact (a re-sent lock-step tick), so it keeps its
