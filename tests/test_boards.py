@@ -98,21 +98,28 @@ def test_wheel_ignores_and_counts_a_bad_command():
     assert w.on_frame(command(0, 5.0), 0.0)[0].signals["DRIVE_TORQUE"] == 5.0
 
 
+def master_heartbeat(state: int = 5) -> Received:
+    return rx(VEHICLE, "HEARTBEAT_MASTER", NMT_STATE=state)
+
+
 def test_wheel_ramps_to_zero_after_the_command_watchdog():
     w = wheel(Mode.REALTIME)
+    w.on_frame(master_heartbeat(), 0.0)  # the master is OPERATIONAL: its commands arm
     w.on_frame(encoder(0), 0.0)
     drive = w.on_frame(command(0, 60.0), 0.0)  # real time: straight to the motor
     assert drive[0].signals == {"DRIVE_TORQUE": 60.0, "TICK_LOW": 0}
     assert names(w.on_frame(encoder(1), 0.005)) == ["WHEEL_STATUS_L", "WHEEL_POS_L"]
-    emcy = w.on_timeout("TORQUE_CMD", 0.055)
+    for k in range(2, 11):  # the drive loop runs on, without commands, to 50 ms
+        w.on_frame(encoder(k), 0.005 * k)
+    emcy = w.on_timeout("TORQUE_CMD", 0.05)
     assert emcy[0].name == "EMCY_WHEEL_L"
     assert emcy[0].signals["ERROR_CODE"] == "TORQUE_CMD_TIMEOUT"
-    drives = [w.on_frame(encoder(k), 0.005 * k)[-1] for k in range(2, 40)]
+    drives = [w.on_frame(encoder(k), 0.005 * k)[-1] for k in range(11, 49)]
     torques = [d.signals["DRIVE_TORQUE"] for d in drives]
     assert all(a >= b for a, b in zip(torques, torques[1:], strict=False))  # a ramp...
     assert torques[0] > 0.0
     assert torques[19] == 0.0  # ...to zero within 0.1 s
-    status = w.on_frame(encoder(41), 0.3)[0]
+    status = w.on_frame(encoder(50), 0.25)[0]
     assert status.signals["FAULT_CMD_TIMEOUT"] == 1
 
 
@@ -242,14 +249,26 @@ def test_master_faults_to_zero_torque_on_a_lost_bus_and_stays_there():
 
 def test_master_takes_back_a_wheel_late_at_boot_but_latches_once_balancing():
     m = master()
-    m.on_node_lost("WHEEL_R", 0.3)  # booted after the master, before any sample
-    out = m.on_node_back("WHEEL_R", 0.4)
-    assert out[0].signals["ERROR_CODE"] == "NO_ERROR" and out[0].signals["ERROR_REGISTER"] == 0
+    # Booted after the master, before any sample: not up yet is no emergency.
+    assert m.on_node_lost("WHEEL_R", 0.3) == []
+    assert m.on_node_back("WHEEL_R", 0.4) == []
     assert m.faults == set() and names(feed_tick(m, 0)) == ["TORQUE_CMD"]
     assert m.on_task("MASTER_STATUS", 0.42)[0].signals["STATE"] != int(MasterState.FAULT)
     m.on_node_lost("WHEEL_R", 0.8)
     assert m.on_node_back("WHEEL_R", 0.9) == [] and m.faults == {"WHEEL_R"}
     assert feed_tick(m, 1)[0].signals["MODE"] == 2
+
+
+def test_master_announces_a_wheel_still_missing_at_its_first_control_period():
+    m = master()
+    assert m.on_node_lost("WHEEL_L", 0.3) == []
+    before = m.on_task("MASTER_STATUS", 0.32)[0].signals  # not up yet is no fault yet
+    assert before["STATE"] == int(MasterState.INIT) and before["FAULT_WHEEL_L"] == 0
+    out = feed_tick(m, 0)
+    assert names(out) == ["TORQUE_CMD", "EMCY_MASTER"]
+    assert out[0].signals["MODE"] == 2 and out[0].signals["TORQUE_L"] == 0.0
+    assert out[1].signals["ERROR_CODE"] == "HEARTBEAT_LOST"
+    assert names(feed_tick(m, 1)) == ["TORQUE_CMD"]  # announced once
 
 
 def lockstep_master() -> MasterBoard:

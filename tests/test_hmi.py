@@ -120,11 +120,36 @@ def test_master_status_timeout_sets_master_lost(board: HmiBoard, vehicle: Codec)
     board.on_timeout("MASTER_STATUS", 0.1)
     v = board.view()
     assert v.master_lost and v.tilt_deg is None
-    assert v.master_state == "BALANCING"  # the last known state, with the fault beside it
+    assert v.master_state is None  # not the last state it was heard in: it is missing
     assert v.faults == ["MASTER:STATUS_TIMEOUT"]  # stale fault bits are not shown
-    assert board.status_frame().signals["FAULT_MASTER_LOST"] == 1
+    signals = board.status_frame().signals
+    assert signals["FAULT_MASTER_LOST"] == 1 and signals["DISPLAY_STATE"] == 3  # FAULT
     board.on_frame(rx(vehicle, "MASTER_STATUS", STATE=2), 0.2)
-    assert not board.view().master_lost
+    assert not board.view().master_lost and board.view().master_state == "BALANCING"
+
+
+def test_master_state_is_not_balancing_after_master_lost(board: HmiBoard, vehicle: Codec) -> None:
+    board.on_frame(rx(vehicle, "HEARTBEAT_MASTER", NMT_STATE=5), 0.0)
+    board.on_frame(rx(vehicle, "MASTER_STATUS", STATE=2), 0.0)
+    assert board.view().master_state == "BALANCING"
+    board.on_node_lost("MASTER", 0.3)  # the status of 0.0 is not stale yet (0.1 s watch)
+    v = board.view()
+    assert v.faults == ["MASTER:LOST"] and v.master_lost and v.master_state is None
+    assert board.status_frame().signals["DISPLAY_STATE"] == 3  # FAULT
+    board.on_node_back("MASTER", 0.4)
+    assert board.view().master_state == "BALANCING"
+
+
+def test_nodes_never_heard_are_not_faults(board: HmiBoard) -> None:
+    """Power-up: the watchdogs lapse before anything came; that is "no data", not lost."""
+    for node in ("MASTER", "WHEEL_L", "WHEEL_R"):
+        board.on_node_lost(node, 0.3)
+    for name in ("MASTER_STATUS", "WHEEL_STATUS_L", "WHEEL_STATUS_R"):
+        board.on_timeout(name, 0.1)
+    v = board.view()
+    assert v.faults == [] and not v.master_lost and v.master_state is None
+    assert v.alive == {"MASTER": False, "WHEEL_L": False, "WHEEL_R": False}
+    assert board.status_frame().signals["DISPLAY_STATE"] == 0  # INIT
 
 
 def test_alive_follows_heartbeats_and_node_lost_back(board: HmiBoard, vehicle: Codec) -> None:
@@ -146,11 +171,36 @@ def test_alive_follows_heartbeats_and_node_lost_back(board: HmiBoard, vehicle: C
     assert all(v.alive.values()) and v.faults == [] and not v.master_lost
 
 
-def test_stopped_heartbeat_is_a_fault(board: HmiBoard, vehicle: Codec) -> None:
-    board.on_frame(rx(vehicle, "HEARTBEAT_WHEEL_R", NMT_STATE=4), 0.0)
+def test_an_orderly_stop_is_no_fault(board: HmiBoard, vehicle: Codec) -> None:
+    """A node that says STOPPED and then goes silent stopped in order (the end of a ride)."""
+    board.on_frame(rx(vehicle, "HEARTBEAT_WHEEL_R", NMT_STATE=5), 0.0)
+    board.on_frame(rx(vehicle, "WHEEL_STATUS_R", WHEEL_SPEED=3.0), 0.0)
+    board.on_frame(rx(vehicle, "HEARTBEAT_WHEEL_R", NMT_STATE=4), 0.05)
     v = board.view()
-    assert v.alive["WHEEL_R"] and v.nmt["WHEEL_R"] == "STOPPED"
-    assert v.faults == ["WHEEL_R:STOPPED"]
+    assert v.alive["WHEEL_R"] and v.nmt["WHEEL_R"] == "STOPPED" and v.faults == []
+    board.on_timeout("WHEEL_STATUS_R", 0.1)
+    board.on_node_lost("WHEEL_R", 0.35)
+    v = board.view()
+    assert v.faults == [] and not v.alive["WHEEL_R"] and v.speed_kmh is None
+    board.on_frame(rx(vehicle, "HEARTBEAT_MASTER", NMT_STATE=5), 0.0)
+    board.on_frame(rx(vehicle, "MASTER_STATUS", STATE=2), 0.0)
+    board.on_frame(rx(vehicle, "HEARTBEAT_MASTER", NMT_STATE=4), 0.4)
+    v = board.view()
+    assert v.master_state == "STOPPED" and not v.master_lost and v.faults == []
+    assert board.status_frame().signals["DISPLAY_STATE"] == 4  # STOPPED
+
+
+def test_a_wheel_fault_is_shown_while_active_and_kept_in_the_history(
+    board: HmiBoard, vehicle: Codec
+) -> None:
+    board.on_frame(rx(vehicle, "WHEEL_STATUS_L", FAULT_CMD_TIMEOUT=1), 0.0)
+    board.on_frame(rx(vehicle, "EMCY_WHEEL_L", ERROR_CODE="TORQUE_CMD_TIMEOUT"), 0.0)
+    assert board.view().faults == ["WHEEL_L:CMD_TIMEOUT"]
+    board.on_frame(rx(vehicle, "EMCY_WHEEL_L", ERROR_CODE="NO_ERROR", ERROR_REGISTER=0), 0.1)
+    board.on_frame(rx(vehicle, "WHEEL_STATUS_L", FAULT_CMD_TIMEOUT=0), 0.1)
+    v = board.view()
+    assert v.faults == []
+    assert v.last_emcy == {"WHEEL_L": "NO_ERROR"} and v.emcy_counts == {"WHEEL_L": 1}
 
 
 def test_emcy_code_by_name_per_node(board: HmiBoard, vehicle: Codec) -> None:
@@ -237,6 +287,8 @@ def sample_view(**changes: object) -> HmiView:
         "faults": [],
         "alive": {"MASTER": True, "WHEEL_L": True, "WHEEL_R": False},
         "last_emcy": {"WHEEL_R": "HEARTBEAT_LOST"},
+        "emcy_counts": {"WHEEL_R": 2},
+        "nmt": {"MASTER": "OPERATIONAL", "WHEEL_L": "STOPPED"},
         "button_presses": 2,
         "frames_seen": 100,
     }
@@ -337,3 +389,45 @@ def test_ascii_stream_gets_ascii_markers() -> None:
     out = stream.getvalue()
     assert "●" not in out and "MASTER *" in out and "WHEEL_R -" in out
     out.encode("ascii")
+
+
+def test_display_shows_stopped_nodes_and_the_emcy_history_apart_from_active_faults() -> None:
+    display = HmiDisplay(io.StringIO(), is_tty=False)
+    lines = display.render_lines(sample_view())
+    assert lines[4] == "| faults: none"
+    assert "WHEEL_L * STOPPED" in lines[5] and "MASTER * " in lines[5]
+    assert lines[6] == "| emcy (history): WHEEL_R HEARTBEAT_LOST x2"
+    plain = display.render_plain(sample_view(), 1.0)
+    assert "faults=none" in plain and "WHEEL_L:up:STOPPED" in plain
+    assert "emcy=WHEEL_R:HEARTBEAT_LOST:x2" in plain
+
+
+def test_a_status_is_stale_only_if_the_plant_ticked_after_it(
+    board: HmiBoard, vehicle: Codec, io_codec: Codec
+) -> None:
+    """On the bench the wheels answer the plant's samples: when the plant's run ends the
+    status stops with it, and that is no fault; while the plant ticks on, it is."""
+    tick = rx(io_codec, "PLANT_TICK", bus=IO, TICK=1, TICK_PERIOD_US=5000)
+    board.on_frame(tick, 0.0)
+    board.on_frame(rx(vehicle, "WHEEL_STATUS_L", WHEEL_SPEED=1.0), 0.0)
+    board.on_frame(rx(vehicle, "WHEEL_STATUS_R", WHEEL_SPEED=1.0), 0.0)
+    board.on_timeout("WHEEL_STATUS_L", 0.1)  # no tick since: the plant stopped
+    assert board.view().faults == [] and board.view().speed_kmh is not None
+    board.on_frame(tick, 0.005)
+    board.on_timeout("WHEEL_STATUS_R", 0.1)  # the plant ticked on, the wheel did not
+    assert board.view().faults == ["WHEEL_R:STATUS_TIMEOUT"]
+
+
+def test_plain_mode_never_drops_a_short_fault() -> None:
+    """A fault active for less than the redraw interval is still in the log."""
+    stream = io.StringIO()
+    display = HmiDisplay(stream, is_tty=False, min_interval_s=0.1)
+    display.show(sample_view(), now=0.0)
+    display.show(sample_view(faults=["WHEEL_L:CMD_TIMEOUT"]), now=0.05)
+    display.show(sample_view(), now=0.1)
+    lines = stream.getvalue().splitlines()
+    assert [line.split(" faults=")[1].split()[0] for line in lines] == [
+        "none",
+        "WHEEL_L:CMD_TIMEOUT",
+        "none",
+    ]

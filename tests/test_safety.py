@@ -4,7 +4,8 @@ A scripted plant feeds the wheel's encoder and the master's ADC at 200 Hz of wal
 recorder listens to the vehicle bus. Then a node is silenced mid-run and the others must
 react within the times the firmware promises: a wheel driver without a valid TORQUE_CMD
 for 50 ms ramps to zero and sends an emergency frame; the master without a wheel's
-heartbeat for 300 ms goes to FAULT and commands zero torque.
+heartbeat for 300 ms goes to FAULT and commands zero torque. Times are the frames' own
+time stamps (the virtual bus stamps each frame when it is sent).
 """
 
 from __future__ import annotations
@@ -30,7 +31,8 @@ PERIOD_S = 0.005
 class Rig:
     """Master and both wheel drivers in real time, a scripted plant, a vehicle-bus recorder."""
 
-    def __init__(self) -> None:
+    def __init__(self, plant_delay_s: float = 0.0) -> None:
+        self.plant_delay_s = plant_delay_s  # the plant starts late, as the launcher's does
         self.buses = virtual_buses()
         self.master = MasterBoard(
             MasterBoardConfig(MasterConfig(calibration_s=0.05), Mode.REALTIME)
@@ -48,8 +50,11 @@ class Rig:
         self.seen: list[tuple[float, str, dict]] = []
         self._done = threading.Event()
         self.t0 = time.monotonic()
+        self.wall_t0 = time.time()  # the time base of the frames' time stamps
 
     def _plant(self) -> None:
+        if self._done.wait(self.plant_delay_s):
+            return
         tick = 0
         next_t = time.monotonic()
         while not self._done.is_set():
@@ -73,7 +78,7 @@ class Rig:
                 continue
             decoded = self.vehicle.decode(msg)
             if decoded is not None:
-                self.seen.append((time.monotonic() - self.t0, *decoded))
+                self.seen.append((msg.timestamp - self.wall_t0, *decoded))
 
     def __enter__(self) -> Rig:
         self.threads = [threading.Thread(target=self._plant), threading.Thread(target=self._record)]
@@ -92,6 +97,26 @@ class Rig:
         node.stop_node = lambda: None  # no last frames: it just goes quiet
         self.stops[node_name].set()
         return time.monotonic() - self.t0
+
+    def stall(self, node_name: str, seconds: float) -> None:
+        """The node hangs for `seconds` at its next poll (frames queue meanwhile), then
+        goes on, as a process that was stopped for a moment."""
+        node = next(n for n in self.nodes if n.board.node == node_name)
+        poll = node.poll
+
+        def stalled(timeout: float | None = 0.0) -> int:
+            node.poll = poll  # type: ignore[method-assign]
+            time.sleep(seconds)
+            return poll(timeout)
+
+        node.poll = stalled  # type: ignore[method-assign]
+
+    def last_before(self, name: str, t: float) -> float:
+        return max(at for at, n, _ in list(self.seen) if n == name and at < t)
+
+    def codes(self, name: str) -> list[str]:
+        choices = self.vehicle.message(name).get_signal_by_name("ERROR_CODE").choices
+        return [str(choices[int(s["ERROR_CODE"])]) for _, n, s in list(self.seen) if n == name]
 
     def __exit__(self, *exc: object) -> None:
         for event in self.stops.values():
@@ -124,8 +149,10 @@ def test_wheel_watchdog_fires_when_the_master_goes_silent():
         killed = rig.silence("MASTER")
         assert wait_for(lambda: rig.first("EMCY_WHEEL_L", killed) is not None)
         emcy = rig.first("EMCY_WHEEL_L", killed)
-        # 50 ms of watchdog, plus one 20 ms poll slice of the virtual bus and thread jitter.
-        assert emcy - killed < 0.05 + 0.08
+        # 50 ms of watchdog after the last command, plus thread jitter on a shared machine.
+        detection = emcy - rig.last_before("TORQUE_CMD", emcy)
+        assert 0.05 <= detection < 0.05 + 0.04, detection
+        assert rig.codes("EMCY_WHEEL_L")[:1] == ["TORQUE_CMD_TIMEOUT"]  # none at boot
         code = next(s for t, n, s in rig.seen if n == "EMCY_WHEEL_L" and t >= killed)
         choices = rig.vehicle.message("EMCY_WHEEL_L").get_signal_by_name("ERROR_CODE").choices
         assert str(choices[int(code["ERROR_CODE"])]) == "TORQUE_CMD_TIMEOUT"
@@ -146,3 +173,39 @@ def test_master_faults_when_a_wheel_heartbeat_is_missing():
         assert 0.3 - 0.11 <= fault_at - killed < 0.3 + 0.1  # heartbeats are 100 ms apart
         assert wait_for(lambda: rig.first("TORQUE_CMD", fault_at, MODE=2) is not None)
         assert "WHEEL_R" in rig.master.faults
+
+
+@pytest.mark.slow
+def test_no_emergency_at_power_up_while_the_master_waits_for_its_samples():
+    """The wheels are up 0.3 s before the plant ticks and the master commands anything."""
+    with Rig(plant_delay_s=0.3) as rig:
+        assert wait_for(lambda: rig.master.output is not None)
+        assert wait_for(lambda: rig.master.output.state is MasterState.BALANCING)
+        time.sleep(0.3)
+        emcy = [(round(t, 3), n, s) for t, n, s in list(rig.seen) if n.startswith("EMCY_")]
+        assert emcy == []
+        assert all(w.active_faults() == [] and w.armed for w in rig.wheels)
+
+
+@pytest.mark.slow
+def test_a_master_stall_is_an_active_fault_until_its_commands_are_back():
+    with Rig() as rig:
+        assert wait_for(lambda: rig.master.output is not None)
+        assert wait_for(lambda: rig.master.output.state is MasterState.BALANCING)
+        time.sleep(0.2)
+        stalled = time.time() - rig.wall_t0
+        rig.stall("MASTER", 0.1)  # within the 300 ms heartbeat, even on a loaded machine
+        assert wait_for(lambda: rig.codes("EMCY_WHEEL_L")[-1:] == ["NO_ERROR"])
+        emcy = rig.first("EMCY_WHEEL_L", stalled)
+        # From the start of the master's longest silence: under load the wheel's thread may
+        # run its lapse late, after a command of the resumed master is already queued.
+        commands = [t for t, n, _ in list(rig.seen) if n == "TORQUE_CMD"]
+        silence = max(zip(commands, commands[1:], strict=False), key=lambda g: g[1] - g[0])
+        detection = emcy - silence[0]
+        assert 0.05 <= detection < 0.05 + 0.05, detection
+        assert rig.codes("EMCY_WHEEL_L") == ["TORQUE_CMD_TIMEOUT", "NO_ERROR"]
+        assert rig.first("WHEEL_STATUS_L", emcy, FAULT_CMD_TIMEOUT=1) is not None
+        time.sleep(0.05)
+        assert rig.wheels[0].active_faults() == []  # cleared ...
+        assert rig.wheels[0].fault_history == {"TORQUE_CMD_TIMEOUT": 1}  # ... and kept
+        assert rig.master.faults == set()  # 150 ms is well within its 300 ms heartbeat

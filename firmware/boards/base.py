@@ -66,12 +66,24 @@ class Board:
 
     def watches(self) -> Mapping[str, float]:
         """Command watchdogs: frame name → timeout [s]. The runtime calls `on_timeout`
-        once when no good frame of that name has come for that long, and again only
-        after a fresh one has come and lapsed."""
+        once when no good frame of that name has come for that long (counting from
+        `start`, in lock-step from the first tick, for a frame never received), and again
+        only after a fresh one has come and lapsed.
+
+        The runtime only measures the silence; whether it is a fault is the board's to
+        say (docs/faults.md): a board arms its watchdog with the first valid frame once
+        the sender is operational, disarms it when the sender stops in order, and returns
+        nothing from `on_timeout` while disarmed, so that power-up and shutdown are no
+        faults. What makes a frame valid (its mode, the sender's NMT state) is the
+        board's domain, so the arming lives with it and not in the runtime."""
         return {}
 
     def heartbeats(self) -> Mapping[str, float]:
-        """Heartbeat consumer: node → timeout [s]; see `on_node_lost`/`on_node_back`."""
+        """Heartbeat consumer: node → timeout [s]; see `on_node_lost`/`on_node_back`.
+
+        As for `watches`, a node never heard lapses too, counting from `start`: a board
+        following CiA 301 takes that as "not up yet" (no fault), and a node whose last
+        heartbeat said STOPPED as stopped in order."""
         return {}
 
     def listens(self) -> frozenset[str]:

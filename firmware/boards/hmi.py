@@ -5,14 +5,33 @@ its push button on the io bus, and every HMI_STATUS cycle reports what it shows.
 no actuator: nothing it does can move the scooter, so it never needs to fail safe, only to
 show honestly what it knows, and "no data" (None) where it knows nothing.
 
-Faults are shown as ``"<NODE>:<WHAT>"`` strings, in node order then DBC order:
+It shows the **active** faults, what is wrong now (docs/faults.md), as ``"<NODE>:<WHAT>"``
+strings, in node order then DBC order:
 
 - ``MASTER:LOST``: the node's heartbeat lapsed (`on_node_lost`);
 - ``MASTER:STATUS_TIMEOUT`` / ``WHEEL_L:STATUS_TIMEOUT``: no good status frame for a while
   (the board's watchdogs), so the values it carried are no longer shown;
-- ``WHEEL_R:STOPPED``: the node's heartbeat says NMT STOPPED;
 - ``MASTER:TILT_CUTOFF``, ``WHEEL_L:CMD_TIMEOUT`` …: the ``FAULT_*`` bits of the latest
-  MASTER_STATUS / WHEEL_STATUS_* frame, named after the DBC signal without ``FAULT_``.
+  fresh MASTER_STATUS / WHEEL_STATUS_* frame, named after the DBC signal without
+  ``FAULT_``; the senders keep a bit set while the fault is active, so it goes off the
+  screen when the fault clears.
+
+A node is watched (heartbeat and status) once it has been heard, as a CANopen heartbeat
+consumer starts monitoring a node with its first heartbeat: at power-up nothing is a
+fault yet, only "no data". A node whose heartbeat says STOPPED stopped in order: its
+silence afterwards is no fault (it shows as STOPPED beside the node, not in the list).
+On the bench the plant's PLANT_TICK is the emulated hardware's clock, and the boards'
+status frames answer its samples: a status is stale only if the plant ticked after it
+came, so the end of the plant's run (no more samples, nothing to report) is no
+STATUS_TIMEOUT, just as in lock-step, where time stops with the plant. Where no tick is
+ever heard (the real scooter) every lapse counts.
+
+The **history** is the emergency frames: `HmiView.last_emcy` (the latest code per node)
+and `HmiView.emcy_counts` (how many error frames per node since power-up).
+
+The state shown follows the master: the STATE of its latest fresh MASTER_STATUS, STOPPED
+when its heartbeat says so, and no state ("no data", with MASTER_LOST) once its heartbeat
+or status is missing, never the last state it was heard in.
 """
 
 from __future__ import annotations
@@ -31,6 +50,7 @@ log = logging.getLogger(__name__)
 
 STATUS = "HMI_STATUS"
 BUTTON_FRAME = "HMI_BUTTON"
+TICK_FRAME = "PLANT_TICK"
 MASTER_STATUS = "MASTER_STATUS"
 WHEEL_STATUS = {"WHEEL_L": "WHEEL_STATUS_L", "WHEEL_R": "WHEEL_STATUS_R"}
 WATCHED_NODES = ("MASTER", "WHEEL_L", "WHEEL_R")  # every vehicle-bus node but the HMI
@@ -54,10 +74,12 @@ class HmiView:
 
     speed_kmh: float | None  # R·mean(ω_L, ω_R) over the fresh wheel status frames
     tilt_deg: float | None  # MASTER_STATUS.PITCH, + = forward
-    master_state: str | None  # MASTER_STATUS.STATE by its VAL_ name, the last one received
-    faults: list[str] = field(default_factory=list)  # see the module docstring
+    # MASTER_STATUS.STATE by its VAL_ name, or STOPPED; None when the master is missing.
+    master_state: str | None
+    faults: list[str] = field(default_factory=list)  # active faults: the module docstring
     alive: dict[str, bool] = field(default_factory=dict)  # node → heartbeat present
     last_emcy: dict[str, str] = field(default_factory=dict)  # node → last ERROR_CODE name
+    emcy_counts: dict[str, int] = field(default_factory=dict)  # node → error EMCYs so far
     button_presses: int = 0  # since power-up (not wrapped; HMI_STATUS sends it mod 16)
     frames_seen: int = 0  # every frame handed to the board, good or bad
     button_pressed: bool = False  # the button's level now
@@ -99,10 +121,18 @@ def _clamp_to_signal(codec: Codec, message: str, signal: str, value: float) -> f
 
 @dataclass
 class _StatusFeed:
-    """One watched status frame: its latest good signals, and whether it went stale."""
+    """One watched status frame: its latest good signals, and whether it went stale.
+
+    Armed by its first good frame: a status never received is "no data", not stale."""
 
     signals: Mapping[str, float] | None = None
     stale: bool = False
+    ticks_at: int = 0  # plant ticks heard when the latest good frame came
+
+    def lapse(self, ticks: int | None) -> None:
+        """Its watchdog lapsed; `ticks`: plant ticks heard so far, None without a plant."""
+        moved_on = ticks is None or ticks > self.ticks_at
+        self.stale = self.signals is not None and moved_on
 
     def fresh(self) -> Mapping[str, float] | None:
         return None if self.stale else self.signals
@@ -170,6 +200,13 @@ class HmiBoard(Board):
         self._lost = dict.fromkeys(WATCHED_NODES, False)
         self._nmt: dict[str, str] = {}
         self._last_emcy: dict[str, str] = {}
+        self._emcy_counts: dict[str, int] = {}
+        self._no_error = {
+            n: _choice_value(v, can_db.emcy_name(n), "ERROR_CODE", "NO_ERROR")
+            for n in WATCHED_NODES
+        }
+        self._stopped_name = self._nmt_names["MASTER"].get(int(NmtState.STOPPED), "STOPPED")
+        self._ticks: int | None = None  # PLANT_TICKs heard; None: no plant on this bus
         self._button = False
         self._presses = 0
         self._frames_seen = 0
@@ -212,14 +249,15 @@ class HmiBoard(Board):
         frame = rx.frame
         name, signals = frame.name, frame.signals
         if frame.bus == IO:
-            if name == BUTTON_FRAME:
+            if name == TICK_FRAME:
+                self._ticks = (self._ticks or 0) + 1
+            elif name == BUTTON_FRAME:
                 self._on_button(int(signals["BUTTON"]) == self._pressed_raw)
             return []
         if name == MASTER_STATUS:
-            self._master.signals, self._master.stale = dict(signals), False
+            self._heard(self._master, signals)
         elif name in self._wheel_by_frame:
-            feed = self._wheels[self._wheel_by_frame[name]]
-            feed.signals, feed.stale = dict(signals), False
+            self._heard(self._wheels[self._wheel_by_frame[name]], signals)
         elif name in self._heartbeat_by_frame:
             node = self._heartbeat_by_frame[name]
             # The runtime calls on_node_back only after a lapse; the first heartbeat of a
@@ -231,7 +269,12 @@ class HmiBoard(Board):
             node = self._emcy_by_frame[name]
             code = int(signals["ERROR_CODE"])
             self._last_emcy[node] = self._emcy_names[node].get(code, f"0x{code:04X}")
+            if code != self._no_error[node]:
+                self._emcy_counts[node] = self._emcy_counts.get(node, 0) + 1
         return []
+
+    def _heard(self, feed: _StatusFeed, signals: Mapping[str, float]) -> None:
+        feed.signals, feed.stale, feed.ticks_at = dict(signals), False, self._ticks or 0
 
     def _on_button(self, pressed: bool) -> None:
         if pressed and not self._button:
@@ -240,15 +283,21 @@ class HmiBoard(Board):
 
     def on_timeout(self, watched: str, now: float) -> list[Frame]:
         if watched == MASTER_STATUS:
-            self._master.stale = True
+            self._master.lapse(self._ticks)
         elif watched in self._wheel_by_frame:
-            self._wheels[self._wheel_by_frame[watched]].stale = True
+            self._wheels[self._wheel_by_frame[watched]].lapse(self._ticks)
         return []
 
     def on_node_lost(self, node: str, now: float) -> list[Frame]:
         if node in self._alive:
-            self._alive[node], self._lost[node] = False, True
+            # Lost only if it was heard and did not say it stopped (CiA 301's consumer).
+            heard = node in self._nmt
+            self._alive[node] = False
+            self._lost[node] = heard and not self._stopped(node)
         return []
+
+    def _stopped(self, node: str) -> bool:
+        return self._nmt.get(node) == self._stopped_name
 
     def on_node_back(self, node: str, now: float) -> list[Frame]:
         if node in self._alive:
@@ -278,13 +327,18 @@ class HmiBoard(Board):
         return None if status is None else math.degrees(float(status["PITCH"]))
 
     def _master_state(self) -> str | None:
-        if self._master.signals is None:
-            return None
-        state = int(self._master.signals["STATE"])
+        if self._stopped("MASTER"):
+            return self._stopped_name
+        status = self._master.fresh()
+        if status is None or self._lost["MASTER"]:
+            return None  # missing: what it was last heard in is no longer its state
+        state = int(status["STATE"])
         return self._state_names.get(state, str(state))
 
     def _master_lost(self) -> bool:
-        # The DBC: "The master's heartbeat or status is missing".
+        # The DBC: "The master's heartbeat or status is missing"; not after an orderly stop.
+        if self._stopped("MASTER"):
+            return False
         return self._lost["MASTER"] or self._master.stale
 
     def _faults(self) -> list[str]:
@@ -295,10 +349,8 @@ class HmiBoard(Board):
             if self._lost[node]:
                 faults.append(f"{node}:LOST")
             feed = feeds[node]
-            if feed.stale:
+            if feed.stale and not self._stopped(node):
                 faults.append(f"{node}:STATUS_TIMEOUT")
-            if self._nmt.get(node) == NmtState.STOPPED.name:
-                faults.append(f"{node}:STOPPED")
             signals = feed.fresh()
             if signals is not None:
                 faults.extend(
@@ -317,6 +369,7 @@ class HmiBoard(Board):
             faults=self._faults(),
             alive=dict(self._alive),
             last_emcy=dict(self._last_emcy),
+            emcy_counts=dict(self._emcy_counts),
             button_presses=self._presses,
             frames_seen=self._frames_seen,
             button_pressed=self._button,
@@ -334,8 +387,11 @@ class HmiBoard(Board):
         signals = {
             "SPEED_KMH": _clamp_to_signal(v, STATUS, "SPEED_KMH", speed or 0.0),
             "TILT_DEG": _clamp_to_signal(v, STATUS, "TILT_DEG", tilt or 0.0),
-            # Before the first MASTER_STATUS the master is, as far as anyone knows, in INIT.
-            "DISPLAY_STATE": self._display_states.get(state or "INIT", 0),
+            # Before the first MASTER_STATUS the master is, as far as anyone knows, in INIT;
+            # once it is missing the scooter cannot balance: FAULT, beside FAULT_MASTER_LOST.
+            "DISPLAY_STATE": self._display_states.get(
+                state or ("FAULT" if self._master_lost() else "INIT"), 0
+            ),
             "BUTTON": self._button_on["PRESSED" if self._button else "RELEASED"],
             "FAULT_MASTER_LOST": int(self._master_lost()),
             "BUTTON_PRESSES": self._presses % self._presses_modulus,

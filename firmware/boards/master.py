@@ -79,6 +79,9 @@ class MasterBoard(Board):
         self._done_tick: int | None = None
         self._command: Frame | None = None
         self.faults: set[str] = set()
+        # Wheels whose heartbeat lapsed before the first control period: not up yet, no
+        # fault until that period runs without them.
+        self._missing: set[str] = set()
         self.waits = 0  # control periods run without a wheel status of the previous tick
         self.skipped = 0  # lock-step: ticks never run, a sample of theirs lost
 
@@ -212,7 +215,8 @@ class MasterBoard(Board):
         out = self.controller.step(
             imu, int(pot["POT_COUNTS"]), left or self._status["L"], right or self._status["R"]
         )
-        first = self.output is None
+        missing = self._missing if self.output is None else set()
+        self.faults |= missing
         self.output = out
         if out.state is MasterState.FAULT and "TILT_CUTOFF" not in self.faults:
             self.faults.add("TILT_CUTOFF")
@@ -236,7 +240,7 @@ class MasterBoard(Board):
         out_frames.append(self._command)
         if lockstep and tick % STATUS_EVERY_TICKS == 0:
             out_frames += self._yaw_frames()
-        if first and self.faults & {f"WHEEL_{side}" for side in SIDES}:
+        if missing:
             out_frames.append(self._emergency("HEARTBEAT_LOST"))  # missing since boot
         if "TILT_CUTOFF" in self.faults and not self._tilt_reported:
             self._tilt_reported = True
@@ -304,15 +308,15 @@ class MasterBoard(Board):
 
     def on_node_lost(self, node: str, now: float) -> list[Frame]:
         """A wheel driver silent for 300 ms: the scooter cannot balance on one motor."""
-        self.faults.add(node)
         if self.output is None:
-            return []  # nothing commanded yet: announced if still missing at the first period
+            self._missing.add(node)  # nothing commanded yet: see _control
+            return []
+        self.faults.add(node)
         return [_zero_torque(MODE_FAULT_STOP), self._emergency("HEARTBEAT_LOST")]
 
     def on_node_back(self, node: str, now: float) -> list[Frame]:
         """A wheel late at boot is taken back; after the first control period, not."""
-        if self.output is None:
-            self.faults.discard(node)  # never announced: nothing to clear on the bus
+        self._missing.discard(node)  # never announced: nothing to clear on the bus
         return []
 
     def on_bus_lost(self, bus: str, now: float) -> list[Frame]:

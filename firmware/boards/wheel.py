@@ -14,22 +14,39 @@ TORQUE_CMD lost), it drives the latest command rather than hang the loop, and co
 Real time: the board drives with the latest valid command whenever an encoder sample
 comes, as real firmware does.
 
-Safety: no valid TORQUE_CMD for 50 ms → the torque ramps to zero, FAULT_CMD_TIMEOUT is set
-and an emergency frame goes out; a bad TORQUE_CMD (CRC, range, counter) is counted and
-ignored. A bus lost (`on_bus_lost`) → zero torque at once, not ramped (a dead bus brings no
-newer command, and the old one is stale), FAULT_BUS_ERROR set (it stays set) and an
-emergency BUS_ERROR on the vehicle bus if that still works. While the vehicle bus is lost
-commands are ignored and every encoder sample drives zero; once it is back an emergency
-BUS_OFF_RECOVERED says so, and the board follows the next valid command (the master, having
-missed this board's heartbeat, has gone to FAULT and commands zero).
+Safety (the fault model, docs/faults.md): the command watchdog is armed by the first valid
+TORQUE_CMD in MODE BALANCE after the master's heartbeat said OPERATIONAL, as CANopen's
+heartbeat consumer monitors a node only once it has heard it and ODrive's axis watchdog
+only matters in closed-loop control; a command in MODE OFF, a master heartbeat saying it
+is no longer OPERATIONAL, or `stop` disarms it. Armed, no valid TORQUE_CMD for 50 ms while
+the drive loop runs (an encoder sample within the last two periods: the loop that checks
+the watchdog is clocked by the encoder, as ODrive checks its watchdog in its control loop)
+→ the torque ramps to zero, the fault CMD_TIMEOUT is active (FAULT_CMD_TIMEOUT in every
+WHEEL_STATUS) and an emergency TORQUE_CMD_TIMEOUT goes out. The next valid command clears
+the active fault (an emergency NO_ERROR says so once nothing is active) and the wheel
+drives it: a master that stalled for a moment is followed again. The history is what was
+sent: the emergency frames, and their count by code in `fault_history`. A rejected
+TORQUE_CMD (CRC, range, counter) is counted, ignored, and FAULT_CMD_BAD is set in the next
+status frame only ("since the last status frame"). The master's heartbeat, once heard,
+lapsing for 300 ms (unless its last one said STOPPED) → FAULT_MASTER_LOST active and an
+emergency HEARTBEAT_LOST about the master, cleared when its heartbeat is back.
+
+A bus lost (`on_bus_lost`) → zero torque at once, not ramped (a dead bus brings no newer
+command, and the old one is stale), FAULT_BUS_ERROR set (it stays set: the DBC's "error
+passive or recovered from bus-off") and an emergency BUS_ERROR on the vehicle bus if that
+still works. While the vehicle bus is lost commands are ignored and every encoder sample
+drives zero; once it is back an emergency BUS_OFF_RECOVERED says so, and the board follows
+the next valid command (the master, having missed this board's heartbeat, has gone to
+FAULT and commands zero).
 """
 
 from __future__ import annotations
 
+from collections import Counter
 from collections.abc import Mapping
 from dataclasses import dataclass
 
-from can_db import emcy_name
+from can_db import NODE_IDS, emcy_name, heartbeat_name
 from can_db.codec import tick_low
 from firmware.boards.base import IO, VEHICLE, Board, Frame, Mode, NmtState, Received
 from firmware.wheel_driver import Fault, WheelDriver, WheelDriverConfig
@@ -37,8 +54,16 @@ from firmware.wheel_driver import Fault, WheelDriver, WheelDriverConfig
 COUNTER_MODULO = 16
 COMMAND_TIMEOUT_S = 0.05
 MASTER_HEARTBEAT_TIMEOUT_S = 0.3
+# The drive loop runs while its last encoder sample is at most this many periods old; a
+# command watchdog lapsing while it does not (the plant stopped: no motor to drive) is no
+# fault, as a watchdog checked in the control loop is not checked when the loop stops.
+DRIVE_LOOP_ALIVE_PERIODS = 2
 RAMP_NM_PER_S = 800.0  # zero from the full 80 N·m in 0.1 s
-MODE_BALANCE = 1
+MODE_OFF, MODE_BALANCE = 0, 1
+MASTER = "MASTER"
+MASTER_HEARTBEAT = heartbeat_name(MASTER)
+# Active faults, by the WHEEL_STATUS bit that shows them (without FAULT_).
+CMD_TIMEOUT, CMD_BAD, MASTER_LOST, BUS_ERROR = "CMD_TIMEOUT", "CMD_BAD", "MASTER_LOST", "BUS_ERROR"
 
 
 @dataclass(frozen=True)
@@ -64,8 +89,16 @@ class WheelBoard(Board):
         self._drive: Frame | None = None  # MOTOR_DRIVE of self._tick, once sent
         self._command = 0.0  # latest valid command [N·m]
         self._timed_out = False
+        # The command watchdog: armed by a valid BALANCE command while the master is
+        # OPERATIONAL (see the module docstring); a lapse while disarmed is no fault.
+        self._armed = False
+        self._master_nmt: int | None = None  # the master's last heartbeat; None: never heard
+        self._master_lost = False  # active: its heartbeat, once heard, lapsed
+        self._last_sample_at: float | None = None  # time of the last encoder sample
         self.buses_lost: set[str] = set()
-        self._bus_fault = False  # latched, as the driver's own fault bits are
+        self._bus_fault = False  # latched: the DBC's "error passive or recovered from bus-off"
+        # The history: emergency frames sent, by ERROR_CODE name (NO_ERROR not counted).
+        self.fault_history: Counter[str] = Counter()
         self.bad_commands = 0
         self.lost_commands = 0
         self.stale_drives = 0  # lock-step: drives sent without their own command (loss)
@@ -88,12 +121,33 @@ class WheelBoard(Board):
         self.nmt = NmtState.OPERATIONAL
         return []
 
+    @property
+    def armed(self) -> bool:
+        """The command watchdog is armed: a lapse now is a fault."""
+        return self._armed
+
+    def active_faults(self) -> list[str]:
+        """What is wrong now, by WHEEL_STATUS bit name (without FAULT_), in DBC order."""
+        fault = self.driver.fault
+        active = {
+            CMD_TIMEOUT: bool(fault & Fault.COMMAND_TIMEOUT),
+            CMD_BAD: bool(fault & Fault.BAD_COMMAND),
+            MASTER_LOST: self._master_lost,
+            BUS_ERROR: self._bus_fault,
+        }
+        return [name for name, on in active.items() if on]
+
     def on_frame(self, rx: Received, now: float) -> list[Frame]:
         name = rx.frame.name
         if name == f"ENCODER_{self.suffix}":
+            self._last_sample_at = now
             return self._on_encoder(rx.frame.signals)
         if name == "TORQUE_CMD":
             return self._on_command(rx)
+        if name == MASTER_HEARTBEAT and rx.fault is None:
+            self._master_nmt = int(rx.frame.signals["NMT_STATE"])
+            if self._master_nmt != NmtState.OPERATIONAL:
+                self._armed = False  # stopped (or not yet running): its silence is no fault
         return []
 
     def _on_encoder(self, signals: Mapping[str, float]) -> list[Frame]:
@@ -119,7 +173,7 @@ class WheelBoard(Board):
                     "WHEEL_TORQUE": status.torque_nm,
                     "FAULT_CMD_TIMEOUT": int(bool(fault & Fault.COMMAND_TIMEOUT)),
                     "FAULT_CMD_BAD": int(bool(fault & Fault.BAD_COMMAND)),
-                    "FAULT_MASTER_LOST": 0,
+                    "FAULT_MASTER_LOST": int(self._master_lost),
                     "FAULT_ENCODER": 0,
                     "FAULT_OVERSPEED": 0,
                     "FAULT_BUS_ERROR": int(self._bus_fault),
@@ -134,6 +188,7 @@ class WheelBoard(Board):
                 {"WHEEL_ANGLE": status.angle_rad, "WHEEL_POS_COUNTER": counter},
             ),
         ]
+        self.driver.fault &= ~Fault.BAD_COMMAND  # the DBC: "since the last status frame"
         self._drive = None
         out = list(self._status)
         if (self.config.mode is Mode.REALTIME and self._timed_out) or VEHICLE in self.buses_lost:
@@ -182,8 +237,10 @@ class WheelBoard(Board):
         self.lost_commands += rx.lost
         signals = rx.frame.signals
         side = f"TORQUE_{self.suffix}"
-        command = float(signals[side]) if int(signals["MODE"]) == MODE_BALANCE else 0.0
+        mode = int(signals["MODE"])
+        command = float(signals[side]) if mode == MODE_BALANCE else 0.0
         counter = int(signals["TORQUE_CMD_COUNTER"])
+        out = self._command_valid(mode) if rx.fault is None else []
         if self.config.mode is Mode.REALTIME:
             if rx.fault is not None:
                 return []  # a repeat changes nothing in real time
@@ -191,14 +248,25 @@ class WheelBoard(Board):
             # it answers, so the plant can measure the whole chain's latency.
             self._command = command
             self._timed_out = False
-            return [self._drive_frame(command, self._tick_of(counter))]
+            return [self._drive_frame(command, self._tick_of(counter)), *out]
         self._command = command
         self._timed_out = False
         self._commands[counter] = command
         if self._pending and counter == self._wanted():
             self._pending = False
-            return [self._drive_frame(command)]
-        return []
+            return [self._drive_frame(command), *out]
+        return out
+
+    def _command_valid(self, mode: int) -> list[Frame]:
+        """A good TORQUE_CMD came: arm or disarm the watchdog, clear its fault."""
+        if mode == MODE_OFF:
+            self._armed = False  # the master switched the bridge off: silence is expected
+        elif mode == MODE_BALANCE and self._master_nmt == NmtState.OPERATIONAL:
+            self._armed = True
+        if not self.driver.fault & Fault.COMMAND_TIMEOUT:
+            return []
+        self.driver.fault &= ~Fault.COMMAND_TIMEOUT
+        return self._cleared()
 
     def _drive_frame(self, command: float, tick: int | None = None) -> Frame:
         demand = self.driver.command(command)
@@ -219,10 +287,18 @@ class WheelBoard(Board):
         return self._tick + 1 if ahead == 1 else self._tick - (-ahead % COUNTER_MODULO)
 
     def on_timeout(self, watched: str, now: float) -> list[Frame]:
-        """No valid TORQUE_CMD for 50 ms: ramp to zero and say so."""
+        """No valid TORQUE_CMD for 50 ms: if armed and driving, ramp to zero and say so."""
+        if not self._armed or not self._drive_loop_runs(now):
+            return []
         self._timed_out = True
         self.driver.fault |= Fault.COMMAND_TIMEOUT
         return [self._emergency("TORQUE_CMD_TIMEOUT")]
+
+    def _drive_loop_runs(self, now: float) -> bool:
+        if self._last_sample_at is None:
+            return False
+        period = 1.0 / self.config.driver.rate_hz
+        return now - self._last_sample_at <= DRIVE_LOOP_ALIVE_PERIODS * period + 1e-9
 
     def _ramp_to_zero(self, dt: float) -> None:
         """Walk the held command toward zero by one period's worth of ramp."""
@@ -230,7 +306,24 @@ class WheelBoard(Board):
         self._command -= max(-step, min(step, self._command))
 
     def on_node_lost(self, node: str, now: float) -> list[Frame]:
-        return [self._emergency("HEARTBEAT_LOST")]
+        """The master's heartbeat lapsed: a fault only if it was heard and not STOPPED (a
+        consumer monitors a node once it has heard it, CiA 301)."""
+        if node != MASTER or self._master_nmt in (None, NmtState.STOPPED):
+            return []
+        self._master_lost = True
+        return [self._emergency("HEARTBEAT_LOST", about=MASTER)]
+
+    def on_node_back(self, node: str, now: float) -> list[Frame]:
+        if node != MASTER or not self._master_lost:
+            return []
+        self._master_lost = False
+        return self._cleared()
+
+    def _cleared(self) -> list[Frame]:
+        """An active fault went away: NO_ERROR once none is left (CiA 301's error reset)."""
+        if self.active_faults():
+            return []
+        return [self._emergency("NO_ERROR", register=0)]
 
     def on_bus_lost(self, bus: str, now: float) -> list[Frame]:
         """Zero torque on the motor now; say so on whichever bus still works."""
@@ -248,14 +341,23 @@ class WheelBoard(Board):
 
     def stop(self, now: float) -> list[Frame]:
         super().stop(now)
+        self._armed = False
         self._command = 0.0
         self._commands.clear()
         self._pending = False
         return [self._drive_frame(0.0)]
 
-    def _emergency(self, code: str) -> Frame:
+    def _emergency(self, code: str, register: int = 1, about: str | None = None) -> Frame:
+        """An emergency frame; `about`: the node the fault concerns (None: this board)."""
+        if code != "NO_ERROR":
+            self.fault_history[code] += 1
         return Frame(
             VEHICLE,
             emcy_name(self.node),
-            {"ERROR_CODE": code, "ERROR_REGISTER": 1, "FAULT_NODE": 0, "FAULT_DETAIL": 0},
+            {
+                "ERROR_CODE": code,
+                "ERROR_REGISTER": register,
+                "FAULT_NODE": 0 if about is None else NODE_IDS[about],
+                "FAULT_DETAIL": 0,
+            },
         )

@@ -8,8 +8,9 @@ last frame on screen. Anything else written to the same terminal while the block
 send logs to a file in that case.
 
 Anywhere else (a pipe, a log file, ``TERM=dumb``) it writes plain one-line records with no
-escape codes at all: at most one a second, and at once when the state, faults, node
-liveness or last emergencies change.
+escape codes at all: at most one a second, and at once (never rate-limited) when the
+state, faults, node liveness or NMT states, or last emergencies change, so that a fault
+shorter than a redraw interval is still in the log.
 """
 
 from __future__ import annotations
@@ -73,6 +74,18 @@ def _speed_text(speed_kmh: float | None) -> str:
 
 def _fmt(value: float | None, unit: str, width: int = 6) -> str:
     return f"{NO_DATA:>{width}}" if value is None else f"{value:+{width}.1f}{unit}"
+
+
+def _nmt_note(view: HmiView, node: str, sep: str) -> str:
+    """The node's NMT state where it is not the normal OPERATIONAL (e.g. STOPPED)."""
+    state = view.nmt.get(node)
+    return "" if state in (None, "OPERATIONAL") else f"{sep}{state}"
+
+
+def _history(view: HmiView, node: str, sep: str) -> str:
+    """A node's emergency history: its last code, and how many error frames so far."""
+    count = view.emcy_counts.get(node, 0)
+    return f"{node}{sep}{view.last_emcy[node]}{f'{sep}x{count}' if count else ''}"
 
 
 def _can_encode(stream: TextIO, text: str) -> bool:
@@ -159,10 +172,11 @@ class HmiDisplay:
         if view.master_lost:
             state = f"{state} (MASTER LOST)"
         nodes = "  ".join(
-            f"{node} {self._on if up else self._off}" for node, up in view.alive.items()
+            f"{node} {self._on if up else self._off}{_nmt_note(view, node, ' ')}"
+            for node, up in view.alive.items()
         )
         button = "PRESSED" if view.button_pressed else "released"
-        emcy = ", ".join(f"{n} {code}" for n, code in view.last_emcy.items()) or "none"
+        emcy = ", ".join(_history(view, n, " ") for n in view.last_emcy) or "none"
         lines = [
             f"+-- HMI {'' if now is None else f't={now:.1f} s '}".ljust(50, "-"),
             f"| {top}",
@@ -170,15 +184,17 @@ class HmiDisplay:
             f"| {bottom}        {state}",
             f"| faults: {', '.join(view.faults) or 'none'}",
             f"| {nodes}   button {view.button_presses} ({button})",
-            f"| emcy: {emcy}",
+            f"| emcy (history): {emcy}",
         ]
         assert len(lines) == TTY_LINES
         return lines
 
     def render_plain(self, view: HmiView, now: float) -> str:
         """The one-line record: ASCII only, for logs and pipes."""
-        nodes = " ".join(f"{n}:{'up' if up else 'DOWN'}" for n, up in view.alive.items())
-        emcy = ",".join(f"{n}:{code}" for n, code in view.last_emcy.items()) or "none"
+        nodes = " ".join(
+            f"{n}:{'up' if up else 'DOWN'}{_nmt_note(view, n, ':')}" for n, up in view.alive.items()
+        )
+        emcy = ",".join(_history(view, n, ":") for n in view.last_emcy) or "none"
         speed = NO_DATA if view.speed_kmh is None else f"{view.speed_kmh:+.1f}"
         tilt = NO_DATA if view.tilt_deg is None else f"{view.tilt_deg:+.1f}"
         return (
@@ -200,12 +216,15 @@ class HmiDisplay:
             tuple(view.faults),
             tuple(sorted(view.alive.items())),
             tuple(sorted(view.last_emcy.items())),
+            tuple(sorted(view.nmt.items())),
         )
 
     def _due(self, view: HmiView, now: float) -> bool:
         last = self._last_draw
         if last is None or now < last:  # first draw, or the clock restarted
             return True
+        if not self.is_tty and self._key(view) != self._last_key:
+            return True  # plain records log the changes: a short fault must not be lost
         elapsed = now - last
         if elapsed < self.min_interval_s:
             return False
