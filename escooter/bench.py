@@ -35,7 +35,7 @@ def master_config(scenario: Scenario, plant_params: PlantParams | None = None) -
     return MasterConfig(
         controller=c.kind,
         rate_hz=c.rate_hz,
-        delay_periods=c.delay_periods,
+        delay_periods=c.design_delay_periods,
         torque_limit_nm=(plant_params or PlantParams()).motor.peak_torque_nm,
     )
 

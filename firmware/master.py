@@ -30,13 +30,18 @@ from firmware.backstepping import (
 )
 from firmware.board_config import STANDARD_GRAVITY, BoardConfig
 from firmware.design_model import PendulumParams, check_positive
+from firmware.lqr import DelayedLQR
 from firmware.mixer import decouple
+from firmware.pid import CascadedPID, pid_gains_for
 from firmware.pitch_filter import PitchFilter, PitchFilterParams, accel_tilt
 from firmware.samples import ImuSample, WheelStatus
 from firmware.yaw_filter import HandlebarFilter, YawFilter
 from firmware.yaw_pd import YawPD, YawPDParams
 
-CONTROLLER_KINDS = ("paper", "robust")
+# The balance laws the master can run: the adaptive backstepping (firmware.backstepping) and
+# two baselines to compare it with, a discrete LQR (firmware.lqr) and a cascaded PID
+# (firmware.pid). The one home of the list: plant.scenario imports it.
+CONTROLLER_KINDS = ("paper", "robust", "lqr", "pid")
 
 
 class MasterState(IntEnum):
@@ -137,13 +142,22 @@ class MasterController:
         self.pitch_filter = PitchFilter(config.pitch_filter, dt)
         self.yaw_filter = YawFilter(dt)
         self.handlebar_filter = HandlebarFilter(dt)
-        self.balance = AdaptiveBackstepping(
-            config.design,
-            config.balance_gains(),
-            dt,
-            variant=config.controller,
-            robust=config.robust,
-        )
+        self.balance: AdaptiveBackstepping | DelayedLQR | CascadedPID
+        if config.controller == "lqr":
+            self.balance = DelayedLQR(
+                config.design, config.rate_hz, config.delay_periods, config.torque_limit_nm
+            )
+        elif config.controller == "pid":
+            gains = pid_gains_for(config.design, config.rate_hz, config.delay_periods)
+            self.balance = CascadedPID(config.design, gains, dt)
+        else:
+            self.balance = AdaptiveBackstepping(
+                config.design,
+                config.balance_gains(),
+                dt,
+                variant=config.controller,
+                robust=config.robust,
+            )
         self.yaw_pd = YawPD(config.design, config.yaw_pd)
         self.state = MasterState.CALIBRATING
         self._calibration_left = max(1, round(config.calibration_s * config.rate_hz))
@@ -233,9 +247,12 @@ class MasterController:
         if self.state is MasterState.FAULT:
             C_theta = C_delta = 0.0
         else:
-            C_theta = self.balance.step(theta, theta_dot, self._saturated)
+            if isinstance(self.balance, CascadedPID):  # its speed loop needs the wheels
+                C_theta = self.balance.step(theta, theta_dot, self._saturated, speed)
+            else:
+                C_theta = self.balance.step(theta, theta_dot, self._saturated)
             C_delta = self.yaw_pd.step(self._delta_ref, delta_dot_ref, delta, delta_dot)
-            if cfg.controller == "robust":
+            if cfg.controller != "paper":
                 # Balance first: give the turn only the torque the wheels have left, so a
                 # hard turn can never starve the balance loop (Figure 4 saturates blindly).
                 room = max(0.0, 2.0 * cfg.torque_limit_nm - abs(C_theta))

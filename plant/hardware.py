@@ -55,7 +55,11 @@ class Plant:
         self.params = PlantParams(
             vehicle=scenario.vehicle,
             motor=base.motor,
-            sensors=base.sensors if scenario.noise else replace(base.sensors, noise=False),
+            sensors=(
+                base.sensors.with_imu_noise_scaled(scenario.noise_scale)
+                if scenario.noise
+                else replace(base.sensors, noise=False)
+            ),
             physics_rate_hz=base.physics_rate_hz,
         )
         self.scenario = scenario

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from firmware.design_model import PendulumParams, check_positive
 
@@ -162,6 +162,16 @@ class SensorParams:
             gyro_noise_dps=self.gyro_noise_dps,
             accel_noise_g=self.accel_noise_g,
             pot_noise_counts=self.pot_noise_counts,
+        )
+
+    def with_imu_noise_scaled(self, factor: float) -> SensorParams:
+        """These sensors with the gyro's and the accelerometer's white noise × factor (the
+        scenario's noise_scale); biases and the potentiometer unchanged."""
+        _check_non_negative("sensors", imu_noise_factor=factor)
+        return replace(
+            self,
+            gyro_noise_dps=self.gyro_noise_dps * factor,
+            accel_noise_g=self.accel_noise_g * factor,
         )
 
 

@@ -10,13 +10,15 @@ file (`load`, `from_dict`); the schema is the one of `scripts/scenarios/example.
     name = "my-run"               # optional; default: the file's stem
     initial_tilt_deg = 0.0        # optional
     noise = true                  # optional: sensor noise on or off
+    noise_scale = 1.0             # optional: gyro and accelerometer noise × this
     [vehicle]                     # any VehicleParams field
     rider_mass_kg = 70.0
     body_cog_height_m = 0.85
     [controller]
-    kind = "robust"               # or "paper"
+    kind = "robust"               # or "paper", "lqr", "pid" (firmware.master.CONTROLLER_KINDS)
     rate_hz = 200
     delay_periods = 1
+    # tuned_delay_periods = 1     # optional: the delay the gains are chosen for
     [[push]]                      # none, one or more
     at_s = 2.0
     force_n = 300.0               # along +x: a positive push shoves the rider forward
@@ -45,10 +47,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from firmware.master import CONTROLLER_KINDS
 from plant.params import VehicleParams
 
 MODELS = ("rigorous", "paper")
-CONTROLLER_KINDS = ("robust", "paper")
 BUILTIN_NAMES = ("balance", "push", "ride")
 
 
@@ -173,14 +175,25 @@ class ControllerSpec:
     """Which balance law the master runs, how often, and how many control periods pass
     between its sampling and the wheels applying the torque (the CAN round trip)."""
 
-    kind: str = "robust"  # "robust" (the paper's law made safe) or "paper" (raw)
+    # "robust" (the paper's law made safe), "paper" (raw), or a baseline: "lqr", "pid"
+    kind: str = "robust"
     rate_hz: float = 200.0
     delay_periods: int = 1
+    # The delay the master's gains are chosen for when it is not the true one (a delay
+    # margin: the law tuned for one period on a slower bus); absent, delay_periods.
+    tuned_delay_periods: int | None = None
 
     def __post_init__(self) -> None:
         _one_of("controller.kind", self.kind, CONTROLLER_KINDS)
         object.__setattr__(self, "rate_hz", _positive("controller.rate_hz", self.rate_hz))
         _non_negative_int("controller.delay_periods", self.delay_periods)
+        if self.tuned_delay_periods is not None:
+            _non_negative_int("controller.tuned_delay_periods", self.tuned_delay_periods)
+
+    @property
+    def design_delay_periods(self) -> int:
+        """The delay the master is built for."""
+        return self.delay_periods if self.tuned_delay_periods is None else self.tuned_delay_periods
 
 
 @dataclass(frozen=True)
@@ -198,6 +211,9 @@ class Scenario:
     steer: Profile
     initial_tilt_deg: float = 0.0
     noise: bool = True
+    # The IMU's white noise (gyro and accelerometer, plant.params.SensorParams) times this;
+    # the firmware is not told (its filters and dead-zone keep the datasheet's figures).
+    noise_scale: float = 1.0
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name.strip():
@@ -230,6 +246,7 @@ class Scenario:
         object.__setattr__(self, "initial_tilt_deg", tilt)
         if not isinstance(self.noise, bool):
             raise ScenarioError(f"noise must be true or false, got {self.noise!r}")
+        object.__setattr__(self, "noise_scale", _non_negative("noise_scale", self.noise_scale))
 
     def push_at(self, t: float) -> tuple[float, float]:
         """(force_n, height_m) acting at time t; (0.0, 0.0) when no push acts."""
@@ -338,6 +355,7 @@ _TOP_KEYS = (
     "model",
     "initial_tilt_deg",
     "noise",
+    "noise_scale",
     "vehicle",
     "controller",
     "push",
@@ -449,6 +467,7 @@ def from_dict(d: dict[str, Any], name: str) -> Scenario:
         steer=_profile(d, "steer", "yaw_rate_dps", math.pi / 180.0),
         initial_tilt_deg=d.get("initial_tilt_deg", 0.0),
         noise=d.get("noise", True),
+        noise_scale=d.get("noise_scale", 1.0),
     )
 
 

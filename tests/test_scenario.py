@@ -106,7 +106,7 @@ def test_push_rejects_bad_values(kwargs: dict) -> None:
 @pytest.mark.parametrize(
     ("kwargs", "field"),
     [
-        ({"kind": "pid"}, "kind"),
+        ({"kind": "mpc"}, "kind"),
         ({"rate_hz": 0.0}, "rate_hz"),
         ({"delay_periods": -1}, "delay_periods"),
         ({"delay_periods": 1.5}, "delay_periods"),
@@ -269,7 +269,7 @@ def test_extra_vehicle_fields_and_top_level_keys() -> None:
         ({"duration_s": "5"}, r"duration_s must be a number"),
         ({"seed": 1.5}, r"seed must be an integer"),
         ({"model": "exact"}, r"model must be one of 'rigorous', 'paper', got 'exact'"),
-        ({"controller": {"kind": "pid"}}, r"\[controller\]: controller.kind must be one of"),
+        ({"controller": {"kind": "mpc"}}, r"\[controller\]: controller.kind must be one of"),
         ({"controller": {"rate_hz": 0}}, r"\[controller\]: controller.rate_hz must be > 0"),
         ({"controller": {"delay_periods": -1}}, r"controller.delay_periods must be >= 0"),
         ({"push": {"at_s": 1.0}}, r"written \[\[push\]\] \(double brackets\)"),
