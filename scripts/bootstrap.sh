@@ -13,4 +13,4 @@ if [ ! -x .venv/bin/python ]; then
     "$py" -m venv .venv
 fi
 echo "bootstrap: installing escooter and its dependencies into .venv" >&2
-.venv/bin/python -m pip install --quiet --disable-pip-version-check -e '.[dev]'
+.venv/bin/python -m pip install --quiet --disable-pip-version-check -e '.[dev,cluster]'

@@ -15,12 +15,12 @@ from __future__ import annotations
 
 import argparse
 
-from escooter.cli import bridge, node, run, sim
+from escooter.cli import bridge, node, run, sim, sweep
 from escooter.cli.common import PROG, CliError, error, install_logging
 from escooter.exit_codes import EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE
 from plant.scenario import ScenarioError
 
-SUBCOMMANDS = (sim, node, run, bridge)
+SUBCOMMANDS = (sim, node, run, bridge, sweep)
 
 
 def build_parser() -> argparse.ArgumentParser:
