@@ -25,11 +25,21 @@ Two variants:
 
 * ``"paper"``: (52) and (61) exactly, integrated by forward Euler at the control period.
 * ``"robust"``: the same law with the standard remedies for what a sampled, delayed,
-  saturated loop does to (61) (ĝ drifts without bound; README, "Where the paper's law holds"):
-  projection of ĝ onto [g_min, g_max] < 0; adaptation and the integrator z1 frozen while the
-  wheels were saturated (their torque was not the one asked for, so e2 says nothing about
-  ĝ); σ-modification, dĝ/dt −= σ (ĝ − ĝ0), dτ̂/dt −= σ τ̂; and a dead-zone |e2| ≤ e2_dead
-  in which (61) is off, because there e2 is sensor noise.
+  saturated loop does to (61) (ĝ drifts without bound; docs/adaptation.md):
+  projection of ĝ onto [g_min, g_max] < 0 and of τ̂ onto [−τ_max, τ_max]; adaptation and
+  the integrator z1 frozen while the wheels were saturated (their torque was not the one
+  asked for, so e2 says nothing about ĝ); a dead-zone |e2| ≤ e2_dead in which (61) is
+  off, because there e2 is sensor noise: e2_dead is set from the noise the pitch filter
+  leaves on θ̂, θ̇̂ and the k1 in use (`e2_noise_dead_zone`); and a slow leak of ĝ towards
+  ĝ0 that acts only outside the dead-zone, so what (61) has learnt is kept while the loop
+  is quiet (`RobustOptions` says why a leak is still needed while it works).
+
+What the adaptation does in practice (docs/adaptation.md has the figures): with the paper's
+k4 = 0.001 τ̂ is inert (±1e-3 over a ride, against τ ≈ −25.5 θ); ĝ moves whenever e2
+persists, which in a ride is mostly the rider's lean (an offset (61) has no term for), and
+nearly always towards a more negative ĝ. And τ depends on the state, so the V̇3 of
+(58)–(60), derived with τ̇ = 0, gains the terms τ̃ τ̇ / k4 and g̃ ġ / k3: it no longer proves
+that V3 falls along a real trajectory (docs/adaptation.md, "The theory gap").
 """
 
 from __future__ import annotations
@@ -228,12 +238,22 @@ def g_bounds_for_riders(
     return min(values) * (1.0 + margin), max(values) / (1.0 + margin)
 
 
+DEAD_ZONE_SIGMAS = 3.0  # e2 noise is slow (θ̂'s error is correlated over ~150 periods), so 3σ
+
+
 def e2_noise_dead_zone(
-    gains: BacksteppingGains, angle_noise_rad: float, rate_noise_rad_s: float, n_sigma: float = 2.0
+    gains: BacksteppingGains,
+    angle_noise_rad: float,
+    rate_noise_rad_s: float,
+    n_sigma: float = DEAD_ZONE_SIGMAS,
 ) -> float:
     """A dead-zone for e2 at n_sigma of its noise: e2 = k1 e1 + c1 z1 − θ̇ sees the filtered
     angle's noise times k1 plus the rate's, σ_e2 ≈ √((k1 σ_θ)² + σ_θ̇²) (the two are treated as
-    independent)."""
+    independent). The noise figures are the pitch filter's (`PitchFilter.estimate_noise`).
+
+    Why 3σ: (61)'s ĝ̇ = k5 (ε + τ̂) e2 with ε ≈ (k1 + k2) e2 + … has a part k5 (k1 + k2) e2²
+    of one sign, so noise that escapes the dead-zone is not averaged away but drives ĝ
+    more negative; at 3σ (0.3 % of Gaussian samples) that pumping is negligible."""
     check_positive(
         "e2_noise_dead_zone",
         angle_noise_rad=angle_noise_rad,
@@ -243,6 +263,15 @@ def e2_noise_dead_zone(
     return n_sigma * math.hypot(gains.k1 * angle_noise_rad, rate_noise_rad_s)
 
 
+def tau_bound_for_riders(
+    design: PendulumParams | None = None, max_tilt_rad: float = math.radians(15.0)
+) -> float:
+    """τ_max for the projection of τ̂: |τ| of the design model at max_tilt_rad, doubled
+    (τ ≈ −25.5 θ at the nominal body: about 11.7 rad/s² for the defaults)."""
+    design = design if design is not None else PendulumParams()
+    return 2.0 * abs(tau_of(design, max_tilt_rad, 0.0))
+
+
 @dataclass(frozen=True)
 class RobustOptions:
     """The remedies of the ``"robust"`` variant.
@@ -250,24 +279,38 @@ class RobustOptions:
     g_bounds               [g_min, g_max], both < 0: ĝ is projected (clipped) onto it.
                            Default `g_bounds_for_riders()`: riders 40–120 kg + 20 kg
                            platform, L 0.65–1.05 m, |θ| ≤ 10°, 30 % margin.
+    tau_bound              τ_max > 0: τ̂ is projected onto [−τ_max, τ_max]
+                           (`tau_bound_for_riders`).
     freeze_when_saturated  hold ĝ, τ̂ (and z1) in a period after one whose wheel torque
                            was clipped.
-    sigma                  σ-modification rate [1/s]: dĝ/dt −= σ(ĝ − ĝ0), dτ̂/dt −= σ τ̂.
-                           0.5 /s is a 2 s leak: slow beside a 0.2–0.7 s push recovery, so
-                           what (61) learns in a push is kept through it, but fast enough
-                           that what a limit cycle or noise pumps in bleeds off in seconds.
-    e2_dead_zone           |e2| [rad/s] at or below which (61) is off. 0.04 rad/s covers the
-                           noise e2 gets from the sensors after the pitch filter: with the
-                           plant's default IMU noise σ_θ̂ ≈ 0.016°, σ_θ̇̂ ≈ 0.05 °/s, so
-                           σ_e2 ≈ 0.012 rad/s at k1 = 40 (0.04 ≈ 3.5σ) and 0.034 rad/s at
-                           the paper's k1 = 118 (≈ 1.2σ; scale it, `e2_noise_dead_zone`).
-                           With TKJ's R the angle is noisier (0.025°: σ_e2 0.018, 0.053).
+    e2_dead_zone           |e2| [rad/s] at or below which (61) is off, or None: at
+                           DEAD_ZONE_SIGMAS of the noise e2 gets from the pitch filter with the
+                           gains in use (`e2_noise_dead_zone`; the controller is then given
+                           the filter's `estimate_noise`). With the plant's default IMU that is
+                           ≈ 0.034 rad/s at k1 = 40 and ≈ 0.099 rad/s at the paper's k1 = 118
+                           (σ_θ̂ ≈ 0.016°, σ_θ̇̂ ≈ 0.05 °/s).
+
+    sigma                  leak rate [1/s] towards ĝ0, acting only outside the dead-zone:
+                           dĝ/dt = k5 (ε + τ̂) e2 − σ (ĝ − ĝ0) while |e2| > e2_dead,
+                           dĝ/dt = 0 inside it.
+
+    Why a leak only outside the dead-zone. The σ-modification this replaces leaked all the
+    time, so whenever the loop was quiet ĝ went back to ĝ0 within 1/σ (0.5 /s: 2 s) and the
+    law was fixed-gain backstepping. Here a quiet loop keeps ĝ exactly. A leak is still
+    needed while the loop works: (61) cannot tell the rider's lean (an offset e2 it has no
+    term for) from a gain deficit, and every manoeuvre pushes ĝ more negative by an amount
+    that hardly depends on the true g (docs/adaptation.md). With projection alone ĝ walks to
+    g_min over a few rides, where a light rider's loop gain is 3× its design and the loop
+    chatters (measured). The leak bounds that walk: its fixed point, where drift and leak
+    balance, is a few units from ĝ0 instead of g_min. 0.03 /s is the largest leak that
+    still lets a 120 kg rider's ĝ close half its gap to g in one `ride`.
     """
 
     g_bounds: tuple[float, float] = field(default_factory=g_bounds_for_riders)
+    tau_bound: float = field(default_factory=tau_bound_for_riders)
     freeze_when_saturated: bool = True
-    sigma: float = 0.5
-    e2_dead_zone: float = 0.04
+    e2_dead_zone: float | None = None
+    sigma: float = 0.03
 
     def __post_init__(self) -> None:
         lo, hi = self.g_bounds
@@ -281,8 +324,11 @@ class RobustOptions:
                 "RobustOptions.g_bounds must be (g_min, g_max) with g_min < g_max, "
                 f"got {self.g_bounds!r}"
             )
+        check_positive("RobustOptions", tau_bound=self.tau_bound)
         for name in ("sigma", "e2_dead_zone"):
             value = getattr(self, name)
+            if value is None and name == "e2_dead_zone":
+                continue
             if not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0.0:
                 raise ValueError(
                     f"RobustOptions.{name} must be a finite number >= 0, got {value!r}"
@@ -308,7 +354,10 @@ class AdaptiveBackstepping:
         dt: float,
         variant: str = "robust",
         robust: RobustOptions | None = None,
+        estimate_noise: tuple[float, float] | None = None,
     ) -> None:
+        """estimate_noise: (σ_θ̂ [rad], σ_θ̇̂ [rad/s]) of the pitch estimates, which set the
+        robust variant's dead-zone when RobustOptions.e2_dead_zone is None."""
         if variant not in VARIANTS:
             raise ValueError(f"variant must be one of {', '.join(VARIANTS)}, got {variant!r}")
         check_positive("AdaptiveBackstepping", dt=dt)
@@ -324,7 +373,18 @@ class AdaptiveBackstepping:
             self.robust = None
         self.g0 = g_of(design, 0.0)
         self.tau0 = tau_of(design, 0.0, 0.0)
+        self.e2_dead_zone = 0.0
         if self.robust is not None:
+            if self.robust.e2_dead_zone is not None:
+                self.e2_dead_zone = self.robust.e2_dead_zone
+            elif estimate_noise is not None:
+                self.e2_dead_zone = e2_noise_dead_zone(gains, *estimate_noise)
+            else:
+                raise ValueError(
+                    "the robust variant's dead-zone sits at the noise of the pitch estimates: "
+                    "give estimate_noise=(σ_θ̂, σ_θ̇̂) (PitchFilter.estimate_noise) or "
+                    "RobustOptions(e2_dead_zone=...)"
+                )
             lo, hi = self.robust.g_bounds
             if not lo <= self.g0 <= hi:
                 raise ValueError(
@@ -382,14 +442,12 @@ class AdaptiveBackstepping:
         if opts is None:
             self._tauhat += tau_dot * dt
             self._ghat += g_dot * dt
-        elif not frozen:
-            if abs(e2) <= opts.e2_dead_zone:
-                tau_dot = g_dot = 0.0
-            tau_dot -= opts.sigma * (self._tauhat - self.tau0)
-            g_dot -= opts.sigma * (self._ghat - self.g0)
-            self._tauhat += tau_dot * dt
-            lo, hi = opts.g_bounds
+        elif not frozen and abs(e2) > self.e2_dead_zone:
             # For a scalar, projection onto [lo, hi] is clipping the Euler step.
+            g_dot -= opts.sigma * (self._ghat - self.g0)
+            tau_max = opts.tau_bound
+            self._tauhat = min(tau_max, max(-tau_max, self._tauhat + tau_dot * dt))
+            lo, hi = opts.g_bounds
             self._ghat = min(hi, max(lo, self._ghat + g_dot * dt))
 
         self._e1, self._e2, self._eps = e1, e2, eps

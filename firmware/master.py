@@ -23,6 +23,7 @@ from enum import IntEnum
 
 from firmware.backstepping import (
     PAPER_GAINS,
+    VARIANTS,
     AdaptiveBackstepping,
     BacksteppingGains,
     RobustOptions,
@@ -33,7 +34,7 @@ from firmware.design_model import PendulumParams, check_positive
 from firmware.lqr import DelayedLQR
 from firmware.mixer import decouple
 from firmware.pid import CascadedPID, pid_gains_for
-from firmware.pitch_filter import PitchFilter, PitchFilterParams, accel_tilt
+from firmware.pitch_filter import ImuNoise, PitchFilter, PitchFilterParams, accel_tilt
 from firmware.samples import ImuSample, WheelStatus
 from firmware.yaw_filter import HandlebarFilter, YawFilter
 from firmware.yaw_pd import YawPD, YawPDParams
@@ -41,7 +42,7 @@ from firmware.yaw_pd import YawPD, YawPDParams
 # The balance laws the master can run: the adaptive backstepping (firmware.backstepping) and
 # two baselines to compare it with, a discrete LQR (firmware.lqr) and a cascaded PID
 # (firmware.pid). The one home of the list: plant.scenario imports it.
-CONTROLLER_KINDS = ("paper", "robust", "lqr", "pid")
+CONTROLLER_KINDS = (*VARIANTS, "lqr", "pid")
 
 
 class MasterState(IntEnum):
@@ -82,6 +83,14 @@ class MasterConfig:
     # for slow accelerations. While the vehicle accelerates hard (a push, a catch) the
     # accelerometer's R grows as 1 + (a / accel_trust_mps2)² and the gyro carries the tilt.
     accel_trust_mps2: float = 0.3
+    # Beyond this surprise the accelerometer's angle is not a noisy tilt but something else
+    # (under a chattering torque it reads tens of degrees, with an error that follows the
+    # chatter and so is not zero-mean noise): it is not used at all, and only again once
+    # the surprise has stayed below it for accel_quiet_s. Meanwhile the gyro alone carries
+    # θ̂ with the bias learnt before.
+    accel_reject_mps2: float = 1.0
+    accel_quiet_s: float = 0.1
+    imu_noise: ImuNoise = field(default_factory=ImuNoise)  # sets the robust dead-zone
     max_yaw_error_rad: float = 0.35  # δ_ref is held within this of δ̂ (no wind-up)
 
     def __post_init__(self) -> None:
@@ -97,6 +106,8 @@ class MasterConfig:
             odometry_accel_window_s=self.odometry_accel_window_s,
             odometry_accel_tau_s=self.odometry_accel_tau_s,
             accel_trust_mps2=self.accel_trust_mps2,
+            accel_reject_mps2=self.accel_reject_mps2,
+            accel_quiet_s=self.accel_quiet_s,
             max_yaw_error_rad=self.max_yaw_error_rad,
             calibration_s=self.calibration_s,
         )
@@ -157,6 +168,7 @@ class MasterController:
                 dt,
                 variant=config.controller,
                 robust=config.robust,
+                estimate_noise=self.pitch_filter.estimate_noise(config.imu_noise),
             )
         self.yaw_pd = YawPD(config.design, config.yaw_pd)
         self.state = MasterState.CALIBRATING
@@ -169,6 +181,8 @@ class MasterController:
         self._accel = 0.0
         self._delta_ref = 0.0
         self._saturated = False
+        self._accel_quiet_ticks = max(1, round(config.accel_quiet_s * config.rate_hz))
+        self._accel_quiet_left = 0
 
     def _gyro_rad_s(self, counts: int) -> float:
         return math.radians(counts / self.config.board.imu.gyro_lsb_per_dps)
@@ -225,9 +239,12 @@ class MasterController:
         # is not 1 g; either way the accelerometer's angle is not the tilt.
         surprise = max(abs(self._accel), abs(math.hypot(f_x, f_z) - STANDARD_GRAVITY))
         r_scale = 1.0 + (surprise / cfg.accel_trust_mps2) ** 2
-        theta, theta_dot = self.pitch_filter.update(
-            gyro_pitch, accel_tilt(f_x, f_z, self._accel), r_scale
-        )
+        if surprise > cfg.accel_reject_mps2:
+            self._accel_quiet_left = self._accel_quiet_ticks
+        elif self._accel_quiet_left > 0:
+            self._accel_quiet_left -= 1
+        tilt_acc = accel_tilt(f_x, f_z, self._accel) if self._accel_quiet_left == 0 else None
+        theta, theta_dot = self.pitch_filter.update(gyro_pitch, tilt_acc, r_scale)
 
         # Eq. (6) with x = R·(φ_rel + θ): the θ terms cancel in the difference.
         delta, delta_dot = self.yaw_filter.update(R * left.angle_rad, R * right.angle_rad, D)

@@ -109,6 +109,20 @@ class PitchFilterParams:
         return self.r_measure * DEG2_TO_RAD2
 
 
+@dataclass(frozen=True)
+class ImuNoise:
+    """The IMU's white noise per sample, as its datasheet gives it (MPU-6050 class at the
+    master's filter bandwidth): what the firmware may know of its sensors' noise."""
+
+    gyro_noise_dps: float = 0.05
+    accel_noise_g: float = 0.004
+
+    def __post_init__(self) -> None:
+        check_positive(
+            "ImuNoise", gyro_noise_dps=self.gyro_noise_dps, accel_noise_g=self.accel_noise_g
+        )
+
+
 class PitchFilter:
     """Kalman filter on x = [θ, b] (see the module docstring for x, P, F, B, H, Q, R)."""
 
@@ -145,16 +159,26 @@ class PitchFilter:
         self._rate = 0.0
 
     def update(
-        self, gyro_rate_rad_s: float, accel_angle_rad: float, r_scale: float = 1.0
+        self, gyro_rate_rad_s: float, accel_angle_rad: float | None, r_scale: float = 1.0
     ) -> tuple[float, float]:
         """One period: predict with the gyro, correct with the accelerometer angle.
 
         `r_scale` multiplies R for this one sample: the caller's way of saying the
         accelerometer is less trustworthy now (the vehicle is accelerating hard).
+        `accel_angle_rad` None: no correction this period (the gyro alone carries θ̂ and b̂
+        is held), for a sample whose error is not noise at all.
         Returns (θ̂, θ̇̂ = ω_y − b̂) in rad and rad/s.
         """
         if not (math.isfinite(r_scale) and r_scale >= 1.0):
             raise ValueError(f"PitchFilter.update: r_scale must be >= 1, got {r_scale!r}")
+        if accel_angle_rad is None:
+            if not math.isfinite(gyro_rate_rad_s):
+                raise ValueError(
+                    f"PitchFilter.update needs a finite gyro rate, got {gyro_rate_rad_s!r}"
+                )
+            self._kf.predict(u=np.array([[gyro_rate_rad_s]]))
+            self._rate = gyro_rate_rad_s - self.bias
+            return self.angle, self._rate
         if not (math.isfinite(gyro_rate_rad_s) and math.isfinite(accel_angle_rad)):
             # A NaN would poison P for ever; the caller decides what a bad sample means.
             raise ValueError(
@@ -185,6 +209,33 @@ class PitchFilter:
     def P(self) -> np.ndarray:
         """The state covariance (a copy) [rad², rad²/s, (rad/s)²]."""
         return self._kf.P.copy()
+
+    def estimate_noise(self, imu: ImuNoise | None = None) -> tuple[float, float]:
+        """(σ_θ̂ [rad], σ_θ̇̂ [rad/s]): the noise the filter leaves on its outputs when the
+        gyro and the accelerometer angle carry the IMU's white noise, at rest.
+
+        The filter's steady-state gain K is fixed by its own Q, R; the true error covariance
+        for that K solves P = (I − K H)(F P Fᵀ + Q_true)(I − K H)ᵀ + K R_true Kᵀ, with
+        Q_true = B σ_ω² Bᵀ (the gyro's noise integrated) and R_true = (σ_a / g)² (the
+        accelerometer's noise on a tilt near zero). θ̇̂ = ω − b̂ carries the gyro's noise
+        itself (b̂ moves by K_b ≈ 1e-4 of an innovation per period).
+        """
+        imu = imu if imu is not None else ImuNoise()
+        kf = self._kf
+        sigma_w = math.radians(imu.gyro_noise_dps)
+        r_true = (imu.accel_noise_g) ** 2  # [rad²]: σ_a/g with σ_a in g
+        prior = kf.F @ self._P_steady @ kf.F.T + kf.Q
+        K = prior @ kf.H.T / (kf.H @ prior @ kf.H.T + kf.R)[0, 0]
+        IKH = np.eye(2) - K @ kf.H
+        Q_true = kf.B @ kf.B.T * sigma_w**2
+        P = np.zeros((2, 2))
+        for _ in range(20000):
+            P_new = IKH @ (kf.F @ P @ kf.F.T + Q_true) @ IKH.T + K @ K.T * r_true
+            if np.max(np.abs(P_new - P)) <= 1e-15 * max(np.max(np.abs(P_new)), 1e-30):
+                P = P_new
+                break
+            P = P_new
+        return math.sqrt(P[0, 0]), sigma_w
 
 
 def steady_state_covariance(

@@ -17,12 +17,15 @@ import numpy as np
 import pytest
 
 from firmware.backstepping import (
+    DEAD_ZONE_SIGMAS,
     PAPER_GAINS,
     PHASE_BUDGET_RAD,
+    VARIANTS,
     AdaptiveBackstepping,
     BacksteppingGains,
     RobustOptions,
     adaptation_rates,
+    e2_noise_dead_zone,
     epsilon,
     g_bounds_for_riders,
     gains_for_rate,
@@ -30,10 +33,14 @@ from firmware.backstepping import (
     phase_margin,
 )
 from firmware.design_model import PendulumParams, g_of, pitch_coefficients, tau_of, yaw_gain_C3
+from firmware.master import CONTROLLER_KINDS, MasterConfig, MasterController
 from firmware.mixer import decouple
+from firmware.pitch_filter import PitchFilter
 from firmware.yaw_pd import YawPD, YawPDParams
 
 DESIGN = PendulumParams()  # the nominal 70 kg rider, L = 0.85 m
+# (σ_θ̂, σ_θ̇̂) of the default pitch filter with the default IMU: what sets the dead-zone.
+ESTIMATE_NOISE = PitchFilter().estimate_noise()
 THETA0 = math.radians(5.0)
 H = 1e-4  # RK4 step of the continuous-time runs [s]
 
@@ -214,6 +221,45 @@ def test_adaptive_V3_identity_rejects_a_wrong_sign_of_k5():
     assert identity_miss(central_derivative(V3, H), V3_dot[1:-1]) > DISCRIMINATION * IDENTITY_RTOL
 
 
+def test_robust_V3_falls_outside_the_dead_zone_where_the_proof_holds():
+    """The robust remedies keep (60) where its assumptions hold (g, τ constant): projection
+    only removes the part of a step that would leave [g_min, g_max] ∋ g, so V3 still falls
+    while |e2| is outside the dead-zone (inside it (61) is off and V3 may rise). The class
+    runs at H with a zero-order hold on the frozen plant."""
+    g_true = g_of(HEAVY, 0.0)
+    tau_true = tau_of(HEAVY, THETA0, 0.0)
+    # A lower bound just past g, so that the projection is what holds ĝ in this run.
+    opts = RobustOptions(g_bounds=(1.02 * g_true, -2.6), e2_dead_zone=0.04, sigma=0.0)
+    gains = PAPER_GAINS
+    ctrl = AdaptiveBackstepping(DESIGN, gains, H, "robust", opts)
+    k3 = gains.k5 * g_true
+    x = np.array([THETA0, 0.0])
+    V3, outside, ghats = [], [], []
+    for _ in range(round(0.6 / H)):
+        C = ctrl.step(x[0], x[1], saturated_last=False)
+        e1, e2 = errors(gains, x[0], x[1], ctrl.z1)
+        V3.append(
+            0.5 * gains.c1 * ctrl.z1**2
+            + 0.5 * e1**2
+            + 0.5 * e2**2
+            + (g_true - ctrl.ghat) ** 2 / (2 * k3)
+            + (tau_true - ctrl.tauhat) ** 2 / (2 * gains.k4)
+        )
+        outside.append(abs(ctrl.e2) > opts.e2_dead_zone)
+        ghats.append(ctrl.ghat)
+        x = rk4(lambda s, C=C: np.array([s[1], (C - g_true * tau_true) / g_true]), x, H, 1)[-1]
+    V3, outside = np.array(V3), np.array(outside)
+    steps = np.diff(V3)
+    # The constant τ is not learnt (k4 = 0.001), so e2 keeps the offset −k1 θ_ss ≈ −0.07
+    # outside the dead-zone and (61) drives ĝ on until the projection holds it.
+    assert outside.mean() > 0.9
+    assert min(ghats) == pytest.approx(opts.g_bounds[0])
+    # Outside: non-increasing up to the Euler step's O(H²) (relative 1e-9 of V3(0)),
+    # projection included.
+    assert np.all(steps[outside[1:]] <= 1e-9 * V3[0])
+    assert V3[-1] < V3[0]
+
+
 @pytest.mark.parametrize("true", [HEAVY, LIGHT, DESIGN], ids=["heavy", "light", "nominal"])
 def test_adaptive_on_the_design_model_stabilises_and_V3_obeys_its_exact_identity(true):
     """On the full model g and τ move with the state, which the proof of (60) ignores:
@@ -228,13 +274,15 @@ def test_adaptive_on_the_design_model_stabilises_and_V3_obeys_its_exact_identity
     ghat, tauhat = run.traj[:, 3], run.traj[:, 4]
     g_dot, tau_dot = central_derivative(g_t, H), central_derivative(tau_t, H)
     k3 = gains.k5 * g_t[1:-1]
-    predicted = (
-        -gains.k1 * run.e1[1:-1] ** 2
-        - gains.k2 * run.e2[1:-1] ** 2
-        + (g_t[1:-1] - ghat[1:-1]) * g_dot / k3
-        + (tau_t[1:-1] - tauhat[1:-1]) * tau_dot / gains.k4
-    )
+    dissipation = -gains.k1 * run.e1[1:-1] ** 2 - gains.k2 * run.e2[1:-1] ** 2  # (60)
+    tau_term = (tau_t[1:-1] - tauhat[1:-1]) * tau_dot / gains.k4
+    predicted = dissipation + (g_t[1:-1] - ghat[1:-1]) * g_dot / k3 + tau_term
     assert identity_miss(central_derivative(V3, H), predicted) < IDENTITY_RTOL
+    # The theory gap: τ ≈ −25.5 θ moves with the state, and with the paper's k4 = 0.001 the
+    # term τ̃ τ̇ / k4 that (58)–(60) drop outweighs the dissipation (60) keeps, tens of times
+    # over: V̇3 ≤ 0 does not follow from (60) on this model. (V3 ≈ τ̃²/(2 k4) ≈ 3e5 θ² is then
+    # just a scaled θ², and its fall is the high-gain loop's, not the adaptive argument's.)
+    assert np.max(np.abs(tau_term)) > 10.0 * np.max(np.abs(dissipation))  # measured 50–100×
     # Measured: V3 still all but monotone here — it falls by > 99.7 % in 1 s and its rises
     # (where g̃ ġ/k3 + τ̃ τ̇/k4 wins) add up to < 1e-5 of that fall.
     steps = np.diff(V3)
@@ -249,7 +297,7 @@ def test_the_class_integrates_the_continuous_law(variant):
     """AdaptiveBackstepping at 10 kHz with a zero-order hold follows the continuous-time run."""
     duration = 0.5
     ref, _, _ = run_adaptive_continuous(HEAVY, PAPER_GAINS, "design", duration)
-    ctrl = AdaptiveBackstepping(DESIGN, PAPER_GAINS, H, variant=variant)
+    ctrl = AdaptiveBackstepping(DESIGN, PAPER_GAINS, H, variant, estimate_noise=ESTIMATE_NOISE)
     x = np.array([THETA0, 0.0])
     thetas = [x[0]]
     for _ in range(round(duration / H)):
@@ -258,7 +306,7 @@ def test_the_class_integrates_the_continuous_law(variant):
         thetas.append(x[0])
     thetas = np.array(thetas)
     # Measured: 0.06 % of θ0 for the paper law (Euler vs RK4 on ĝ, τ̂); 0.7 % for the robust
-    # one, whose σ-leak and dead-zone make it a slightly different law.
+    # one, whose leak, dead-zone and projection make it a slightly different law.
     tolerance = 0.005 if variant == "paper" else 0.02
     assert np.max(np.abs(thetas - ref.traj[:, 0])) < tolerance * THETA0
     if variant == "paper":
@@ -295,14 +343,16 @@ def test_step_matches_a_transcription_of_the_equations(variant):
     """Random inputs, including saturated periods, against the equations written out anew.
     k4 = 20 (not 0.001) so that τ̂ grows large enough for its every use to show."""
     gains = BacksteppingGains(k1=40.0, k2=15.0, c1=2.0, k4=20.0, k5=-0.95)
-    opts = RobustOptions(sigma=0.5, e2_dead_zone=0.04)
+    opts = RobustOptions(sigma=0.5, e2_dead_zone=0.04, tau_bound=0.3)
     dt = 0.005
     ctrl = AdaptiveBackstepping(DESIGN, gains, dt, variant, opts if variant == "robust" else None)
     lo, hi = opts.g_bounds
+    tau_max = opts.tau_bound
     g0 = g_of(DESIGN, 0.0)
     rng = np.random.default_rng(2)
     k1, k2, c1, k4, k5 = gains.k1, gains.k2, gains.c1, gains.k4, gains.k5
     ghat, tauhat, z1 = g0, 0.0, 0.0
+    tauhat_peak = 0.0
     for i in range(400):
         th, thd = rng.normal(0.0, 0.02), rng.normal(0.0, 0.3)
         ref, ref_d, ref_dd = rng.normal(0.0, 0.01), rng.normal(0.0, 0.05), rng.normal(0.0, 0.5)
@@ -317,13 +367,16 @@ def test_step_matches_a_transcription_of_the_equations(variant):
         assert pytest.approx(C_expected, rel=1e-12) == C
         if variant == "paper":
             tauhat, ghat = tauhat + k4 * e2 * dt, ghat + k5 * (eps + tauhat) * e2 * dt  # (61)
-        elif not frozen:
-            on = abs(e2) > opts.e2_dead_zone
-            g_dot = on * k5 * (eps + tauhat) * e2 - opts.sigma * (ghat - g0)
-            tau_dot = on * k4 * e2 - opts.sigma * tauhat
-            tauhat, ghat = tauhat + tau_dot * dt, min(hi, max(lo, ghat + g_dot * dt))
+        elif not frozen and abs(e2) > opts.e2_dead_zone:
+            g_dot = k5 * (eps + tauhat) * e2 - opts.sigma * (ghat - g0)
+            tau_dot = k4 * e2
+            tauhat = min(tau_max, max(-tau_max, tauhat + tau_dot * dt))
+            ghat = min(hi, max(lo, ghat + g_dot * dt))
         assert (ctrl.ghat, ctrl.tauhat, ctrl.z1) == pytest.approx((ghat, tauhat, z1), rel=1e-12)
-    assert abs(tauhat) > 0.05  # τ̂ was not negligible
+        tauhat_peak = max(tauhat_peak, abs(tauhat))
+    assert tauhat_peak > 0.05  # τ̂ was not negligible
+    if variant == "robust":
+        assert tauhat_peak == pytest.approx(tau_max)  # and its projection acted
 
 
 # ---------------------------------------------------------------------------------------
@@ -345,7 +398,7 @@ def test_projection_keeps_ghat_in_bounds_under_persistent_e2():
     # A tilt held at −0.1 rad (the wheels cannot right it): e2 = k1 e1 > 0 and ε e2 > 0 for
     # ever, so (61) pushes ĝ ever more negative — the drift of the notes.
     gains = gains_for_rate(200.0, 1)
-    robust = AdaptiveBackstepping(DESIGN, gains, DT, "robust")
+    robust = AdaptiveBackstepping(DESIGN, gains, DT, "robust", estimate_noise=ESTIMATE_NOISE)
     paper = AdaptiveBackstepping(DESIGN, gains, DT, "paper")
     lo, hi = robust.robust.g_bounds
     g_robust = drive(robust, 2000, -0.1, 0.0, saturated=False)
@@ -357,7 +410,7 @@ def test_projection_keeps_ghat_in_bounds_under_persistent_e2():
 
 def test_adaptation_frozen_while_saturated():
     gains = gains_for_rate(200.0, 1)
-    robust = AdaptiveBackstepping(DESIGN, gains, DT, "robust")
+    robust = AdaptiveBackstepping(DESIGN, gains, DT, "robust", estimate_noise=ESTIMATE_NOISE)
     paper = AdaptiveBackstepping(DESIGN, gains, DT, "paper")
     for c in (robust, paper):
         c.step(-0.05, 0.2, False)  # move off the initial values first
@@ -370,7 +423,7 @@ def test_adaptation_frozen_while_saturated():
     assert paper.ghat < paper_before[0] and paper.tauhat > paper_before[1]
 
 
-def test_dead_zone_and_sigma_leak():
+def test_dead_zone_keeps_noise_out_and_a_quiet_loop_keeps_what_was_learnt():
     gains = gains_for_rate(200.0, 1)
     opts = RobustOptions(sigma=0.5, e2_dead_zone=0.04)
     ctrl = AdaptiveBackstepping(DESIGN, gains, DT, "robust", opts)
@@ -378,12 +431,69 @@ def test_dead_zone_and_sigma_leak():
     theta = -0.5 * opts.e2_dead_zone / gains.k1
     drive(ctrl, 100, theta, 0.0, saturated=False)
     assert ctrl.ghat == ctrl.g0 and ctrl.tauhat == 0.0
-    # Pushed to the bound, then left at rest: ĝ − ĝ0 decays as (1 − σ dt)ⁿ.
-    drive(ctrl, 500, -0.1, 0.0, saturated=False)
+    # A manoeuvre moves ĝ; then the loop is quiet (e2 inside the dead-zone) for 10 s: ĝ
+    # and τ̂ are kept exactly. The σ-modification this replaced had ĝ back at ĝ0 by then.
+    drive(ctrl, 100, -0.02, 0.0, saturated=False)
+    learnt = (ctrl.ghat, ctrl.tauhat)
+    assert learnt[0] < ctrl.g0 - 0.5
+    drive(ctrl, round(10.0 / DT), theta, 0.0, saturated=False)
+    assert (ctrl.ghat, ctrl.tauhat) == learnt
+
+
+def test_leak_acts_only_outside_the_dead_zone():
+    """Outside the dead-zone the step is (61) minus σ(ĝ − ĝ0): with the regressor ε + τ̂ held
+    at zero, (61) adds nothing and ĝ − ĝ0 decays as (1 − σ dt)ⁿ."""
+    gains = BacksteppingGains(k1=40.0, k2=15.0, c1=0.0, k4=0.001, k5=-0.95)  # c1 = 0: no z1
+    opts = RobustOptions(sigma=0.5, e2_dead_zone=0.04)
+    ctrl = AdaptiveBackstepping(DESIGN, gains, DT, "robust", opts)
+    drive(ctrl, 100, -0.02, 0.0, saturated=False)
     gap0 = ctrl.ghat - ctrl.g0
-    n = round(1.0 / opts.sigma / DT)
-    drive(ctrl, n, 0.0, 0.0, saturated=False)
+    e2, n = 0.5, 200  # far outside the dead-zone
+    for _ in range(n):
+        # ε + τ̂ = (1 − k1²) e1 + (k1 + k2) e2 + τ̂ = 0 (50) and e2 = k1 e1 − θ̇ (40).
+        tauhat = ctrl.tauhat  # the step's ε + τ̂ uses τ̂ before its own update
+        e1 = -((gains.k1 + gains.k2) * e2 + tauhat) / (1.0 - gains.k1**2)
+        ctrl.step(-e1, gains.k1 * e1 - e2, False)
+        assert ctrl.e2 == pytest.approx(e2) and abs(ctrl.eps + tauhat) < 1e-9
     assert ctrl.ghat - ctrl.g0 == pytest.approx(gap0 * (1 - opts.sigma * DT) ** n, rel=1e-6)
+
+
+def test_dead_zone_sits_at_the_noise_of_the_gains_in_use():
+    """None: the dead-zone is DEAD_ZONE_SIGMAS × √((k1 σ_θ̂)² + σ_θ̇̂²) for the k1 in use, so
+    the paper's k1 = 118 gets a dead-zone about three times the 200 Hz rule's k1 = 40."""
+    fast, paper = gains_for_rate(200.0, 1), PAPER_GAINS
+    zones = {}
+    for name, gains in (("200Hz", fast), ("paper", paper)):
+        ctrl = AdaptiveBackstepping(DESIGN, gains, DT, "robust", estimate_noise=ESTIMATE_NOISE)
+        sigma_theta, sigma_rate = ESTIMATE_NOISE
+        expected = DEAD_ZONE_SIGMAS * math.hypot(gains.k1 * sigma_theta, sigma_rate)
+        assert ctrl.e2_dead_zone == pytest.approx(expected)
+        assert ctrl.e2_dead_zone == pytest.approx(
+            e2_noise_dead_zone(gains, sigma_theta, sigma_rate)
+        )
+        zones[name] = ctrl.e2_dead_zone
+    assert 2.5 < zones["paper"] / zones["200Hz"] < 3.0
+    # The default IMU through the default filter: σ_θ̂ ≈ 0.016°, so 0.034 rad/s at k1 = 40.
+    assert zones["200Hz"] == pytest.approx(0.034, abs=0.002)
+    # An explicit dead-zone wins; neither is an error that says what to give.
+    ctrl = AdaptiveBackstepping(
+        DESIGN, fast, DT, "robust", RobustOptions(e2_dead_zone=0.01), ESTIMATE_NOISE
+    )
+    assert ctrl.e2_dead_zone == 0.01
+    with pytest.raises(ValueError, match="estimate_noise"):
+        AdaptiveBackstepping(DESIGN, fast, DT, "robust")
+
+
+def test_the_master_builds_its_dead_zone_from_its_filter_and_gains():
+    for rate, k1 in ((200.0, 40.0), (500.0, 80.0)):
+        master = MasterController(MasterConfig(rate_hz=rate))
+        assert master.balance.gains.k1 == pytest.approx(k1)
+        noise = master.pitch_filter.estimate_noise(master.config.imu_noise)
+        assert master.balance.e2_dead_zone == pytest.approx(
+            e2_noise_dead_zone(master.balance.gains, *noise)
+        )
+    # One home: the master's list starts with the backstepping variants, imported.
+    assert CONTROLLER_KINDS[: len(VARIANTS)] == VARIANTS
 
 
 def test_default_g_bounds_cover_the_riders_with_margin():
@@ -411,11 +521,17 @@ def test_validation():
     with pytest.raises(ValueError, match="sigma"):
         RobustOptions(sigma=float("inf"))
     with pytest.raises(ValueError, match="outside"):
-        AdaptiveBackstepping(DESIGN, PAPER_GAINS, DT, "robust", RobustOptions(g_bounds=(-3, -2)))
+        AdaptiveBackstepping(
+            DESIGN, PAPER_GAINS, DT, "robust", RobustOptions(g_bounds=(-3, -2), e2_dead_zone=0.0)
+        )
+    with pytest.raises(ValueError, match="tau_bound"):
+        RobustOptions(tau_bound=0.0)
+    with pytest.raises(ValueError, match="e2_dead_zone"):
+        RobustOptions(e2_dead_zone=-0.1)
     with pytest.raises(ValueError, match="dt"):
         AdaptiveBackstepping(DESIGN, PAPER_GAINS, 0.0)
     with pytest.raises(ValueError, match="theta"):
-        AdaptiveBackstepping(DESIGN, PAPER_GAINS, DT).step(float("nan"), 0.0, False)
+        AdaptiveBackstepping(DESIGN, PAPER_GAINS, DT, "paper").step(float("nan"), 0.0, False)
 
 
 # ---------------------------------------------------------------------------------------
@@ -510,3 +626,39 @@ def test_decoupling_is_exact_before_saturation_and_clips_each_wheel_after():
             decouple(1.0, 1.0, bad)
     with pytest.raises(ValueError, match="C_theta"):
         decouple(float("nan"), 0.0, limit)
+
+
+# ---------------------------------------------------------------------------------------
+# The ĝ target of issue 11: a heavy, tall rider on the built-in ride
+# ---------------------------------------------------------------------------------------
+
+
+@pytest.mark.slow
+def test_robust_ghat_closes_half_its_gap_for_a_120kg_rider_on_the_ride():
+    """`ride` with a 120 kg rider at L = 1.05 m (scripts/scenarios/ride-120kg.toml), on the
+    bench: |ĝ_end − g| ≤ ½ |ĝ0 − g| with g = g_of(true body, 0) of the design model
+    (−11.11; ĝ0 = −6.28), no fall, no saturation. Measured: ĝ_end = −9.12 (ratio 0.41).
+
+    What this does and does not show (docs/adaptation.md): ĝ moves because the rider's lean
+    keeps e2 away from zero, in the direction of a more negative ĝ for every rider; the
+    heavy rider's ĝ moves further, but a 40 kg rider's ĝ moves the same way, away from its g.
+    The leak outside the dead-zone is what keeps that walk bounded."""
+    import dataclasses
+    from pathlib import Path
+
+    from escooter.bench import LockstepBench
+    from plant.params import VehicleParams
+    from plant.scenario import builtin, load
+
+    heavy = VehicleParams(rider_mass_kg=120.0, body_cog_height_m=1.05)
+    path = Path(__file__).parents[1] / "scripts" / "scenarios" / "ride-120kg.toml"
+    scenario = load(str(path))
+    assert scenario == dataclasses.replace(builtin("ride"), name="ride-120kg", vehicle=heavy)
+    bench = LockstepBench(scenario)
+    trajectory = bench.run()
+    balance = bench.boards.master.controller.balance
+    g_true = g_of(heavy.pendulum, 0.0)
+    assert g_true == pytest.approx(-11.11, abs=0.01)
+    assert not bench.boards.plant.plant.fell
+    assert np.mean(trajectory["saturated"]) == 0.0
+    assert abs(balance.ghat - g_true) <= 0.5 * abs(balance.g0 - g_true)

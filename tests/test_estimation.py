@@ -12,7 +12,13 @@ import numpy as np
 import pytest
 
 from firmware.board_config import STANDARD_GRAVITY, EncoderScale
-from firmware.pitch_filter import DEG2_TO_RAD2, PitchFilter, PitchFilterParams, accel_tilt
+from firmware.pitch_filter import (
+    DEG2_TO_RAD2,
+    ImuNoise,
+    PitchFilter,
+    PitchFilterParams,
+    accel_tilt,
+)
 from firmware.yaw_filter import (
     DEFAULT_HANDLEBAR_R,
     DEFAULT_YAW_R,
@@ -126,6 +132,89 @@ def test_pitch_filter_reset_and_validation():
         PitchFilterParams(p0_bias=-1.0)
     with pytest.raises(ValueError, match="dt"):
         PitchFilter(PitchFilterParams(), -1.0)
+
+
+def test_estimate_noise_is_what_the_filter_leaves_on_white_sensor_noise():
+    """`estimate_noise` (which sets the robust dead-zone) against the measured spread of θ̂
+    and θ̇̂ on a still platform with the IMU's white noise: σ_θ̂ ≈ 0.016°, σ_θ̇̂ = 0.05 °/s."""
+    imu = ImuNoise()
+    f = PitchFilter(PitchFilterParams(), DT)
+    sigma_theta, sigma_rate = f.estimate_noise(imu)
+    rng = np.random.default_rng(5)
+    n = 30000  # θ̂'s error is correlated over ~150 periods: ~200 independent spans
+    gyro = rng.normal(0.0, math.radians(imu.gyro_noise_dps), n)
+    accel = rng.normal(0.0, imu.accel_noise_g, n)
+    out = np.array([f.update(w, a) for w, a in zip(gyro, accel, strict=True)])
+    assert np.std(out[2000:, 0]) == pytest.approx(sigma_theta, rel=0.12)
+    assert np.std(out[2000:, 1]) == pytest.approx(sigma_rate, rel=0.05)
+    assert math.degrees(sigma_theta) == pytest.approx(0.016, abs=0.001)
+    # The accelerometer's share dominates σ_θ̂ (the gyro's random walk adds ~1 %), and K is
+    # the filter's own: twice the accelerometer's noise gives twice the angle's.
+    noisier = f.estimate_noise(ImuNoise(accel_noise_g=2 * imu.accel_noise_g))[0]
+    assert noisier / sigma_theta == pytest.approx(2.0, rel=0.02)
+
+
+def test_pitch_filter_without_a_measurement_follows_the_gyro_and_holds_the_bias():
+    f = PitchFilter(PitchFilterParams(), DT)
+    f.reset(0.01, bias=0.002)
+    for _ in range(100):
+        angle, rate = f.update(0.052, None)
+    assert f.bias == 0.002
+    assert rate == pytest.approx(0.05)
+    assert angle == pytest.approx(0.01 + 100 * DT * 0.05)
+    with pytest.raises(ValueError, match="gyro"):
+        f.update(float("inf"), None)
+
+
+@pytest.mark.slow
+def test_pitch_estimate_stays_within_a_degree_of_the_truth_while_the_torque_chatters():
+    """The paper's law at 200 Hz in `balance` falls into a limit cycle, the torque bang-bang
+    at the wheels' limit most of the time. The accelerometer's angle then reads tens of
+    degrees (the chatter's accelerations, which the lagging odometry cannot compensate), with
+    an error that follows the chatter: not noise. Before, the filter kept using it with R
+    inflated ~1550×, and its bias estimate ran from the gyro's −0.6 °/s to −1.4 °/s: θ̂ went
+    5.4° from the true tilt (measured). Now such samples are not used at all, and θ̂ stays on
+    the gyro with the bias learnt while the scooter was held (measured: 0.31° at most)."""
+    import dataclasses
+
+    from escooter.bench import LockstepBench
+    from plant.dynamics import THETA
+    from plant.scenario import builtin
+
+    scenario = builtin("balance")
+    scenario = dataclasses.replace(
+        scenario, controller=dataclasses.replace(scenario.controller, kind="paper")
+    )
+    bench = LockstepBench(scenario)
+    plant = bench.boards.plant.plant
+    truth: dict[int, float] = {}
+    sample = plant.sample
+
+    def sample_and_record():
+        s = sample()
+        truth[s.tick] = float(plant.state[THETA])
+        return s
+
+    plant.sample = sample_and_record
+    master = bench.boards.master.controller
+    update = master.pitch_filter.update
+    estimates: list[float] = []
+
+    def update_and_record(*args, **kwargs):
+        angle, rate = update(*args, **kwargs)
+        estimates.append(angle)
+        return angle, rate
+
+    master.pitch_filter.update = update_and_record
+    trajectory = bench.run()
+    assert not plant.fell
+    assert np.mean(trajectory["saturated"]) > 0.5  # the limit cycle is there
+    # The filter runs once per sampled tick after the calibration: align with the last ticks.
+    true_tilt = np.array([truth[k] for k in sorted(truth)])[-len(estimates) :]
+    error = np.degrees(np.array(estimates) - true_tilt)
+    assert np.max(np.abs(error)) < 1.0
+    bias_true = math.radians(-0.6)  # plant.params.SensorParams' gyro bias on the pitch axis
+    assert master.pitch_filter.bias == pytest.approx(bias_true, abs=math.radians(0.1))
 
 
 # ---------------------------------------------------------------------------------------
