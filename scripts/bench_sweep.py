@@ -13,6 +13,7 @@ master's calibration), so this measures the pool's scaling, not the simulator's 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import tempfile
 import time
@@ -70,6 +71,8 @@ def main() -> int:
         f"speed-up      {rates[args.workers] / rates[1]:.2f}x on {args.workers} workers "
         f"({default_workers()} cores here); results.csv identical: {'yes' if same else 'NO'}"
     )
+    # A pool is only faster on idle cores: say how busy the machine was.
+    print(f"load average  {os.getloadavg()[0]:.1f} at the end (over the last minute)")
     return 0 if same else 1
 
 

@@ -199,6 +199,19 @@ def test_a_local_pool_writes_the_same_file(reference, tmp_path: Path) -> None:
     assert (tmp_path / "results.csv").read_bytes() == (out / "results.csv").read_bytes()
 
 
+def listening_hosts() -> set[str]:
+    """Where this process and its children (the cluster's) accept connections."""
+    import psutil  # a dependency of distributed
+
+    me = psutil.Process()
+    pids = {me.pid, *(p.pid for p in me.children(recursive=True))}
+    return {
+        c.laddr.ip
+        for c in psutil.net_connections(kind="inet")
+        if c.status == psutil.CONN_LISTEN and c.pid in pids
+    }
+
+
 def test_a_dask_cluster_on_loopback_writes_the_same_file(reference, tmp_path: Path) -> None:
     from distributed import LocalCluster
 
@@ -212,6 +225,8 @@ def test_a_dask_cluster_on_loopback_writes_the_same_file(reference, tmp_path: Pa
     ) as cluster:
         addresses = [cluster.scheduler_address, *cluster.scheduler_info["workers"]]
         assert all(a.startswith("tcp://127.0.0.1:") for a in addresses), addresses
+        hosts = listening_hosts()
+        assert hosts == {"127.0.0.1"}, hosts
         argv = ["sweep", str(file), "--dask", cluster.scheduler_address, "--out", str(tmp_path)]
         assert cli.main(argv) == 0
     assert (tmp_path / "results.csv").read_bytes() == (out / "results.csv").read_bytes()

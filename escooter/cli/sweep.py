@@ -86,7 +86,7 @@ def _rerun(spec, out_dir: Path, index: int) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    from escooter.sweep.engine import run_sweep
+    from escooter.sweep.engine import WorkerError, run_sweep
     from escooter.sweep.report import format_summary, write_report
     from escooter.sweep.results import read_rows
     from escooter.sweep.spec import load_sweep
@@ -106,6 +106,8 @@ def run(args: argparse.Namespace) -> int:
             out_dir / "results.csv",
         )
         raise
+    except WorkerError as e:
+        raise CliError(str(e), EXIT_FAILURE) from e
     except OSError as e:
         raise CliError(f"cannot write to {str(out_dir)!r}: {e.strerror or e}") from e
 

@@ -30,6 +30,11 @@ from escooter.sweep.spec import SweepSpec
 log = logging.getLogger(__name__)
 
 
+class WorkerError(RuntimeError):
+    """A worker, not a run, failed (a process died, the cluster went away): the rows so far
+    are on disk and the same command resumes."""
+
+
 @dataclass(frozen=True)
 class Task:
     """What a worker needs for one run: plain data, pickled to a process or a cluster."""
@@ -142,45 +147,49 @@ def _local_pool(todo: list[Task], workers: int) -> Iterator[dict[str, Any]]:
     try:
         futures = [pool.submit(run_task, t) for t in todo]
         for future in cf.as_completed(futures):
-            yield future.result()
+            try:
+                row = future.result()
+            except cf.process.BrokenProcessPool as e:
+                raise WorkerError(f"a worker process died ({e}); the same command resumes") from e
+            yield row
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _dask(todo: list[Task], address: str, sweep_id: str) -> Iterator[dict[str, Any]]:
-    from escooter.cli.common import CliError  # the one-line error of the command
-    from escooter.exit_codes import EXIT_FAILURE
-
     try:
         from distributed import Client, as_completed
     except ModuleNotFoundError as e:
-        raise CliError(
+        raise WorkerError(
             "--dask needs the cluster extra: pip install -e '.[cluster]' (or scripts/bootstrap.sh)"
         ) from e
     try:
         client = Client(address, timeout="20s")
-    except (OSError, TimeoutError) as e:
-        raise CliError(
+    except (OSError, TimeoutError, ValueError) as e:
+        raise WorkerError(
             f"cannot reach the Dask scheduler at {address}: {e}; start one with "
-            "`dask scheduler` and give its tcp://HOST:PORT",
-            EXIT_FAILURE,
+            "`dask scheduler` and give its tcp://HOST:PORT"
         ) from e
     try:
-        client.wait_for_workers(1, timeout=60)
-    except TimeoutError as e:
-        client.close()
-        raise CliError(
-            f"the Dask scheduler at {address} has no workers after 60 s: start some with "
-            f"`dask worker {address}` on hosts where escooter is installed",
-            EXIT_FAILURE,
-        ) from e
-    try:
+        try:
+            client.wait_for_workers(1, timeout=60)
+        except TimeoutError as e:
+            raise WorkerError(
+                f"the Dask scheduler at {address} has no workers after 60 s: start some with "
+                f"`dask worker {address}` on hosts where escooter is installed"
+            ) from e
         # Named keys: the same run keeps its key, and tasks of two sweeps never mix.
         keys = [f"escooter-sweep-{sweep_id}-{t.index}" for t in todo]
         futures = client.map(run_task, todo, key=keys)
         for future in as_completed(futures):
-            yield future.result()
+            try:
+                row = future.result()
+            except Exception as e:  # run_task returns a run's own errors: this is the cluster
+                raise WorkerError(
+                    f"the cluster lost a run ({type(e).__name__}: {e}); the same command resumes"
+                ) from e
             future.release()
+            yield row
     finally:
         client.close()
 

@@ -114,11 +114,8 @@ def _edges(values: np.ndarray, most: int = 12) -> np.ndarray:
     """Bin edges: one bin per value when there are few (a grid), else `most` equal bins."""
     unique = np.unique(values)
     if unique.size == 1:
-        return (
-            np.array([unique[0] - 0.5, unique[0] + 0.5])
-            if unique[0] == 0
-            else np.array([unique[0] * 0.95, unique[0] * 1.05])
-        )
+        half = max(0.05 * abs(unique[0]), 0.5)
+        return np.array([unique[0] - half, unique[0] + half])
     if unique.size <= most:
         mid = (unique[1:] + unique[:-1]) / 2.0
         return np.concatenate(

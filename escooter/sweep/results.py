@@ -66,8 +66,8 @@ class ResultsFile:
         """Read what an earlier start left (dropping a last line cut short by a kill) and
         open the file for appending; returns the indices already done."""
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        if self.path.exists():
-            text = self.path.read_text(encoding="utf-8")
+        text = self.path.read_text(encoding="utf-8") if self.path.exists() else ""
+        if text:
             if text and not text.endswith("\n"):
                 text = text[: text.rfind("\n") + 1]
                 self.path.write_text(text, encoding="utf-8")
@@ -90,7 +90,7 @@ class ResultsFile:
                     f"{self.path} lacks the columns {', '.join(missing)}: it was not written "
                     "by this sweep; give another --out"
                 )
-        if not self.path.exists():
+        if not text:  # a new file, or one killed before its header was written
             self._rewrite()
         self._file = self.path.open("a", encoding="utf-8", newline="")
         return set(self.rows)
