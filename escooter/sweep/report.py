@@ -135,7 +135,9 @@ def survival_map(rows: list[dict[str, Any]], path: Path) -> Path:
     ran = [r for r in rows if r.get("error") is None and r.get("rider_mass_kg") is not None]
     groups = by_controller(ran)
     n = max(len(groups), 1)
-    fig, axes = plt.subplots(1, n, figsize=(4.6 * n + 1.2, 4.4), squeeze=False, sharey=True)
+    fig, axes = plt.subplots(
+        1, n, figsize=(4.2 * n + 1.0, 4.2), squeeze=False, sharey=True, layout="constrained"
+    )
     mass_all = np.array([r["rider_mass_kg"] for r in ran], dtype=float)
     impulse_all = np.array([r["push_impulse_ns"] for r in ran], dtype=float)
     mesh = None
@@ -159,7 +161,9 @@ def survival_map(rows: list[dict[str, Any]], path: Path) -> Path:
     if ran:
         axes[0][0].legend(loc="upper left", fontsize=8, framealpha=0.8)
     if mesh is not None:
-        fig.colorbar(mesh, ax=axes[0].tolist(), label="survival rate in the cell", pad=0.02)
+        fig.colorbar(
+            mesh, ax=axes[0].tolist(), label="survival rate in the cell", fraction=0.03, pad=0.01
+        )
     fig.suptitle("Survival by rider mass and push impulse", fontsize=11)
     fig.savefig(path, dpi=110)
     plt.close(fig)
