@@ -41,7 +41,8 @@ class Inputs(NamedTuple):
 
     torque_*_nm: motor torque on each wheel, + drives the wheel forward (its reaction on
     the stator pitches the body back). push_force_n: horizontal, + forward, on the body at
-    push_height_m above the ground. lean_rad: the rider's lean λ (+ forward).
+    push_height_m above the ground (with the body upright; the same meaning as a scenario's
+    push height). lean_rad: the rider's lean λ (+ forward).
     """
 
     torque_left_nm: float
@@ -128,8 +129,9 @@ class ExternalForces:
         q_x = f_left + f_right
         q_delta = d * (f_left - f_right)
 
-        # The push acts at ℓ_p along the body axis from the axle: that point moves forward at
-        # ẋ + ℓ_p cos θ θ̇, so the push's virtual work gives Q_x = F, Q_θ = F ℓ_p cos θ.
+        # The push acts push_height_m above the ground with the body upright, i.e. at
+        # ℓ_p = push_height_m − R along the body axis from the axle: that point moves forward
+        # at ẋ + ℓ_p cos θ θ̇, so the push's virtual work gives Q_x = F, Q_θ = F ℓ_p cos θ.
         force = inputs.push_force_n
         q_x += force
         lever = inputs.push_height_m - r

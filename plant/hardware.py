@@ -1,10 +1,10 @@
 """The emulated hardware as one object: body and wheels, BLDC motors, sensors, rider, pushes.
 
-The plant advances in control periods. Inside one it integrates the mechanics with RK4 at
-the physics rate (1 kHz by default), the motors' current loops following the demands the
-wheel drivers hold, and the rider updating their lean and handlebar once per period (a
-person does not react faster). Its sensors give raw counts, as the boards' ADCs and encoder
-inputs would see them.
+The plant advances in control periods. Inside one it integrates the mechanics with RK4 in
+equal steps, the fewest that keep the physics rate at its minimum (1 kHz by default) or
+above, the motors' current loops following the demands the wheel drivers hold, and the
+rider updating their lean and handlebar once per period (a person does not react faster).
+Its sensors give raw counts, as the boards' ADCs and encoder inputs would see them.
 """
 
 from __future__ import annotations
@@ -26,6 +26,21 @@ from plant.sensors import Imu, Potentiometer, WheelEncoder
 
 FALL_TILT_RAD = math.radians(45.0)
 INTEGRATORS = ("rk4", "solve_ivp")
+_WHOLE_RATIO_TOLERANCE = 1e-9
+
+
+def physics_substeps(control_rate_hz: float, min_physics_rate_hz: float) -> int:
+    """How many physics steps one control period holds: the fewest that keep the physics
+    rate at `min_physics_rate_hz` or above (5 at 200 Hz: 1 kHz; 4 at 300 Hz: 1.2 kHz).
+
+    Every control period then holds the same whole number of equal steps, so the torque
+    the wheels hold over a period is integrated exactly, whatever the control rate.
+    """
+    if not (math.isfinite(control_rate_hz) and control_rate_hz > 0.0):
+        raise ValueError(f"the control rate must be a positive number, got {control_rate_hz!r}")
+    ratio = min_physics_rate_hz / control_rate_hz
+    # A ratio a rounding off a whole number (1000/200 = 5.000000000000001) is that number.
+    return max(1, math.ceil(ratio - _WHOLE_RATIO_TOLERANCE))
 
 
 @dataclass(frozen=True)
@@ -64,15 +79,9 @@ class Plant:
         )
         self.scenario = scenario
         board = board or BoardConfig()
-        substeps = self.params.physics_rate_hz / control_rate_hz
-        if abs(substeps - round(substeps)) > 1e-9 or round(substeps) < 1:
-            raise ValueError(
-                f"the physics rate ({self.params.physics_rate_hz:g} Hz) must be a whole multiple "
-                f"of the control rate ({control_rate_hz:g} Hz)"
-            )
-        self.substeps = round(substeps)
-        self.dt_physics = 1.0 / self.params.physics_rate_hz
-        self.dt_control = self.substeps * self.dt_physics
+        self.substeps = physics_substeps(control_rate_hz, self.params.physics_rate_hz)
+        self.dt_control = 1.0 / control_rate_hz
+        self.dt_physics = self.dt_control / self.substeps
         self._step = rk4_step if integrator == "rk4" else solve_ivp_step
 
         vehicle = self.params.vehicle
@@ -159,7 +168,10 @@ class Plant:
             return
         sc = self.scenario
         t0 = self.t
-        h = 0.5 * self.dt_control
+        # The rider sees the acceleration coming: the slope of the target over the window
+        # they look ahead and behind, so that the lean changes around a corner of the
+        # profile instead of after it.
+        h = max(0.5 * self.dt_control, 0.5 * self.rider.params.anticipation_s)
         target_accel = (sc.speed.at(t0 + h) - sc.speed.at(t0 - h)) / (2.0 * h)
         self.rider.step(
             self.dt_control,

@@ -180,6 +180,8 @@ class PlantParams:
     vehicle: VehicleParams = field(default_factory=VehicleParams)
     motor: MotorParams = field(default_factory=MotorParams)
     sensors: SensorParams = field(default_factory=SensorParams)
+    # The slowest the mechanics may be integrated: each control period holds the fewest
+    # equal RK4 steps that reach this rate (plant.hardware.physics_substeps).
     physics_rate_hz: float = 1000.0
 
     def __post_init__(self) -> None:

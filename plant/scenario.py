@@ -23,7 +23,7 @@ file (`load`, `from_dict`); the schema is the one of `scripts/scenarios/example.
     at_s = 2.0
     force_n = 300.0               # along +x: a positive push shoves the rider forward
     duration_s = 0.2
-    height_m = 1.0                # above the axle
+    height_m = 1.0                # above the ground (shoulder height is about 1.5)
     [[speed]]                     # rider's target speed, piecewise linear in time
     at_s = 0.0
     mps = 0.0
@@ -50,8 +50,16 @@ from typing import Any
 from firmware.master import CONTROLLER_KINDS
 from plant.params import VehicleParams
 
+# The control rates a scenario may ask for. Below 50 Hz the loop's delay leaves the balance
+# gains (firmware.backstepping.gains_for_rate) too little bandwidth: on the true state the
+# scooter already rocks at 40 Hz and falls at 25 Hz; and the wheels' 50 ms command watchdog
+# would see fewer than three commands per window. Above 1 kHz the vehicle bus at 1 Mbit/s
+# fills up (about 14 % at 200 Hz, 68 % at 1 kHz) and a period is shorter than the plant's
+# slowest physics step (1 ms).
+MIN_CONTROL_RATE_HZ = 50.0
+MAX_CONTROL_RATE_HZ = 1000.0
 MODELS = ("rigorous", "paper")
-BUILTIN_NAMES = ("balance", "push", "ride")
+BUILTIN_NAMES = ("balance", "push", "ride", "paper-push")
 
 
 class ScenarioError(ValueError):
@@ -104,7 +112,8 @@ def _one_of(where: str, value: object, allowed: tuple[str, ...]) -> str:
 
 @dataclass(frozen=True)
 class Push:
-    """A horizontal force on the body, along +x (forward), `height_m` above the axle."""
+    """A horizontal force on the body, along +x (forward), `height_m` above the ground
+    (measured with the body upright: a push at shoulder height is about 1.5 m)."""
 
     at_s: float
     force_n: float
@@ -185,7 +194,14 @@ class ControllerSpec:
 
     def __post_init__(self) -> None:
         _one_of("controller.kind", self.kind, CONTROLLER_KINDS)
-        object.__setattr__(self, "rate_hz", _positive("controller.rate_hz", self.rate_hz))
+        rate = _finite("controller.rate_hz", self.rate_hz)
+        if not MIN_CONTROL_RATE_HZ <= rate <= MAX_CONTROL_RATE_HZ:
+            raise ScenarioError(
+                f"controller.rate_hz must be between {MIN_CONTROL_RATE_HZ:g} and "
+                f"{MAX_CONTROL_RATE_HZ:g} Hz, got {self.rate_hz!r}: set rate_hz in [controller] "
+                "to a rate in that range (200 is the default)"
+            )
+        object.__setattr__(self, "rate_hz", rate)
         _non_negative_int("controller.delay_periods", self.delay_periods)
         if self.tuned_delay_periods is not None:
             _non_negative_int("controller.tuned_delay_periods", self.tuned_delay_periods)
@@ -229,6 +245,14 @@ class Scenario:
         if not all(isinstance(p, Push) for p in pushes):
             raise ScenarioError(f"pushes must be Push values, got {self.pushes!r}")
         pushes = tuple(sorted(pushes, key=lambda p: p.at_s))
+        for p in pushes:
+            if p.height_m < self.vehicle.wheel_radius_m:
+                # The body starts at the axle: lower down a push would meet the wheels.
+                raise ScenarioError(
+                    f"the push at {p.at_s} s acts {p.height_m} m above the ground, below the "
+                    f"axle ({self.vehicle.wheel_radius_m} m): push heights are above the "
+                    "ground, on the body (shoulder height is about 1.5 m)"
+                )
         for a, b in zip(pushes, pushes[1:], strict=False):
             if b.at_s < a.end_s:
                 # One force at a time keeps push_at() unambiguous (which height?).
@@ -277,6 +301,13 @@ class Defaults:
 
 
 DEFAULTS = Defaults()
+
+# The paper's Figure 10: the tilt stays near 0 for 1.8 s, then an outside push sways the
+# body for about 0.7 s. The default push acts at 1.0 m, near the centre of percussion
+# (R + M_B L / m_x ≈ 0.89 m above the ground), where a force moves the scooter but hardly
+# tilts it. This one is a hard shove at shoulder height: 1.2 kN for 0.1 s (120 N·s), which
+# tips the body forward by about 2.5° and drives the wheels to their torque limit briefly.
+PAPER_PUSH = Push(at_s=1.8, force_n=1200.0, duration_s=0.1, height_m=1.5)
 
 _STILL = Profile.constant(0.0)
 
@@ -340,6 +371,8 @@ def builtin(name: str) -> Scenario:
     if name == "ride":
         speed, steer = _ride_profiles()
         return Scenario(duration_s=35.0, pushes=(), speed=speed, steer=steer, **common)
+    if name == "paper-push":
+        return Scenario(duration_s=4.0, pushes=(PAPER_PUSH,), speed=_STILL, steer=_STILL, **common)
     raise ScenarioError(
         f"unknown scenario {name!r}: use one of {', '.join(BUILTIN_NAMES)} "
         "or the path of a .toml file"

@@ -327,6 +327,27 @@ def test_signs_of_torque_push_lean_and_turn(name):
     assert turn[X_DOT] == pytest.approx(0.0, abs=1e-12)
 
 
+def test_push_height_is_above_the_ground():
+    """push_height_m is measured from the ground (a scenario's "shoulder height 1.5 m"). On
+    the upright body at rest a push at the centre of percussion, R + M_B L / m_x above the
+    ground (0.89 m here), moves the scooter without tilting it; at the axle it leaves the
+    body behind (tilts it back), at the shoulder it tips it forward."""
+    v = VehicleParams()
+    model = RigorousModel(v)
+    m_x = v.body_mass_kg + 2.0 * v.wheel_mass_kg + 2.0 * v.J_W / v.wheel_radius_m**2
+    percussion = v.wheel_radius_m + v.body_mass_kg * v.body_cog_height_m / m_x
+    assert percussion == pytest.approx(0.889, abs=1e-3)
+    rest = np.zeros(STATE_SIZE)
+
+    def tilt_accel(height_m: float) -> float:
+        push = Inputs(0.0, 0.0, push_force_n=300.0, push_height_m=height_m)
+        return model.derivatives(rest, push)[THETA_DOT]
+
+    assert tilt_accel(percussion) == pytest.approx(0.0, abs=1e-9)
+    assert tilt_accel(v.wheel_radius_m) < -1.0
+    assert tilt_accel(1.5) > 1.0
+
+
 def test_rolling_resistance_opposes_motion_and_yaws_with_the_faster_wheel():
     model = RigorousModel(VehicleParams(bearing_damping_nms=0.0))
     rolling = model.derivatives(np.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0]), ZERO_INPUTS)

@@ -8,6 +8,9 @@ from pathlib import Path
 
 import pytest
 
+from escooter import cli
+from escooter.sim import run_scenario
+from plant.metrics import compute_metrics
 from plant.params import VehicleParams
 from plant.scenario import (
     BUILTIN_NAMES,
@@ -108,6 +111,9 @@ def test_push_rejects_bad_values(kwargs: dict) -> None:
     [
         ({"kind": "mpc"}, "kind"),
         ({"rate_hz": 0.0}, "rate_hz"),
+        ({"rate_hz": 20.0}, "rate_hz"),
+        ({"rate_hz": 5000.0}, "rate_hz"),
+        ({"rate_hz": float("nan")}, "rate_hz"),
         ({"delay_periods": -1}, "delay_periods"),
         ({"delay_periods": 1.5}, "delay_periods"),
     ],
@@ -167,9 +173,55 @@ def test_ride_profile_follows_its_plan() -> None:
     assert v(25.5) == pytest.approx(1.0) and v(29.5) == pytest.approx(1.0)  # turns while moving
 
 
+def test_paper_push_is_a_shove_at_shoulder_height_after_1_8_s() -> None:
+    """Figure 10: still for 1.8 s, then the push; high enough above the centre of
+    percussion (0.89 m above the ground) to tilt the body, not just move it."""
+    s = builtin("paper-push")
+    assert s.duration_s == 4.0
+    assert s.pushes == (Push(at_s=1.8, force_n=1200.0, duration_s=0.1, height_m=1.5),)
+    assert all(s.speed.at(t) == 0.0 and s.steer.at(t) == 0.0 for t in (0.0, 2.0, 4.0))
+
+
+def test_paper_push_sways_by_a_few_degrees_and_returns() -> None:
+    """On the closed loop: out of the ±0.5° band by a few degrees (the default push never
+    leaves it), back inside well within a second, the wheels briefly at their limit."""
+    s = builtin("paper-push")
+    m = compute_metrics(run_scenario(s), s)
+    assert not m["fell"]
+    assert 1.5 < m["max_tilt_deg"] < 5.0
+    assert m["settled"] and m["settle_time_s"] < 1.0
+    assert m["peak_wheel_torque_nm"] == pytest.approx(m["torque_limit_nm"])
+
+
 def test_unknown_builtin_names_the_choices() -> None:
-    with pytest.raises(ScenarioError, match="unknown scenario 'bogus'.*balance, push, ride"):
+    with pytest.raises(
+        ScenarioError, match="unknown scenario 'bogus'.*balance, push, ride, paper-push"
+    ):
         load("bogus")
+
+
+# --- control rate ----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("rate_hz", [50, 150, 200, 300, 333.3, 1000])
+def test_any_control_rate_in_range_loads(tmp_path: Path, rate_hz: float) -> None:
+    s = load(write(tmp_path, f"[controller]\nrate_hz = {rate_hz}\n"))
+    assert s.controller.rate_hz == rate_hz
+
+
+def test_a_rate_out_of_range_exits_2_with_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = write(tmp_path, "[controller]\nrate_hz = 5000\n")
+    status = cli.main(["sim", "--scenario", path, "--out", str(tmp_path / "out")])
+    out, err = capsys.readouterr()
+    assert status == 2
+    assert out == ""
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert "controller.rate_hz must be between 50 and 1000 Hz, got 5000" in lines[0]
+    assert "set rate_hz in [controller]" in lines[0]  # what to do about it
+    assert not (tmp_path / "out").exists()
 
 
 # --- overrides -------------------------------------------------------------------------------
@@ -211,6 +263,12 @@ def test_example_file_loads_with_its_values() -> None:
     assert s.pushes == (Push(2.0, 300.0, 0.2, 1.0),)
     assert s.speed.at(6.0) == pytest.approx(0.5)
     assert s.steer.at(6.0) == pytest.approx(20.0 * DEG)  # degrees in the file, rad/s inside
+
+
+@pytest.mark.parametrize("path", sorted(EXAMPLE.parent.glob("*.toml")), ids=lambda p: p.name)
+def test_every_scenario_file_loads(path: Path) -> None:
+    s = load(str(path))
+    assert s.name
 
 
 def test_missing_keys_take_the_defaults(tmp_path: Path) -> None:
@@ -270,7 +328,11 @@ def test_extra_vehicle_fields_and_top_level_keys() -> None:
         ({"seed": 1.5}, r"seed must be an integer"),
         ({"model": "exact"}, r"model must be one of 'rigorous', 'paper', got 'exact'"),
         ({"controller": {"kind": "mpc"}}, r"\[controller\]: controller.kind must be one of"),
-        ({"controller": {"rate_hz": 0}}, r"\[controller\]: controller.rate_hz must be > 0"),
+        (
+            {"controller": {"rate_hz": 0}},
+            r"\[controller\]: controller.rate_hz must be between 50 and 1000 Hz, got 0",
+        ),
+        ({"push": [{"height_m": 0.1}]}, r"0.1 m above the ground, below the axle \(0.2 m\)"),
         ({"controller": {"delay_periods": -1}}, r"controller.delay_periods must be >= 0"),
         ({"push": {"at_s": 1.0}}, r"written \[\[push\]\] \(double brackets\)"),
         ({"push": [{"duration_s": -0.2}]}, r"\[\[push\]\] #1: push.duration_s must be > 0"),
