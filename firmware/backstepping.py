@@ -302,8 +302,9 @@ class RobustOptions:
     that hardly depends on the true g (docs/adaptation.md). With projection alone ĝ walks to
     g_min over a few rides, where a light rider's loop gain is 3× its design and the loop
     chatters (measured). The leak bounds that walk: its fixed point, where drift and leak
-    balance, is a few units from ĝ0 instead of g_min. 0.03 /s is the largest leak that
-    still lets a 120 kg rider's ĝ close half its gap to g in one `ride`.
+    balance, is a few units from ĝ0 instead of g_min. 0.03 /s lets a 120 kg rider's ĝ
+    close half its gap to g in one `ride` (0.1 /s does not); a 40 kg rider's still walks
+    away from its g, more slowly (docs/adaptation.md).
     """
 
     g_bounds: tuple[float, float] = field(default_factory=g_bounds_for_riders)
