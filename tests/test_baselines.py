@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import sys
 
 import numpy as np
 import pytest
@@ -242,3 +243,44 @@ def test_baseline_balances_and_recovers_from_the_default_push(kind: str) -> None
     assert not m["fell"]
     assert m["settled"]
     assert m["ghat_final"] == pytest.approx(g_of(NOMINAL, 0.0), rel=1e-6)  # float32 on the bus
+
+
+# --- the margins script's bisection ----------------------------------------------------------
+
+
+def _margins_module():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "margins.py"
+    spec = importlib.util.spec_from_file_location("margins", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules.setdefault("margins", module)  # its dataclasses look their module up
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_margin_bisection_brackets_the_threshold() -> None:
+    margins = _margins_module()
+
+    def below(limit: float):
+        return lambda x: {
+            "x": x,
+            "ok": x <= limit,
+            "why": None if x <= limit else "fell",
+            "peak_speed_mps": 0.0,
+        }
+
+    delay = margins.Search("d", "d", "periods", 1, 16, integer=True)
+    r = margins.bisect(delay, below(5))
+    assert (r["pass"], r["fail"], r["why"]) == (5, 6, "fell")
+    rate = margins.Search("r", "r", "Hz", 200.0, 50.0, abs_tol=5.0)  # smallest that passes
+    r = margins.bisect(
+        rate, lambda x: {"x": x, "ok": x >= 83.0, "why": "fell", "peak_speed_mps": 0}
+    )
+    assert r["pass"] >= 83.0 > r["fail"] and r["pass"] - r["fail"] <= 5.0
+    push = margins.Search("p", "p", "N·s", 10.0, 1500.0, rel_tol=0.03, geometric=True)
+    r = margins.bisect(push, below(321.0))
+    assert r["pass"] <= 321.0 < r["fail"] <= 1.03 * r["pass"]
+    r = margins.bisect(push, below(1e9))
+    assert (r["pass"], r["fail"]) == (1500.0, None)  # the far end passed: "≥ 1500"
