@@ -5,7 +5,7 @@
 The same short sweep (push scenarios, two laws, random riders and pushes) runs twice: in
 this process, one run after another (--workers 1), then on the pool (default: all cores).
 Each timing covers the whole sweep, the pool's start-up included; the two results.csv must
-be the same byte for byte. A run here is mostly its fixed cost (building the boards, the
+be the same row for row (a row that differs is printed with its columns). A run here is mostly its fixed cost (building the boards, the
 master's calibration), so this measures the pool's scaling, not the simulator's speed
 (scripts/bench_sim.py does that).
 """
@@ -23,6 +23,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from escooter.sweep.engine import default_workers, run_sweep  # noqa: E402
+from escooter.sweep.results import read_rows  # noqa: E402
 from escooter.sweep.spec import load_sweep  # noqa: E402
 
 SWEEP = """
@@ -64,9 +65,12 @@ def main() -> int:
                 f"{label:<14} {outcome.ran} runs of {args.duration:g} s in {wall:6.1f} s: "
                 f"{rates[workers]:.3f} runs/s"
             )
-        same = (Path(tmp) / "w1" / "results.csv").read_bytes() == (
-            Path(tmp) / f"w{args.workers}" / "results.csv"
-        ).read_bytes()
+        one, pool = (read_rows(Path(tmp) / f"w{w}" / "results.csv") for w in (1, args.workers))
+        same = one == pool
+        for a, b in zip(one, pool, strict=True):
+            differ = [k for k in a if a[k] != b[k]]
+            if differ:
+                print(f"run {a['index']} differs in {', '.join(differ)}")
     print(
         f"speed-up      {rates[args.workers] / rates[1]:.2f}x on {args.workers} workers "
         f"({default_workers()} cores here); results.csv identical: {'yes' if same else 'NO'}"
