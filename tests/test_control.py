@@ -637,7 +637,7 @@ def test_decoupling_is_exact_before_saturation_and_clips_each_wheel_after():
 def test_robust_ghat_closes_half_its_gap_for_a_120kg_rider_on_the_ride():
     """`ride` with a 120 kg rider at L = 1.05 m (scripts/scenarios/ride-120kg.toml), on the
     bench: |ĝ_end − g| ≤ ½ |ĝ0 − g| with g = g_of(true body, 0) of the design model
-    (−11.11; ĝ0 = −6.28), no fall, no saturation. Measured: ĝ_end = −9.12 (ratio 0.41).
+    (−11.11; ĝ0 = −6.28), no fall, no saturation. Measured: ĝ_end = −9.03 (ratio 0.43).
 
     What this does and does not show (docs/adaptation.md): ĝ moves because the rider's lean
     keeps e2 away from zero, in the direction of a more negative ĝ for every rider; the
