@@ -2,7 +2,8 @@
 
 `make_boards` builds the five boards of a scenario exactly as they run in their own
 processes; `LockstepBench` (and `run_lockstep`, to the end) runs them in this process on
-python-can `virtual` buses under the deterministic `LockstepScheduler`: the same frames,
+in-process python-can buses (`firmware.runtime.inproc`) under the deterministic
+`LockstepScheduler`: the same frames,
 codecs and board logic as the multi-process run. This is the one closed loop of the code:
 `escooter sim` is this bench, `escooter run` the same boards as processes.
 """
@@ -19,7 +20,7 @@ from firmware.boards.master import MasterBoard, MasterBoardConfig
 from firmware.boards.wheel import WheelBoard, WheelBoardConfig
 from firmware.master import MasterConfig
 from firmware.runtime.node import Node
-from firmware.runtime.scheduler import LockstepScheduler, virtual_buses
+from firmware.runtime.scheduler import LockstepScheduler, inproc_buses
 from firmware.wheel_driver import WheelDriverConfig
 from plant.board import PlantBoard
 from plant.hardware import Plant
@@ -76,7 +77,7 @@ def make_boards(scenario: Scenario, mode: Mode, integrator: str = "rk4") -> Boar
 
 
 class LockstepBench:
-    """The five boards on virtual buses under the lock-step scheduler, tick by tick.
+    """The five boards on in-process buses under the lock-step scheduler, tick by tick.
 
     Build, then `run` to the end, or `advance_to` a tick to look inside the boards between
     ticks (tests do); `stop` ends the run as the multi-process one ends: final frames and
@@ -86,7 +87,7 @@ class LockstepBench:
     def __init__(self, scenario: Scenario, integrator: str = "rk4") -> None:
         self.scenario = scenario
         self.boards = make_boards(scenario, Mode.LOCKSTEP, integrator)
-        buses = virtual_buses()
+        buses = inproc_buses()
         self.nodes = [Node(board, buses(), Mode.LOCKSTEP) for board in self.boards.in_order()]
         self.scheduler = LockstepScheduler(self.nodes)
         self.scheduler.start()
