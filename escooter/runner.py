@@ -359,7 +359,7 @@ def run_board(
     """
     try:
         if isinstance(board, HmiBoard):
-            from firmware.runtime.hmi_display import HmiDisplay
+            from escooter.hmi_display import HmiDisplay
 
             display = HmiDisplay(sys.stdout)
             node.start()

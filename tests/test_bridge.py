@@ -14,13 +14,14 @@ import subprocess
 import sys
 import threading
 import time
-import uuid
 from collections.abc import Iterator
+from functools import partial
 from pathlib import Path
 
 import can
 import pytest
 from can.interfaces.virtual import VirtualBus
+from conftest import unique_channel
 
 import can_db
 from can_db.codec import Codec
@@ -41,10 +42,7 @@ ROOT = Path(__file__).resolve().parents[1]
 GROUP_A = "239.74.67.250"
 GROUP_B = "239.74.67.251"
 HEARTBEAT = 0x701
-
-
-def channel() -> str:
-    return f"bridge-{uuid.uuid4().hex}"
+channel = partial(unique_channel, "bridge")
 
 
 def frame(arbitration_id: int, data: bytes | list[int], **kwargs: object) -> can.Message:

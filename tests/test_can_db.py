@@ -29,11 +29,6 @@ from can_db.e2e import CounterCheck, CounterStatus, RollingCounter, crc8_j1850
 BOTH = pytest.mark.parametrize("load", [load_vehicle, load_io], ids=["vehicle", "io"])
 
 
-@pytest.fixture(scope="module")
-def vehicle() -> Codec:
-    return Codec(load_vehicle())
-
-
 def _mid_value(signal: Signal) -> float | int:
     """A value inside the signal's range, off-centre so that a swapped sign or offset shows."""
     if signal.choices:

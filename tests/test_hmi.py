@@ -7,24 +7,13 @@ import math
 
 import pytest
 
-from can_db import load_io, load_vehicle
 from can_db.codec import Codec
+from escooter.hmi_display import HIDE_CURSOR, SHOW_CURSOR, TTY_LINES, HmiDisplay
 from firmware.boards.base import IO, VEHICLE, Frame, NmtState, Received
 from firmware.boards.hmi import HmiBoard, HmiView
 from firmware.design_model import PendulumParams
-from firmware.runtime.hmi_display import HIDE_CURSOR, SHOW_CURSOR, TTY_LINES, HmiDisplay
 
 ESC = "\x1b"
-
-
-@pytest.fixture(scope="module")
-def vehicle() -> Codec:
-    return Codec(load_vehicle())
-
-
-@pytest.fixture(scope="module")
-def io_codec() -> Codec:
-    return Codec(load_io())
 
 
 def rx(codec: Codec, name: str, bus: str = VEHICLE, fault: str | None = None, **signals: object):

@@ -146,11 +146,6 @@ class FakeClock:
 
 
 @pytest.fixture
-def channel() -> str:
-    return f"test-{uuid.uuid4().hex}"
-
-
-@pytest.fixture
 def raw(channel: str) -> Iterator[VirtualBus]:
     """A bare bus on the test's vehicle channel, for injecting and sniffing frames."""
     bus = VirtualBus(channel=channel)

@@ -14,6 +14,7 @@ import threading
 import time
 
 import pytest
+from conftest import wait_for
 
 import can_db
 from can_db.codec import Codec
@@ -127,15 +128,6 @@ class Rig:
             if n == name and t >= after and all(signals.get(k) == v for k, v in match.items()):
                 return t
         return None
-
-
-def wait_for(predicate, timeout: float = 3.0) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if predicate():
-            return True
-        time.sleep(0.01)
-    return False
 
 
 @pytest.mark.slow

@@ -14,10 +14,11 @@ import select
 import time
 import tty
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 
 import can
 import pytest
+from conftest import wait_for
 
 import can_db
 from can_db.codec import Codec
@@ -27,13 +28,6 @@ needs_serial = pytest.mark.skipif(
     importlib.util.find_spec("serial") is None,
     reason="python-can's slcan interface needs pyserial (python-can[serial])",
 )
-
-
-def wait_for(condition: Callable[[], object], timeout: float = 2.0) -> None:
-    deadline = time.monotonic() + timeout
-    while not condition():
-        assert time.monotonic() < deadline, "timed out"
-        time.sleep(0.002)
 
 
 @pytest.fixture
@@ -110,7 +104,7 @@ def test_lawicel_commands_on_the_raw_pty(pty: SlcanPty, buses) -> None:
         assert host.ask("V") == b"V1013\r"
         assert host.ask("N") == b"NES01\r"
         peer.send(can.Message(arbitration_id=0x321, is_extended_id=False, data=b"\x09"))
-        wait_for(lambda: pty.stats.dropped_closed == 1)  # not written while closed
+        assert wait_for(lambda: pty.stats.dropped_closed == 1)  # not written while closed
         assert host.ask("S9") == b"\r" and pty.bitrate == 83_300
         assert host.ask("S6") == b"\r" and pty.bitrate == 500_000
         assert host.ask("SX") == b"\a"
@@ -132,7 +126,7 @@ def test_lawicel_commands_on_the_raw_pty(pty: SlcanPty, buses) -> None:
         assert host.read_line() == b"t32120908\r"
         assert host.ask("C") == b"\r" and not pty.is_open
         assert pty.stats.to_backend == 2
-        wait_for(lambda: pty.stats.to_host == 1)  # counted just after the write
+        assert wait_for(lambda: pty.stats.to_host == 1)  # counted just after the write
         assert pty.stats.refused == 7
     finally:
         host.close()
@@ -174,7 +168,7 @@ def test_host_that_does_not_read_overruns_instead_of_blocking(pty: SlcanPty, bus
             assert sent < 100_000
             if sent % 100 == 0:
                 time.sleep(0.001)
-        wait_for(lambda: pty.stats.to_host + pty.stats.dropped_overrun == sent, timeout=5)
+        assert wait_for(lambda: pty.stats.to_host + pty.stats.dropped_overrun == sent, timeout=5)
         assert pty.stats.to_host > 0
         assert host.read_line() == b"t7FF80000000000000000\r"  # whole lines, none torn
     finally:
@@ -201,7 +195,7 @@ def test_slcan_bus_frames_reach_the_backend(pty: SlcanPty, buses) -> None:
             got = peer.recv(1)
             assert got is not None
             assert got.equals(msg, timestamp_delta=None, check_channel=False), (got, msg)
-        wait_for(lambda: pty.stats.to_backend == len(sent))  # counted just after the send
+        assert wait_for(lambda: pty.stats.to_backend == len(sent))  # counted just after the send
     finally:
         bus.shutdown()
 
@@ -225,7 +219,7 @@ def test_backend_frames_reach_the_slcan_bus(pty: SlcanPty, buses) -> None:
                 got = bus.recv(1)  # never: the acks (\r, \a) are swallowed by recv
             assert got is not None
             assert got.equals(msg, timestamp_delta=None, check_channel=False), (got, msg)
-        wait_for(lambda: pty.stats.to_host == len(sent))  # counted just after the write
+        assert wait_for(lambda: pty.stats.to_host == len(sent))  # counted just after the write
     finally:
         bus.shutdown()
 
@@ -279,7 +273,7 @@ def test_bus_off_refuses_host_frames_and_writes_none(pty: SlcanPty, buses) -> No
         pty.bus_off = True
         assert host.ask("t1000") == b"\a"  # nothing to send with: BELL, not z
         peer.send(can.Message(arbitration_id=0x321, is_extended_id=False, data=b"\x01"))
-        wait_for(lambda: pty.stats.dropped_bus_off == 2)
+        assert wait_for(lambda: pty.stats.dropped_bus_off == 2)
         assert host.ask("F") == b"FA4\r"
         pty.bus_off = False  # the controller's restart
         assert host.ask("F") == b"F00\r"

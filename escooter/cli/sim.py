@@ -97,7 +97,7 @@ def _summary(m: dict[str, Any], files: list[Path], out_dir: Path) -> str:
 
 def run(args: argparse.Namespace) -> int:
     # Imported here so `escooter --help` stays quick (matplotlib is slow to import).
-    from plant.figures import write_figures
+    from escooter.figures import write_figures
     from plant.metrics import compute_metrics
 
     scenario = load_scenario(args)
