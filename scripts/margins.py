@@ -76,7 +76,10 @@ PUSH_RUN_S = 6.0  # 4 s after the push: the PID's speed loop brakes on the tilt 
 # `balance` is 8 s long; 5 s shows a saturated limit cycle as well (it starts at once) and
 # saves a third of the searches' time.
 BALANCE_RUN_S = 5.0
-SHOULDER_M = 1.5
+# The wheels find the command they drive by its 4-bit rolling counter (k − d mod 16,
+# firmware.boards.wheel): 16 periods of delay would be read as none. 15 is the most the bus
+# emulation can show.
+MAX_DELAY = 15
 
 
 @dataclass(frozen=True)
@@ -100,8 +103,8 @@ class Search:
 # The far ends are past where any law held in a first look; the tolerances keep a search
 # to 5-9 runs (the machine is shared: the whole table is ~330 runs).
 SEARCHES = (
-    Search("delay_told", "delay (told) [periods]", "periods", 1, 16, integer=True),
-    Search("delay_tuned1", "delay (tuned for 1) [periods]", "periods", 1, 16, integer=True),
+    Search("delay_told", "delay (told) [periods]", "periods", 1, MAX_DELAY, integer=True),
+    Search("delay_tuned1", "delay (tuned for 1) [periods]", "periods", 1, MAX_DELAY, integer=True),
     Search("rate", "slowest rate [Hz]", "Hz", 200.0, MIN_CONTROL_RATE_HZ, abs_tol=5.0),
     Search("mass_low", "lightest rider [kg]", "kg", 70.0, 10.0, abs_tol=3.0),
     Search("mass_high", "heaviest rider [kg]", "kg", 70.0, 250.0, abs_tol=3.0),
