@@ -43,9 +43,18 @@ mkdir -p "$log_dir"
 # and stdout carries only what `escooter run` prints (e.g. --json).
 hmi=()
 [ -t 1 ] && hmi=(--hmi-terminal)
-status=0
-# An option given later (--mode lockstep, say) overrides the default before it.
+# An option given later (--mode lockstep, say) overrides the default before it. The run goes
+# in the background so that a SIGTERM or SIGHUP of this script reaches it at once (bash runs
+# a trap only between commands): `escooter run` then stops every node cleanly, and this
+# script waits for it. stdin stays the terminal's (a background job's default is /dev/null).
 "$escooter" run --mode realtime --scenario "$scenario" --log-dir "$log_dir" "${hmi[@]}" \
-    "${buses[@]}" "${args[@]}" || status=$?
+    "${buses[@]}" "${args[@]}" <&0 &
+run=$!
+trap 'kill -TERM "$run" 2>/dev/null' TERM HUP INT
+status=0
+while :; do
+    wait "$run" && status=0 || status=$?
+    kill -0 "$run" 2>/dev/null || break  # a trapped signal interrupted the wait: wait again
+done
 echo "logs: $log_dir/vehicle.log $log_dir/io.log (cantools decode can_db/escooter.dbc < $log_dir/vehicle.log; python -m can.player $log_dir/vehicle.log)" >&2
 exit "$status"

@@ -286,6 +286,38 @@ def test_the_four_node_bus_script_runs_and_keeps_stdout_for_the_metrics(tmp_path
     assert (tmp_path / "vehicle.log").stat().st_size > 0
 
 
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs /proc")
+def test_a_sigterm_of_launch_bus_stops_every_node_within_2_s(tmp_path: Path, specs) -> None:
+    """`kill -TERM` of the script's own pid, not of the launcher it started."""
+    vehicle, io = specs
+    script = subprocess.Popen(
+        ["scripts/launch_bus.sh", "--scenario", "ride", "--duration", "30",
+         "--log-dir", str(tmp_path), "--vehicle", vehicle, "--io", io],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+    )  # fmt: skip
+    log, end = tmp_path / "vehicle.log", time.monotonic() + 90
+    # Up: every board's boot-up heartbeat (0x701-0x704) and the master's commands are out.
+    up = (" 701#", " 702#", " 703#", " 704#", " 110#")
+    while not log.exists() or not all(frame in log.read_text() for frame in up):
+        assert script.poll() is None, script.communicate()
+        assert time.monotonic() < end, "the nodes did not start"
+        time.sleep(0.2)
+    launchers = children_of(script.pid)
+    nodes = [pid for launcher in launchers for pid in children_of(launcher)]
+    assert len(launchers) == 1 and len(nodes) == 5, (launchers, nodes)
+    os.kill(script.pid, signal.SIGTERM)
+    sent, ours = time.monotonic(), (*launchers, *nodes)
+    while (alive := [p for p in ours if running(p)]) and time.monotonic() - sent < 2:
+        time.sleep(0.02)
+    stopped_after = time.monotonic() - sent
+    for pid in alive:  # leave nothing behind, whatever the verdict
+        os.kill(pid, signal.SIGKILL)
+    script.communicate(timeout=30)
+    assert not alive, f"still running {stopped_after:.2f} s after the SIGTERM: {alive}"
+    master = json.loads((tmp_path / "master.json").read_text())  # a clean stop: it reported
+    assert master["node"] == "master"
+
+
 def test_the_recorder_logs_what_is_still_queued_when_it_stops(
     tmp_path: Path, specs: tuple[str, str]
 ) -> None:
