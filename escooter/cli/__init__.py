@@ -6,6 +6,7 @@ that registers its arguments and sets `func` to the function that runs it, `(arg
     escooter node    one board (or the plant) as its own process on the CAN buses
     escooter run     the plant and the boards as processes, both buses recorded
     escooter bridge  frames forwarded both ways between two CAN buses
+    escooter sweep   a grid and/or a Monte Carlo of `escooter sim` runs, on a pool or Dask
 
 Bad input ends with status 2 and one line `escooter: error: ...` on stderr, never a
 traceback.

@@ -28,7 +28,7 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
         help="run a scenario in-process and write its trajectory, metrics and figures",
         description=(
             "Run a scenario (a built-in or a TOML file) with the plant and the four boards "
-            "in one process, exchanging their DBC frames on python-can's virtual bus under a "
+            "in one process, exchanging their DBC frames on an in-process python-can bus under a "
             "deterministic scheduler (the same as a lock-step `escooter run`, float for "
             "float), print a summary, and write trajectory.csv, metrics.json and PNG figures."
         ),
