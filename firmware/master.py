@@ -4,7 +4,8 @@ One call of `MasterController.step` is one control period of the master dsPIC:
 
 1. IMU counts → gyro rate and accelerometer tilt, the latter compensated with the forward
    acceleration the wheel odometry shows (the accelerometer feels the vehicle's own
-   acceleration, not only gravity) → pitch Kalman filter → θ̂, θ̇̂.
+   acceleration, not only gravity) → pitch Kalman filter → θ̂, θ̇̂. While the torque
+   chatters, the tilt of a window in which its accelerations cancel instead (`TiltWindow`).
 2. Wheel angles from the wheel drivers → eq. (6) → yaw Kalman filter → δ̂, δ̇̂.
 3. Handlebar potentiometer → filtered → the rider's turn demand δ̇_ref, integrated to δ_ref.
    The paper says the potentiometer "measures the yaw angle"; a potentiometer on the
@@ -34,7 +35,7 @@ from firmware.design_model import PendulumParams, check_positive
 from firmware.lqr import DelayedLQR
 from firmware.mixer import decouple
 from firmware.pid import CascadedPID, pid_gains_for
-from firmware.pitch_filter import ImuNoise, PitchFilter, PitchFilterParams, accel_tilt
+from firmware.pitch_filter import ImuNoise, PitchFilter, PitchFilterParams, TiltWindow, accel_tilt
 from firmware.samples import ImuSample, WheelStatus
 from firmware.yaw_filter import HandlebarFilter, YawFilter
 from firmware.yaw_pd import YawPD, YawPDParams
@@ -90,6 +91,12 @@ class MasterConfig:
     # θ̂ with the bias learnt before.
     accel_reject_mps2: float = 1.0
     accel_quiet_s: float = 0.1
+    # Meanwhile the tilt comes from the accelerometer averaged over a triangle of this
+    # half-width against the odometry's second difference of position over the same window
+    # (`TiltWindow`: the chatter cancels), the wheels' angle arriving this many periods
+    # after the IMU sample of the same instant (one in the lock-step bench: measured).
+    tilt_window_s: float = 0.25
+    odometry_lag_periods: int = 1
     imu_noise: ImuNoise = field(default_factory=ImuNoise)  # sets the robust dead-zone
     max_yaw_error_rad: float = 0.35  # δ_ref is held within this of δ̂ (no wind-up)
 
@@ -108,6 +115,7 @@ class MasterConfig:
             accel_trust_mps2=self.accel_trust_mps2,
             accel_reject_mps2=self.accel_reject_mps2,
             accel_quiet_s=self.accel_quiet_s,
+            tilt_window_s=self.tilt_window_s,
             max_yaw_error_rad=self.max_yaw_error_rad,
             calibration_s=self.calibration_s,
         )
@@ -183,6 +191,9 @@ class MasterController:
         self._saturated = False
         self._accel_quiet_ticks = max(1, round(config.accel_quiet_s * config.rate_hz))
         self._accel_quiet_left = 0
+        self._tilt_window = TiltWindow(
+            dt, config.tilt_window_s, config.imu_noise.accel_noise_g, config.odometry_lag_periods
+        )
 
     def _gyro_rad_s(self, counts: int) -> float:
         return math.radians(counts / self.config.board.imu.gyro_lsb_per_dps)
@@ -243,8 +254,14 @@ class MasterController:
             self._accel_quiet_left = self._accel_quiet_ticks
         elif self._accel_quiet_left > 0:
             self._accel_quiet_left -= 1
-        tilt_acc = accel_tilt(f_x, f_z, self._accel) if self._accel_quiet_left == 0 else None
-        theta, theta_dot = self.pitch_filter.update(gyro_pitch, tilt_acc, r_scale)
+        window = self._tilt_window.push(
+            f_x, f_z, gyro_pitch, 0.5 * (left.angle_rad + right.angle_rad), R
+        )
+        if self._accel_quiet_left == 0:
+            tilt_acc = accel_tilt(f_x, f_z, self._accel)
+            theta, theta_dot = self.pitch_filter.update(gyro_pitch, tilt_acc, r_scale)
+        else:
+            theta, theta_dot = self.pitch_filter.update_with_window(gyro_pitch, window)
 
         # Eq. (6) with x = R·(φ_rel + θ): the θ terms cancel in the difference.
         delta, delta_dot = self.yaw_filter.update(R * left.angle_rad, R * right.angle_rad, D)

@@ -20,11 +20,17 @@ the ratios Q/R, so converting all three by the same factor gives exactly TKJ's f
 (`PitchFilterParams.tkj()`, checked against a transcription of TKJ's code in the tests).
 
 The default R is not TKJ's: see `PitchFilterParams`.
+
+While the torque chatters the instantaneous angle is useless; `TiltWindow` then gives the
+filter the tilt of a window in which the chatter's accelerations cancel, as a delayed
+measurement (`PitchFilter.update_with_window`).
 """
 
 from __future__ import annotations
 
+import functools
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -159,26 +165,17 @@ class PitchFilter:
         self._rate = 0.0
 
     def update(
-        self, gyro_rate_rad_s: float, accel_angle_rad: float | None, r_scale: float = 1.0
+        self, gyro_rate_rad_s: float, accel_angle_rad: float, r_scale: float = 1.0
     ) -> tuple[float, float]:
         """One period: predict with the gyro, correct with the accelerometer angle.
 
         `r_scale` multiplies R for this one sample: the caller's way of saying the
-        accelerometer is less trustworthy now (the vehicle is accelerating hard).
-        `accel_angle_rad` None: no correction this period (the gyro alone carries θ̂ and b̂
-        is held), for a sample whose error is not noise at all.
+        accelerometer is less trustworthy now (the vehicle is accelerating hard). For a
+        sample whose error is not noise at all, see `update_with_window`.
         Returns (θ̂, θ̇̂ = ω_y − b̂) in rad and rad/s.
         """
         if not (math.isfinite(r_scale) and r_scale >= 1.0):
             raise ValueError(f"PitchFilter.update: r_scale must be >= 1, got {r_scale!r}")
-        if accel_angle_rad is None:
-            if not math.isfinite(gyro_rate_rad_s):
-                raise ValueError(
-                    f"PitchFilter.update needs a finite gyro rate, got {gyro_rate_rad_s!r}"
-                )
-            self._kf.predict(u=np.array([[gyro_rate_rad_s]]))
-            self._rate = gyro_rate_rad_s - self.bias
-            return self.angle, self._rate
         if not (math.isfinite(gyro_rate_rad_s) and math.isfinite(accel_angle_rad)):
             # A NaN would poison P for ever; the caller decides what a bad sample means.
             raise ValueError(
@@ -187,6 +184,25 @@ class PitchFilter:
             )
         self._kf.predict(u=np.array([[gyro_rate_rad_s]]))
         self._kf.update(np.array([[accel_angle_rad]]), R=self._kf.R * r_scale)
+        self._rate = gyro_rate_rad_s - self.bias
+        return self.angle, self._rate
+
+    def update_with_window(
+        self, gyro_rate_rad_s: float, observation: WindowTilt | None
+    ) -> tuple[float, float]:
+        """One period without the instantaneous accelerometer angle: predict with the gyro,
+        and correct with a `WindowTilt` observation when one is ready (see `TiltWindow`);
+        without one the gyro alone carries θ̂ and b̂ is held. Returns (θ̂, θ̇̂) as `update`
+        does."""
+        if not math.isfinite(gyro_rate_rad_s):
+            raise ValueError(f"PitchFilter needs a finite gyro rate, got {gyro_rate_rad_s!r}")
+        kf = self._kf
+        kf.predict(u=np.array([[gyro_rate_rad_s]]))
+        if observation is not None:
+            # The window's tilt brought to now with the gyro is θ(now) + b·lever: the bias
+            # over the time since the window's centre (H = [1, lever] on x = [θ, b]).
+            H = np.array([[1.0, observation.bias_lever_s]])
+            kf.update(np.array([[observation.tilt_now_rad]]), R=observation.variance_rad2, H=H)
         self._rate = gyro_rate_rad_s - self.bias
         return self.angle, self._rate
 
@@ -219,23 +235,32 @@ class PitchFilter:
         Q_true = B σ_ω² Bᵀ (the gyro's noise integrated) and R_true = (σ_a / g)² (the
         accelerometer's noise on a tilt near zero). θ̇̂ = ω − b̂ carries the gyro's noise
         itself (b̂ moves by K_b ≈ 1e-4 of an innovation per period).
+
+        The result depends only on the configuration, so it is computed once per (params,
+        dt, imu) and cached: a sweep builds a master per run.
         """
-        imu = imu if imu is not None else ImuNoise()
-        kf = self._kf
-        sigma_w = math.radians(imu.gyro_noise_dps)
-        r_true = (imu.accel_noise_g) ** 2  # [rad²]: σ_a/g with σ_a in g
-        prior = kf.F @ self._P_steady @ kf.F.T + kf.Q
-        K = prior @ kf.H.T / (kf.H @ prior @ kf.H.T + kf.R)[0, 0]
-        IKH = np.eye(2) - K @ kf.H
-        Q_true = kf.B @ kf.B.T * sigma_w**2
-        P = np.zeros((2, 2))
-        for _ in range(20000):
-            P_new = IKH @ (kf.F @ P @ kf.F.T + Q_true) @ IKH.T + K @ K.T * r_true
-            if np.max(np.abs(P_new - P)) <= 1e-15 * max(np.max(np.abs(P_new)), 1e-30):
-                P = P_new
-                break
+        return _output_noise(self.params, self.dt, imu if imu is not None else ImuNoise())
+
+
+@functools.lru_cache(maxsize=64)
+def _output_noise(params: PitchFilterParams, dt: float, imu: ImuNoise) -> tuple[float, float]:
+    """`PitchFilter.estimate_noise` for a configuration (see there)."""
+    f = PitchFilter(params, dt)
+    kf, P_steady = f._kf, f._P_steady
+    sigma_w = math.radians(imu.gyro_noise_dps)
+    r_true = (imu.accel_noise_g) ** 2  # [rad²]: σ_a/g with σ_a in g
+    prior = kf.F @ P_steady @ kf.F.T + kf.Q
+    K = prior @ kf.H.T / (kf.H @ prior @ kf.H.T + kf.R)[0, 0]
+    IKH = np.eye(2) - K @ kf.H
+    Q_true = kf.B @ kf.B.T * sigma_w**2
+    P = np.zeros((2, 2))
+    for _ in range(20000):
+        P_new = IKH @ (kf.F @ P @ kf.F.T + Q_true) @ IKH.T + K @ K.T * r_true
+        if np.max(np.abs(P_new - P)) <= 1e-15 * max(np.max(np.abs(P_new)), 1e-30):
             P = P_new
-        return math.sqrt(P[0, 0]), sigma_w
+            break
+        P = P_new
+    return math.sqrt(P[0, 0]), sigma_w
 
 
 def steady_state_covariance(
@@ -294,3 +319,115 @@ def accel_tilt(
             raise ValueError(f"accel_tilt: {name} must be finite, got {value!r}")
     check_positive("accel_tilt", g=g)
     return math.atan2(forward_accel_mps2, g) - math.atan2(f_x, f_z)
+
+
+@dataclass(frozen=True)
+class WindowTilt:
+    """A tilt observation from `TiltWindow`: the window's mean tilt brought to now with the
+    gyro, and what the filter needs to fuse it."""
+
+    tilt_now_rad: float  # z = θ̄_window + ∫ω dt from the window's centre to now
+    bias_lever_s: float  # z = θ(now) + b · lever + noise: the time from the centre to now
+    variance_rad2: float  # R of z
+
+
+class TiltWindow:
+    """The tilt from the accelerometer averaged over a window against the odometry's own
+    acceleration over the same window, for when the instantaneous angle is useless (a
+    chattering torque: the accelerometer then feels tens of m/s² that the odometry's lagging
+    d/dt cannot compensate sample by sample).
+
+    The accelerometer on the platform reads f_x = cos θ ẍ + h θ̈ − g sin θ. Weighted by a
+    triangle w_j of half-width N periods around a centre c (Σ w_j = 1), the vehicle's part
+    is the odometry's second difference of the axle's position p = R (φ_rel + θ):
+
+        Σ w_j ẍ_j ≈ (p_{c+N} − 2 p_c + p_{c−N}) / (N dt)²,
+
+    in which the chatter's accelerations cancel, the position's quantisation is divided by
+    (N dt)² and the gyro bias in θ = ∫ω cancels exactly. So g sin θ̄ = that − Σ w_j f_x,j
+    and g cos θ̄ ≈ Σ w_j f_z,j; only the direction is used, as in `accel_tilt`. The IMU's own
+    h θ̈ term is left out: including it changed the error by < 0.03° (measured). A new
+    observation comes every N periods (consecutive triangles share half their samples).
+
+    R: the accelerometer's white noise through the weights, σ_a² Σ w_j², plus the part of
+    the chatter the sampling leaves (the motors' current loop moves the torque within a
+    period, so a sample per period is not the period's mean): measured as
+    `chatter_share` × √(Σ w_j² Δf_x,j²)/g, with Δf_x the sample-to-sample change.
+    """
+
+    # What the triangle leaves of the chatter, relative to √(Σ w² Δf_x²)/g: measured 0.01
+    # rms (0.05 at most) on the paper's law in `balance`, `ride` and the hard stop at 200 Hz.
+    CHATTER_SHARE = 0.02
+
+    def __init__(
+        self,
+        dt: float,
+        half_width_s: float = 0.25,
+        accel_noise_g: float = 0.004,
+        odometry_lag_periods: int = 1,
+    ) -> None:
+        check_positive("TiltWindow", dt=dt, half_width_s=half_width_s, accel_noise_g=accel_noise_g)
+        if not isinstance(odometry_lag_periods, int) or odometry_lag_periods < 0:
+            raise ValueError(
+                "TiltWindow.odometry_lag_periods must be a whole number >= 0, "
+                f"got {odometry_lag_periods!r}"
+            )
+        self.dt = dt
+        self.n = max(2, round(half_width_s / dt))
+        self.lag = odometry_lag_periods
+        tri = np.array([self.n - abs(j) for j in range(-self.n, self.n + 1)], dtype=float)
+        self._weights = tri / tri.sum()
+        self._white_rad2 = accel_noise_g**2 * float(np.sum(self._weights**2))
+        span = 2 * self.n + 1
+        # f_x, f_z and ∫ω per IMU sample; the odometry's wheel angle arrives `lag` periods
+        # after the IMU sample of the same instant, so it is paired with ∫ω of then.
+        self._fx: deque[float] = deque(maxlen=span + 1 + self.lag)
+        self._fz: deque[float] = deque(maxlen=span + 1 + self.lag)
+        self._gyro_angle: deque[float] = deque(maxlen=span + 1 + self.lag)
+        self._position: deque[float] = deque(maxlen=span)
+        self._integral = 0.0
+        self._since = 0
+
+    def push(
+        self,
+        f_x: float,
+        f_z: float,
+        gyro_rate_rad_s: float,
+        wheel_rel_angle_rad: float,
+        wheel_radius_m: float,
+    ) -> WindowTilt | None:
+        """One period's samples (the wheel angle being the odometry's latest, `lag` periods
+        old); returns an observation every N periods once the window is full."""
+        self._integral += gyro_rate_rad_s * self.dt
+        self._fx.append(f_x)
+        self._fz.append(f_z)
+        self._gyro_angle.append(self._integral)
+        if len(self._gyro_angle) <= self.lag:
+            return None
+        theta_then = self._gyro_angle[-1 - self.lag]
+        self._position.append(wheel_radius_m * (wheel_rel_angle_rad + theta_then))
+        self._since += 1
+        span = 2 * self.n + 1
+        if len(self._fx) < span + 1 + self.lag or self._since < self.n:
+            return None
+        self._since = 0
+        n, lag, w = self.n, self.lag, self._weights
+
+        def window(samples: deque[float], extra: int = 0) -> np.ndarray:
+            # The last `span` (+ `extra` before) of the samples that are `lag` periods old.
+            a = np.array(samples)
+            return a[len(a) - lag - span - extra : len(a) - lag]
+
+        fx = window(self._fx, extra=1)
+        p = self._position
+        W2 = (n * self.dt) ** 2
+        g_sin = (p[-1] - 2.0 * p[-1 - n] + p[-1 - 2 * n]) / W2 - float(np.dot(w, fx[1:]))
+        g_cos = float(np.dot(w, window(self._fz)))
+        mean_tilt = math.atan2(g_sin, g_cos)
+        to_now = self._integral - float(np.dot(w, window(self._gyro_angle)))
+        chatter = math.sqrt(float(np.dot(w**2, np.diff(fx) ** 2))) / STANDARD_GRAVITY
+        return WindowTilt(
+            tilt_now_rad=mean_tilt + to_now,
+            bias_lever_s=(n + lag) * self.dt,
+            variance_rad2=self._white_rad2 + (self.CHATTER_SHARE * chatter) ** 2,
+        )

@@ -6,6 +6,7 @@ ADC counts on the handlebar); each bound below is stated with the figure it was 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -17,6 +18,7 @@ from firmware.pitch_filter import (
     ImuNoise,
     PitchFilter,
     PitchFilterParams,
+    TiltWindow,
     accel_tilt,
 )
 from firmware.yaw_filter import (
@@ -154,16 +156,32 @@ def test_estimate_noise_is_what_the_filter_leaves_on_white_sensor_noise():
     assert noisier / sigma_theta == pytest.approx(2.0, rel=0.02)
 
 
+def test_estimate_noise_is_computed_once_per_configuration():
+    """A sweep builds a master per run: the 0.05–0.35 s of the noise's fixed point is paid
+    once per (params, dt, imu), and a different configuration is not served another's."""
+    from firmware.pitch_filter import _output_noise
+
+    imu = ImuNoise(accel_noise_g=0.0041)
+    first = PitchFilter(PitchFilterParams(), DT).estimate_noise(imu)
+    hits = _output_noise.cache_info().hits
+    again = PitchFilter(PitchFilterParams(), DT).estimate_noise(imu)
+    assert again == first
+    assert _output_noise.cache_info().hits == hits + 1
+    other_rate = PitchFilter(PitchFilterParams(), 0.002).estimate_noise(imu)
+    other_r = PitchFilter(PitchFilterParams(r_measure=3.0), DT).estimate_noise(imu)
+    assert other_rate[0] != first[0] and other_r[0] != first[0]
+
+
 def test_pitch_filter_without_a_measurement_follows_the_gyro_and_holds_the_bias():
     f = PitchFilter(PitchFilterParams(), DT)
     f.reset(0.01, bias=0.002)
     for _ in range(100):
-        angle, rate = f.update(0.052, None)
+        angle, rate = f.update_with_window(0.052, None)
     assert f.bias == 0.002
     assert rate == pytest.approx(0.05)
     assert angle == pytest.approx(0.01 + 100 * DT * 0.05)
     with pytest.raises(ValueError, match="gyro"):
-        f.update(float("inf"), None)
+        f.update_with_window(float("inf"), None)
 
 
 @pytest.mark.slow
@@ -173,10 +191,9 @@ def test_pitch_estimate_stays_within_a_degree_of_the_truth_while_the_torque_chat
     degrees (the chatter's accelerations, which the lagging odometry cannot compensate), with
     an error that follows the chatter: not noise. Before, the filter kept using it with R
     inflated ~1550×, and its bias estimate ran from the gyro's −0.6 °/s to −1.4 °/s: θ̂ went
-    5.4° from the true tilt (measured). Now such samples are not used at all, and θ̂ stays on
-    the gyro with the bias learnt while the scooter was held (measured: 0.31° at most)."""
-    import dataclasses
-
+    5.4° from the true tilt (measured). Now such samples are not used at all: the gyro
+    carries θ̂, corrected every 0.25 s by the tilt of a window in which the chatter cancels
+    (`TiltWindow`; measured: 0.31° at most with the gyro alone, 0.07° with the window)."""
     from escooter.bench import LockstepBench
     from plant.dynamics import THETA
     from plant.scenario import builtin
@@ -206,6 +223,14 @@ def test_pitch_estimate_stays_within_a_degree_of_the_truth_while_the_torque_chat
         return angle, rate
 
     master.pitch_filter.update = update_and_record
+    update_with_window = master.pitch_filter.update_with_window
+
+    def window_update_and_record(*args, **kwargs):
+        angle, rate = update_with_window(*args, **kwargs)
+        estimates.append(angle)
+        return angle, rate
+
+    master.pitch_filter.update_with_window = window_update_and_record
     trajectory = bench.run()
     assert not plant.fell
     assert np.mean(trajectory["saturated"]) > 0.5  # the limit cycle is there
@@ -215,6 +240,103 @@ def test_pitch_estimate_stays_within_a_degree_of_the_truth_while_the_torque_chat
     assert np.max(np.abs(error)) < 1.0
     bias_true = math.radians(-0.6)  # plant.params.SensorParams' gyro bias on the pitch axis
     assert master.pitch_filter.bias == pytest.approx(bias_true, abs=math.radians(0.1))
+
+
+def chattering_platform(seed: int, duration: float = 8.0, lag: int = 1):
+    """A platform tilting slowly (2° at 0.4 Hz) while a bang-bang torque chatters: the axle's
+    acceleration switches between ±15 m/s² every 1 to 3 periods through a 1.5 ms current-loop
+    lag (integrated at 20 sub-steps), sampled once per period as the boards see it: the
+    accelerometer (4 mg), the gyro with a bias (0.05 °/s), and the wheel's angle against the
+    platform on a 16384-count encoder, `lag` periods late."""
+    rng = np.random.default_rng(seed)
+    sub, tau, radius = 20, 0.0015, 0.2
+    n = round(duration / DT)
+    t = np.arange(n) * DT
+    w = 2 * math.pi * 0.4
+    theta, theta_dot = math.radians(2.0) * np.sin(w * t), math.radians(2.0) * w * np.cos(w * t)
+    demand, accel, v, x = 15.0, 0.0, 0.0, 0.0
+    x_s, a_s, hold = np.empty(n), np.empty(n), 0
+    for k in range(n):
+        x_s[k], a_s[k] = x, accel
+        if hold == 0:
+            demand, hold = -demand, int(rng.integers(1, 4))
+        hold -= 1
+        for _ in range(sub):
+            h = DT / sub
+            accel += (demand - v * 0.5 - accel) * (1.0 - math.exp(-h / tau))
+            v += accel * h
+            x += v * h
+    g = 9.8
+    noise = 0.004 * STANDARD_GRAVITY
+    f_x = a_s * np.cos(theta) - g * np.sin(theta) + rng.normal(0, noise, n)
+    f_z = a_s * np.sin(theta) + g * np.cos(theta) + rng.normal(0, noise, n)
+    bias = math.radians(-0.6)
+    gyro = theta_dot + bias + rng.normal(0, GYRO_NOISE, n)
+    step = 2 * math.pi / EncoderScale().counts_per_rev
+    rel = np.round((x_s / radius - theta) / step) * step
+    rel_late = np.concatenate([np.full(lag, rel[0]), rel[: n - lag]])
+    return t, theta, bias, f_x, f_z, gyro, rel_late
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_tilt_window_sees_the_tilt_through_a_chattering_torque(seed):
+    t, theta, bias, f_x, f_z, gyro, rel = chattering_platform(seed)
+    # Sample by sample the accelerometer's angle is useless: tens of degrees off.
+    per_sample = np.array([accel_tilt(a, b) for a, b in zip(f_x, f_z, strict=True)]) - theta
+    assert np.degrees(np.abs(per_sample)).max() > 45.0
+    window = TiltWindow(DT, 0.25, 0.004, odometry_lag_periods=1)
+    f = PitchFilter(PitchFilterParams(), DT)
+    f.reset(0.0, bias + math.radians(0.2))  # as a calibration at rest would leave it, and worse
+    errors, observations = [], []
+    for k in range(t.size):
+        obs = window.push(f_x[k], f_z[k], gyro[k], rel[k], 0.2)
+        angle, _ = f.update_with_window(gyro[k], obs)
+        errors.append(angle - theta[k])
+        if obs is not None:
+            # What the observation says: θ(now) + b·lever, to within its own R.
+            observations.append((obs.tilt_now_rad - theta[k] - bias * obs.bias_lever_s, obs))
+    assert len(observations) == pytest.approx(t.size / 50 - 2, abs=1)
+    obs_error = np.degrees([e for e, _ in observations])
+    sigma = np.degrees([math.sqrt(o.variance_rad2) for _, o in observations])
+    # Measured (seeds 1, 2): the observation within 0.16° of its truth, R about (0.27°)²
+    # here (the chatter's share dominates); the filter within 0.2° from 2 s on, and b̂
+    # started 0.2 °/s off ends within 0.012 °/s (through H = [1, lever]).
+    assert np.abs(obs_error).max() < 0.3
+    assert np.all(np.abs(obs_error) < 3 * sigma)
+    assert np.degrees(np.abs(errors)[t >= 2.0]).max() < 0.3
+    assert math.degrees(abs(f.bias - bias)) < 0.05
+
+
+def test_tilt_window_validation():
+    with pytest.raises(ValueError, match="half_width_s"):
+        TiltWindow(DT, 0.0)
+    with pytest.raises(ValueError, match="odometry_lag_periods"):
+        TiltWindow(DT, 0.25, odometry_lag_periods=-1)
+    with pytest.raises(ValueError, match="gyro"):
+        PitchFilter(PitchFilterParams(), DT).update_with_window(float("nan"), None)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["ride", "scripts/scenarios/hard-stop.toml"])
+def test_pitch_estimate_stays_within_a_degree_under_the_paper_laws_limit_cycle(name):
+    """`paper` in a ride or a hard stop: before the windowed tilt, the gated filter held b̂
+    from the onset of the cycle and θ̂ drifted 17.6° (ride) and 8.8° (hard stop) from the
+    true tilt, the body following it; with it, 0.53° at most in both (measured)."""
+    from pathlib import Path
+
+    from escooter.sim import run_scenario
+    from plant.scenario import load
+
+    path = Path(__file__).resolve().parents[1] / name
+    scenario = load(str(path) if name.endswith(".toml") else name)
+    scenario = dataclasses.replace(
+        scenario, controller=dataclasses.replace(scenario.controller, kind="paper")
+    )
+    traj = run_scenario(scenario)
+    after = traj["t"] >= 2.0
+    assert np.mean(traj["saturated"]) > 0.1  # the torque does chatter
+    error = np.degrees(np.abs(traj["theta_est"] - traj["theta"]))[after]
+    assert error.max() < 1.0
 
 
 # ---------------------------------------------------------------------------------------
