@@ -20,6 +20,7 @@ import time
 import uuid
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
 import can
 import pytest
@@ -369,7 +370,7 @@ def test_plant_board_listens_to_what_it_records() -> None:
     node = Node(plant, buses, Mode.LOCKSTEP)
     try:
         # The PLANT is no receiver in escooter.dbc: only listens() brings these in.
-        received = {e.name for r in node._routes for e in r.rx.values() if not e.own}
+        received = {e.name for r in node._routing.live for e in r.rx.values() if not e.own}
         assert {"MASTER_STATUS", "MASTER_ADAPT", "TORQUE_CMD"} <= received
         assert received >= {"MOTOR_DRIVE_L", "MOTOR_DRIVE_R"}
         assert "HMI_STATUS" not in received and "PLANT_TICK" not in received
@@ -743,6 +744,44 @@ def test_lockstep_late_join_anchors_at_the_first_tick() -> None:
     assert [c for c in calls if c[0] in ("lost", "timeout")] == []
     assert [round(c[2], 6) for c in calls if c[:2] == ("task", "a_fast")] == [5.005, 5.01]
     assert not node.stats.deadline_misses
+
+
+class WatchingBus(VirtualBus):
+    """Records, at every send, the board's calls up to then."""
+
+    def __init__(self, board: Probe, **kwargs: Any) -> None:
+        super().__init__(**kwargs)
+        self.board = board
+        self.seen: list[tuple[int, list[Call]]] = []
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self.seen.append((msg.arbitration_id, list(self.board.calls)))
+        super().send(msg, timeout)
+
+
+def test_nothing_is_sent_from_inside_a_receive() -> None:
+    """A tick's step sends only once the board has seen the tick: the frames of the task it
+    made due, then on_frame's, in the order the handlers were called."""
+    factory = virtual_buses()
+    raw_io = VirtualBus(channel=factory.channel(IO))
+    board = Probe(node="MASTER", task_periods={"a": 0.005})
+    board.task_handlers["a"] = lambda now: [torque_cmd(1.0)]
+    board.frame_handler = lambda rx, now: [frame(VEHICLE, "MASTER_STATUS")]
+    vehicle = WatchingBus(board, channel=factory.channel(VEHICLE), receive_own_messages=False)
+    node = Node(board, {**factory([IO]), VEHICLE: vehicle}, Mode.LOCKSTEP, heartbeat_period_s=None)
+    try:
+        node.start()
+        for k in (0, 1):
+            raw_io.send(IOC.encode("PLANT_TICK", tick(k).signals))
+            assert node.drain() == 1
+        after_tick_1 = [(frame_id, calls[-1]) for frame_id, calls in vehicle.seen[1:]]
+        assert after_tick_1 == [
+            (VEH.message("TORQUE_CMD").frame_id, ("frame", "PLANT_TICK", 0.005)),
+            (VEH.message("MASTER_STATUS").frame_id, ("frame", "PLANT_TICK", 0.005)),
+        ]
+    finally:
+        node.stop_node()
+        raw_io.shutdown()
 
 
 # -- stop -------------------------------------------------------------------------------------
