@@ -21,7 +21,8 @@ from typing import Any, Protocol
 
 from firmware.boards.base import Mode
 
-log = logging.getLogger(__name__)
+# A child of the node's logger: what a service logs, it logs for its node.
+log = logging.getLogger("firmware.runtime.node.clock")
 
 TICK_FRAME = "PLANT_TICK"
 # Deadlines are anchor + n·T while plant time is TICK·TICK_PERIOD_US·1e-6: the two roundings

@@ -181,7 +181,7 @@ class Node:
             self._outbox,
             self.stats,
             known_names={name for codec in codecs.values() for name in codec.names},
-            roles=codecs,
+            roles=list(codecs),
             heartbeat_period_s=heartbeat_period_s,
             restart_counters=self._receiver.restart_message,
         )
@@ -299,7 +299,7 @@ class Node:
                     now = self._clock.now
                 received = Received(Frame(entry.role, entry.name, signals), fault, lost)
                 self._outbox.put(self.board.on_frame(received, now))
-        if self._outbox:
+        if self._outbox.batches:
             self._flush()
 
     def _take(self, route: Route) -> can.Message | None:
