@@ -29,7 +29,7 @@ The poll
        clock (which runs the timers due by it), the timers fed (watchdogs, heartbeat
        consumer), then `Board.on_frame`;
     2. timers, in real time: heartbeat-consumer checks, watchdogs, tasks by name,
-       heartbeat producer, each due one at ``now``;
+       heartbeat producer, each due one at ``now`` and each a step of its own;
     3. supervision, while a bus is lost: reopen when due, give up past the grace.
 
     `drain` (the lock-step scheduler's turn) is step 1 without the wait; `start`,
@@ -396,8 +396,9 @@ class Node:
             self._flush()  # a bus lost in the wait: the board's safe-state frames
             processed += self.drain(MAX_FRAMES_PER_POLL)
         if self.mode is Mode.REALTIME:
-            self._timers.run_due(self.now)
-            self._flush()
+            # Each timer is a step of its own here: a task's frames leave when it returns,
+            # not behind the tasks after it (a TORQUE_CMD must not wait for a status task).
+            self._timers.run_due(self.now, each=self._flush)
         if supervisor.losses:
             supervisor.check()
             self._flush()

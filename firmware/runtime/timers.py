@@ -183,9 +183,16 @@ class Timers:
         timer.last_fire = now
         return True
 
-    def run_due(self, now: float) -> None:
-        """Fire what is due at `now`, in the fixed order of the module docstring."""
-        board, put = self._board, self._outbox.put
+    def run_due(self, now: float, each: Callable[[], None] | None = None) -> None:
+        """Fire what is due at `now`, in the fixed order of the module docstring; `each`
+        (the node's send, in real time) is called after every handler that fired."""
+        board, outbox = self._board, self._outbox
+
+        def put(frames: Iterable[Frame] | None) -> None:
+            outbox.put(frames)
+            if each is not None:
+                each()
+
         for entry in self.consumers:
             if not entry.lapsed and entry.deadline <= now + TIME_EPSILON_S:
                 entry.lapsed = True
@@ -203,6 +210,8 @@ class Timers:
                 put(board.on_task(task.name, now))
         if self.producer is not None and self._take_periodic(self.producer, now):
             self.send_heartbeat(board.nmt)
+            if each is not None:
+                each()
 
     def send_heartbeat(self, state: NmtState) -> None:
         """Queue one heartbeat saying `state` (no-op without a producer)."""
