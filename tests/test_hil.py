@@ -157,6 +157,12 @@ def read_log(path: Path, codec: Codec) -> list[tuple[float, str, dict]]:
     return out
 
 
+# The comparison assumes a machine that holds real time: the reference's tick latency p50
+# was 1.0-1.35 ms on the machines this test was set on. Above this, the comparison measures
+# the CPU, not the adapter path.
+SLOW_MACHINE_P50_MS = 2.5
+
+
 def test_a_ride_with_a_wheel_behind_the_slcan_adapter_matches_the_fallback(
     buses: Buses, adapter: Adapter, tmp_path: Path
 ) -> None:
@@ -170,6 +176,13 @@ def test_a_ride_with_a_wheel_behind_the_slcan_adapter_matches_the_fallback(
     reference = finish(
         escooter_run(Buses("239.74.67.43", ports[0], "239.74.67.44", ports[1]), reference_dir, None)
     )
+    speed = reference["latency_ms"]["p50"]
+    if speed is None or speed > SLOW_MACHINE_P50_MS:
+        pytest.skip(
+            f"this machine runs the all-fallback chain at a tick latency p50 of {speed} ms "
+            f"(above {SLOW_MACHINE_P50_MS} ms; 1.0-1.35 ms where this test was set): python-can's "
+            "slcan reads one byte per read(), and that cannot keep real time on a CPU this slow"
+        )
     wheel = start_wheel(adapter, buses, hil_dir)
     try:
         wait_for_boot(buses, wheel)
