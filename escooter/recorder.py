@@ -23,6 +23,7 @@ import can
 
 import can_db
 from can_db.bus_load import frame_bits_worst_case
+from can_db.codec import Codec
 from firmware.boards.base import IO, VEHICLE
 from firmware.runtime.bus import BusOpenError, BusSpec, open_bus
 from firmware.runtime.node import nonblocking_receiver
@@ -38,6 +39,18 @@ CLOSE_DRAIN_S = 5.0  # at most, to read what the recorder had not read yet when 
 
 
 CAN_ERR_FLAG = 0x20000000
+
+
+def read_log(path: Path, codec: Codec) -> list[tuple[float, str, dict[str, float]]]:
+    """A recorder's log decoded with `codec`: (time stamp, message name, signals) for each
+    frame the database defines, in the log's order. python-can's `CanutilsLogReader` reads
+    the candump ``-L`` lines."""
+    frames = []
+    for msg in can.CanutilsLogReader(path):
+        decoded = codec.decode(msg)
+        if decoded is not None:
+            frames.append((msg.timestamp, decoded[0], dict(decoded[1])))
+    return frames
 
 
 def candump_line(msg: can.Message, channel: str) -> str:

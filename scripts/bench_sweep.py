@@ -5,9 +5,9 @@
 The same short sweep (push scenarios, two laws, random riders and pushes) runs twice: in
 this process, one run after another (--workers 1), then on the pool (default: all cores).
 Each timing covers the whole sweep, the pool's start-up included; the two results.csv must
-be the same row for row (a row that differs is printed with its columns). A run here is mostly its fixed cost (building the boards, the
-master's calibration), so this measures the pool's scaling, not the simulator's speed
-(scripts/bench_sim.py does that).
+be the same row for row (a row that differs is printed with its columns). A run here is
+mostly its fixed cost (building the boards, the master's calibration), so this measures
+the pool's scaling, not the simulator's speed (scripts/bench_sim.py does that).
 """
 
 from __future__ import annotations

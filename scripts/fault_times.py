@@ -23,28 +23,13 @@ import tempfile
 import time
 from pathlib import Path
 
-import can
-
 import can_db
 from can_db.codec import Codec
+from escooter.recorder import read_log
 from firmware.runtime.loopback import free_ports
 
 ROOT = Path(__file__).resolve().parents[1]
 WHEELS = ("L", "R")
-
-
-def read_log(path: Path, codec: Codec) -> list[tuple[float, str, dict[str, float]]]:
-    frames = []
-    for line in path.read_text().splitlines():
-        stamp, _, frame = line.split()
-        ident, data = frame.split("#")
-        msg = can.Message(
-            arbitration_id=int(ident, 16), data=bytes.fromhex(data), is_extended_id=False
-        )
-        decoded = codec.decode(msg)
-        if decoded is not None:
-            frames.append((float(stamp.strip("()")), decoded[0], dict(decoded[1])))
-    return frames
 
 
 def master_pid(launcher: int) -> int | None:

@@ -11,6 +11,7 @@ import sys
 from collections import defaultdict
 from pathlib import Path
 
+import can
 import cantools
 import numpy as np
 import pytest
@@ -35,13 +36,8 @@ def run(tmp_path: Path, *args: str, vehicle_opts: str = "", io_opts: str = "") -
 
 
 def read_log(path: Path) -> list[tuple[float, int, bytes]]:
-    """candump -L lines: (timestamp) channel ID#DATA."""
-    frames = []
-    for line in path.read_text().splitlines():
-        stamp, _channel, frame = line.split()
-        can_id, data = frame.split("#")
-        frames.append((float(stamp.strip("()")), int(can_id, 16), bytes.fromhex(data)))
-    return frames
+    """The raw frames of a candump -L log: (time stamp, ID, data)."""
+    return [(m.timestamp, m.arbitration_id, bytes(m.data)) for m in can.CanutilsLogReader(path)]
 
 
 def test_real_time_periods_match_the_dbc_cycle_times(tmp_path):

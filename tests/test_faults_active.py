@@ -18,12 +18,12 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import can
 import pytest
 
 import can_db
 from can_db.codec import Codec
 from escooter.bench import LockstepBench
+from escooter.recorder import read_log
 from firmware.boards.base import IO, VEHICLE, Frame, Mode, Received
 from firmware.boards.wheel import COMMAND_TIMEOUT_S, WheelBoard, WheelBoardConfig
 from firmware.runtime.loopback import free_ports
@@ -238,18 +238,7 @@ class LogFrame:
 
 
 def read_vehicle_log(path: Path) -> list[LogFrame]:
-    codec = Codec(can_db.load_vehicle())
-    frames = []
-    for line in path.read_text().splitlines():
-        stamp, _, frame = line.split()
-        ident, data = frame.split("#")
-        msg = can.Message(
-            arbitration_id=int(ident, 16), data=bytes.fromhex(data), is_extended_id=False
-        )
-        decoded = codec.decode(msg)
-        if decoded is not None:
-            frames.append(LogFrame(float(stamp.strip("()")), decoded[0], dict(decoded[1])))
-    return frames
+    return [LogFrame(*frame) for frame in read_log(path, Codec(can_db.load_vehicle()))]
 
 
 def children_of(pid: int) -> dict[str, int]:

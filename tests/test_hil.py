@@ -25,6 +25,7 @@ import pytest
 
 import can_db
 from can_db.codec import Codec
+from escooter.recorder import read_log
 from escooter.slcan_pty import SlcanPty
 from firmware.runtime.loopback import LoopbackMulticastBus, free_ports
 
@@ -140,21 +141,6 @@ def stop(wheel: subprocess.Popen[str]) -> tuple[int, str]:
         wheel.kill()
         _, err = wheel.communicate()
     return wheel.returncode, err
-
-
-def read_log(path: Path, codec: Codec) -> list[tuple[float, str, dict]]:
-    """A recorder's candump -L log, decoded: (wall time, name, signals)."""
-    out = []
-    for line in path.read_text().splitlines():
-        stamp, _, frame = line.split()
-        can_id, data = frame.split("#")
-        msg = can.Message(
-            arbitration_id=int(can_id, 16), is_extended_id=False, data=bytes.fromhex(data)
-        )
-        decoded = codec.decode(msg)
-        if decoded:
-            out.append((float(stamp.strip("()")), *decoded))
-    return out
 
 
 # The comparison assumes a machine that holds real time: the reference's tick latency p50
