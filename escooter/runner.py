@@ -67,9 +67,11 @@ BOARD_NODES = ("MASTER", "WHEEL_L", "WHEEL_R", "HMI")  # the DBC names; the plan
 # QEMU guest ticks in ~60 ms) would otherwise re-send every tick, a fast one waits 15 ms.
 RESEND_TIMEOUT_S = 0.015
 RESEND_LATENCY_FACTOR = 8.0
-# How long the plant waits for the boards' boot-up heartbeats: imports alone take ~45 s in
-# the QEMU guest of scripts/vcan_vm.sh.
-BOOT_TIMEOUT_S = 120.0
+# How long the plant waits for the boards' boot-up heartbeats. Imports alone take ~45 s in
+# the QEMU guest of scripts/vcan_vm.sh on a healthy host, and over 120 s on a slow one (a
+# board's start-up is ~3.7 s of CPU on the host, the guest runs Python 20-100x slower); a
+# board that dies meanwhile is reported by the launcher at once, not after this wait.
+BOOT_TIMEOUT_S = 600.0
 LOOP_WAIT_S = 0.005  # the plant's poll slice in lock-step
 HMI_POLL_S = 0.05
 HMI_VIEW_PERIOD_S = 0.05  # how often the HMI's LCD view is built (node time)
