@@ -402,12 +402,11 @@ def test_a_status_is_stale_only_if_the_plant_ticked_after_it(
     board.on_frame(rx(vehicle, "WHEEL_STATUS_R", WHEEL_SPEED=1.0), 0.0)
     board.on_timeout("WHEEL_STATUS_L", 0.1)  # no tick since: the plant stopped
     assert board.view().faults == [] and board.view().speed_kmh is not None
-    timeout = board.watches()["WHEEL_STATUS_R"]
-    board.on_frame(tick, 0.005)  # read in the batch after the wheels' last answers
-    board.on_timeout("WHEEL_STATUS_R", timeout)  # the plant's last ticks: no fault
+    board.on_frame(tick, 0.005)
+    board.on_timeout("WHEEL_STATUS_R", 0.1)  # one tick nobody answered: the plant's last
     assert board.view().faults == []
-    board.on_frame(tick, 0.9 * timeout)
-    board.on_timeout("WHEEL_STATUS_R", timeout)  # the plant ticked on, the wheel did not
+    board.on_frame(tick, 0.010)
+    board.on_timeout("WHEEL_STATUS_R", 0.1)  # the plant ticked on, the wheel did not
     assert board.view().faults == ["WHEEL_R:STATUS_TIMEOUT"]
 
 

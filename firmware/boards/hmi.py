@@ -21,8 +21,8 @@ consumer starts monitoring a node with its first heartbeat: at power-up nothing 
 fault yet, only "no data". A node whose heartbeat says STOPPED stopped in order: its
 silence afterwards is no fault (it shows as STOPPED beside the node, not in the list).
 On the bench the plant's PLANT_TICK is the emulated hardware's clock, and the boards'
-status frames answer its samples: a status is stale only if the plant went on ticking
-well after it came (half its timeout), so the end of the plant's run (no more samples, nothing to report) is no
+status frames answer its samples: a status is stale only if the plant ticked after it
+came, so the end of the plant's run (no more samples, nothing to report) is no
 STATUS_TIMEOUT, just as in lock-step, where time stops with the plant. Where no tick is
 ever heard (the real scooter) every lapse counts.
 
@@ -127,14 +127,14 @@ class _StatusFeed:
 
     signals: Mapping[str, float] | None = None
     stale: bool = False
-    heard_s: float = 0.0  # when the latest good frame came
+    ticks_at: int = 0  # plant ticks heard when the latest good frame came
 
-    def lapse(self, last_tick_s: float | None, timeout_s: float) -> None:
-        """Its watchdog of `timeout_s` lapsed; `last_tick_s`: when the plant last ticked,
-        None without a plant. Stale only if the plant went on ticking well after the frame
-        (half the timeout): the last ticks of a run that ends, read in the same batch as the
-        boards' last answers, are the plant stopping, not this board going quiet."""
-        moved_on = last_tick_s is None or last_tick_s > self.heard_s + timeout_s / 2
+    def lapse(self, ticks: int | None) -> None:
+        """Its watchdog lapsed; `ticks`: plant ticks heard so far, None without a plant."""
+        # Two ticks at least: a plant that ends its run publishes a last tick nobody answers,
+        # and that is the plant stopping, not this board going quiet (a board that does go
+        # quiet while the plant ticks misses all five ticks of its timeout).
+        moved_on = ticks is None or ticks > self.ticks_at + 1
         self.stale = self.signals is not None and moved_on
 
     def fresh(self) -> Mapping[str, float] | None:
@@ -209,7 +209,7 @@ class HmiBoard(Board):
             for n in WATCHED_NODES
         }
         self._stopped_name = self._nmt_names["MASTER"].get(int(NmtState.STOPPED), "STOPPED")
-        self._last_tick_s: float | None = None  # the latest PLANT_TICK; None: no plant
+        self._ticks: int | None = None  # PLANT_TICKs heard; None: no plant on this bus
         self._button = False
         self._presses = 0
         self._frames_seen = 0
@@ -253,14 +253,14 @@ class HmiBoard(Board):
         name, signals = frame.name, frame.signals
         if frame.bus == IO:
             if name == TICK_FRAME:
-                self._last_tick_s = now
+                self._ticks = (self._ticks or 0) + 1
             elif name == BUTTON_FRAME:
                 self._on_button(int(signals["BUTTON"]) == self._pressed_raw)
             return []
         if name == MASTER_STATUS:
-            self._heard(self._master, signals, now)
+            self._heard(self._master, signals)
         elif name in self._wheel_by_frame:
-            self._heard(self._wheels[self._wheel_by_frame[name]], signals, now)
+            self._heard(self._wheels[self._wheel_by_frame[name]], signals)
         elif name in self._heartbeat_by_frame:
             node = self._heartbeat_by_frame[name]
             # The runtime calls on_node_back only after a lapse; the first heartbeat of a
@@ -276,8 +276,8 @@ class HmiBoard(Board):
                 self._emcy_counts[node] = self._emcy_counts.get(node, 0) + 1
         return []
 
-    def _heard(self, feed: _StatusFeed, signals: Mapping[str, float], now: float) -> None:
-        feed.signals, feed.stale, feed.heard_s = dict(signals), False, now
+    def _heard(self, feed: _StatusFeed, signals: Mapping[str, float]) -> None:
+        feed.signals, feed.stale, feed.ticks_at = dict(signals), False, self._ticks or 0
 
     def _on_button(self, pressed: bool) -> None:
         if pressed and not self._button:
@@ -286,11 +286,9 @@ class HmiBoard(Board):
 
     def on_timeout(self, watched: str, now: float) -> list[Frame]:
         if watched == MASTER_STATUS:
-            self._master.lapse(self._last_tick_s, self._watch_timeout[watched])
+            self._master.lapse(self._ticks)
         elif watched in self._wheel_by_frame:
-            self._wheels[self._wheel_by_frame[watched]].lapse(
-                self._last_tick_s, self._watch_timeout[watched]
-            )
+            self._wheels[self._wheel_by_frame[watched]].lapse(self._ticks)
         return []
 
     def on_node_lost(self, node: str, now: float) -> list[Frame]:
