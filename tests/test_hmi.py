@@ -403,9 +403,6 @@ def test_a_status_is_stale_only_if_the_plant_ticked_after_it(
     board.on_timeout("WHEEL_STATUS_L", 0.1)  # no tick since: the plant stopped
     assert board.view().faults == [] and board.view().speed_kmh is not None
     board.on_frame(tick, 0.005)
-    board.on_timeout("WHEEL_STATUS_R", 0.1)  # one tick nobody answered: the plant's last
-    assert board.view().faults == []
-    board.on_frame(tick, 0.010)
     board.on_timeout("WHEEL_STATUS_R", 0.1)  # the plant ticked on, the wheel did not
     assert board.view().faults == ["WHEEL_R:STATUS_TIMEOUT"]
 

@@ -131,10 +131,7 @@ class _StatusFeed:
 
     def lapse(self, ticks: int | None) -> None:
         """Its watchdog lapsed; `ticks`: plant ticks heard so far, None without a plant."""
-        # Two ticks at least: a plant that ends its run publishes a last tick nobody answers,
-        # and that is the plant stopping, not this board going quiet (a board that does go
-        # quiet while the plant ticks misses all five ticks of its timeout).
-        moved_on = ticks is None or ticks > self.ticks_at + 1
+        moved_on = ticks is None or ticks > self.ticks_at
         self.stale = self.signals is not None and moved_on
 
     def fresh(self) -> Mapping[str, float] | None:
