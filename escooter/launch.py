@@ -5,8 +5,10 @@
 and ``io.log`` in candump ``-L`` format, then starts the plant, waits until it listens on
 the vehicle bus (its ``--ready-file``: in lock-step a board sends its boot-up heartbeat only
 once, so the plant must hear it), then starts the boards. When the plant exits the boards
-get SIGTERM (SIGKILL after `KILL_AFTER_S`). A board that dies first, SIGINT or SIGTERM of
-this process, or any error: every child is stopped the same way, none is left behind.
+get SIGTERM (SIGKILL after `KILL_AFTER_S`). In real time the plant instead says the
+scenario is done (``.plant.done``) and ticks on, so the boards are stopped one by one in
+`STOP_ORDER` while their inputs still come, then the plant. A board that dies first, SIGINT
+or SIGTERM of this process, or any error: every child is stopped, none is left behind.
 
 Boards not in ``nodes`` may be real hardware on the vehicle bus: the plant waits only for
 the boot-up heartbeats of the boards launched here (``--expect``), since a board that is
@@ -47,7 +49,12 @@ BOARDS: dict[str, tuple[tuple[str, ...], str]] = {
 ALIASES = {dbc.lower(): name for name, (_, dbc) in BOARDS.items()}
 DEFAULT_BITRATE = 1_000_000
 KILL_AFTER_S = 3.0
-READY_TIMEOUT_S = 60.0
+# At a scenario's end: who stops first. The master first, so that no wheel or HMI sees its
+# commands or status lapse; the HMI last, so that it sees every node say STOPPED.
+STOP_ORDER = ("master", "wheel_left", "wheel_right", "hmi")
+# Until the plant listens: its imports alone took over 60 s in the QEMU guest on a slow host
+# (scripts/vcan_vm.sh); a plant that dies meanwhile is reported at once, not after this.
+READY_TIMEOUT_S = 600.0
 RECORDER_SETTLE_S = 0.2  # after the last child exited: its last frames are in flight
 POLL_S = 0.05
 LAUNCHER_PID_ENV = "ESCOOTER_LAUNCHER_PID"  # set for the nodes it starts
@@ -191,6 +198,21 @@ def _stop_children(children: Sequence[Child]) -> None:
             child.output = None
 
 
+def _stop_in_order(plant: Child, boards: Sequence[Child]) -> None:
+    """The scenario is done and the plant ticks on: the boards one after the other in
+    `STOP_ORDER`, each sending its STOPPED heartbeat while its peers still run and get their
+    inputs, then the plant. The HMI's last screen shows every node STOPPED, no fault."""
+    rank = {name: i for i, name in enumerate(STOP_ORDER)}
+    for board in sorted(boards, key=lambda b: rank.get(b.name, len(rank))):
+        _stop_children([board])
+    _stop_children([plant])
+    if plant.process is not None and plant.process.returncode != 0:
+        raise LaunchError(
+            f"the plant exited with status {plant.process.returncode}: see its output in "
+            f"{plant.output.name if plant.output else 'plant.out'}"
+        )
+
+
 def _wait_ready(plant: Child, ready: Path, timeout_s: float) -> None:
     end = time.monotonic() + timeout_s
     while not ready.exists():
@@ -205,10 +227,11 @@ def _wait_ready(plant: Child, ready: Path, timeout_s: float) -> None:
         time.sleep(POLL_S)
 
 
-def _supervise(plant: Child, boards: Sequence[Child]) -> None:
-    """Until the plant exits; a board exiting first is an error."""
+def _supervise(plant: Child, boards: Sequence[Child], done: Path) -> None:
+    """Until the plant exits or says the scenario is done; a board exiting first is an
+    error."""
     assert plant.process is not None
-    while plant.process.poll() is None:
+    while plant.process.poll() is None and not done.exists():
         for board in boards:
             code = board.exit_code
             if code is not None:
@@ -217,6 +240,8 @@ def _supervise(plant: Child, boards: Sequence[Child]) -> None:
                     f"see its output in {board.output.name if board.output else board.name}"
                 )
         time.sleep(POLL_S)
+    if plant.process.poll() is None:
+        return
     if plant.process.returncode != 0:
         raise LaunchError(
             f"the plant exited with status {plant.process.returncode}: see its output in "
@@ -317,7 +342,8 @@ def launch(config: LaunchConfig) -> LaunchResult:
         raise LaunchError(str(error)) from error
     config.log_dir.mkdir(parents=True, exist_ok=True)
     ready = config.log_dir / ".plant.ready"
-    for stale in (ready, config.log_dir / "plant.json"):
+    done = config.log_dir / ".plant.done"
+    for stale in (ready, done, config.log_dir / "plant.json"):
         stale.unlink(missing_ok=True)
     try:
         recorder = Recorder(specs, config.log_dir)
@@ -328,7 +354,18 @@ def launch(config: LaunchConfig) -> LaunchResult:
     base = [config.python, "-m", "escooter", "node"]
     expect = ",".join(BOARDS[name][1] for name in config.nodes)
     plant = Child(
-        "plant", [*base, "plant", *common, "--expect", expect, "--ready-file", str(ready)]
+        "plant",
+        [
+            *base,
+            "plant",
+            *common,
+            "--expect",
+            expect,
+            "--ready-file",
+            str(ready),
+            "--done-file",
+            str(done),
+        ],
     )
     boards = [Child(name, [*base, *BOARDS[name][0], *common]) for name in config.nodes]
     children = [plant, *boards]
@@ -344,7 +381,9 @@ def launch(config: LaunchConfig) -> LaunchResult:
         _wait_ready(plant, ready, READY_TIMEOUT_S)
         for board in boards:
             _spawn(config, board, stdout_terminal=config.hmi_on_terminal and board.name == "hmi")
-        _supervise(plant, boards)
+        _supervise(plant, boards, done)
+        if done.exists():
+            _stop_in_order(plant, boards)
     except LaunchError as e:
         status, error = 1, str(e)
     except _InterruptedError as e:

@@ -72,6 +72,9 @@ RESEND_LATENCY_FACTOR = 8.0
 # board's start-up is ~3.7 s of CPU on the host, the guest runs Python 20-100x slower); a
 # board that dies meanwhile is reported by the launcher at once, not after this wait.
 BOOT_TIMEOUT_S = 600.0
+# Real time under a launcher: the longest the plant ticks on after the scenario's end while
+# the boards are stopped in order (each gets KILL_AFTER_S there; four of them fit).
+LINGER_MAX_S = 15.0
 LOOP_WAIT_S = 0.005  # the plant's poll slice in lock-step
 HMI_POLL_S = 0.05
 HMI_VIEW_PERIOD_S = 0.05  # how often the HMI's LCD view is built (node time)
@@ -193,6 +196,7 @@ class PlantRunStats:
 
     tick_latency_s: list[float] = field(default_factory=list)
     resends: int = 0
+    drive_misses: int = 0  # real time: of the scenario, not of the ticks after it
     wall_s: float = 0.0
     simulated_s: float = 0.0
 
@@ -282,6 +286,7 @@ def _run_plant_realtime(node: Node, board: PlantBoard, stats: PlantRunStats) -> 
     stats.wall_s = time.monotonic() - start
     stats.simulated_s = (board.tick - first_tick) * dt
     stats.resends = board.resends
+    stats.drive_misses = board.drive_misses
     stats.tick_latency_s = list(board.latencies_s)
 
 
@@ -294,13 +299,17 @@ def run_plant(
     log_dir: Path | None,
     ready_file: Path | None = None,
     specs: Mapping[str, BusSpec] | None = None,
+    done_file: Path | None = None,
 ) -> int:
     """The plant node's life: wait for the boards, run the scenario, write the results.
 
+    With `done_file` in real time, the plant writes that file at the scenario's end and goes
+    on ticking, unrecorded and without a pause, until SIGTERM (at most `LINGER_MAX_S`): its
+    launcher stops the boards in order meanwhile (`escooter.launch`). The results (of the
+    scenario alone) are written after that.
+
     :raises NodeError: a bus was lost for good (after the results are written).
     """
-    from plant.metrics import compute_metrics
-
     if ready_file is not None:
         ready_file.parent.mkdir(parents=True, exist_ok=True)
         ready_file.write_text(f"{os.getpid()}\n")
@@ -315,8 +324,40 @@ def run_plant(
             _run_plant_lockstep(node, board, stats)
         else:
             _run_plant_realtime(node, board, stats)
+            if board.finished and done_file is not None and not node.stop_requested:
+                _linger(node, board, done_file)
     finally:
         node.stop_node()
+    _write_plant_results(board, scenario, mode, node, stats, log_dir)
+    if not board.finished:
+        log.warning("plant stopped at tick %d before the scenario's end", board.tick)
+    error = bus_lost_error(node, "plant", specs or {})
+    if error is not None:
+        raise error
+    return EXIT_OK
+
+
+def _linger(node: Node, board: PlantBoard, done_file: Path) -> None:
+    board.keep_ticking()
+    done_file.parent.mkdir(parents=True, exist_ok=True)
+    done_file.write_text(f"{os.getpid()}\n")
+    end = time.monotonic() + LINGER_MAX_S
+    while not node.stop_requested and time.monotonic() < end:
+        node.poll(0.05)
+    if not node.stop_requested:
+        log.warning("plant: not stopped within %g s of the scenario's end: stopping", LINGER_MAX_S)
+
+
+def _write_plant_results(
+    board: PlantBoard,
+    scenario: Scenario,
+    mode: Mode,
+    node: Node,
+    stats: PlantRunStats,
+    log_dir: Path | None,
+) -> None:
+    from plant.metrics import compute_metrics
+
     metrics = compute_metrics(board.trajectory, scenario) if len(board.trajectory) else None
     report: dict[str, Any] = {
         "node": "plant",
@@ -327,7 +368,7 @@ def run_plant(
         "ticks": board.tick,
         "control_period_s": board.plant.dt_control,
         "resends": stats.resends,
-        "drive_misses": board.drive_misses,
+        "drive_misses": stats.drive_misses,
         "latency_ms": percentiles_ms(stats.tick_latency_s),
         "latency_samples": len(stats.tick_latency_s),
         "wall_s": stats.wall_s,
@@ -340,12 +381,6 @@ def run_plant(
         if metrics is not None:
             write_json(log_dir / "metrics.json", metrics)
         write_json(log_dir / "plant.json", report)
-    if not board.finished:
-        log.warning("plant stopped at tick %d before the scenario's end", board.tick)
-    error = bus_lost_error(node, "plant", specs or {})
-    if error is not None:
-        raise error
-    return EXIT_OK
 
 
 def run_board(
@@ -448,6 +483,7 @@ def run_node(
     expect: str | Sequence[str] | None,
     *,
     ready_file: Path | None = None,
+    done_file: Path | None = None,
     bus_grace_s: float = BUS_GRACE_S,
 ) -> int:
     """Run one node in this process; returns the exit status.
@@ -455,6 +491,7 @@ def run_node(
     :param expect: the plant's boards to wait for: DBC names, as a list or comma-separated
         (None: all four).
     :param ready_file: the plant writes its pid there once it listens on the vehicle bus.
+    :param done_file: the plant writes it at the scenario's end and ticks on (`run_plant`).
     :param bus_grace_s: how long a lost bus is reopened before the node stops.
     :raises NodeError: a bus that cannot be opened, bad arguments, a board that never came,
         a bus lost and not back within `bus_grace_s`.
@@ -474,5 +511,7 @@ def run_node(
     _prioritise(choice.attr, mode)
     _quiet_garbage_collector()
     if isinstance(board, PlantBoard):
-        return run_plant(node, board, scenario, mode, expected, log_dir, ready_file, specs)
+        return run_plant(
+            node, board, scenario, mode, expected, log_dir, ready_file, specs, done_file
+        )
     return run_board(node, board, choice.attr, log_dir, specs)

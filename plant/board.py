@@ -75,6 +75,9 @@ class PlantBoard(Board):
         self._said: dict[int, dict[str, float]] = {}
         self._rows: deque[tuple[int, dict[str, float]]] = deque()
         self.finished = False
+        # Real time, after the scenario's end: go on ticking, unrecorded, until stopped (see
+        # `keep_ticking`).
+        self.lingering = False
         # Real time: when each tick was published, and which drives answered it so far.
         self._now = 0.0
         self._published: dict[int, float] = {}
@@ -211,9 +214,18 @@ class PlantBoard(Board):
             del self._answered[tick]
         self._answered.pop(tick_low(tick - PUBLISHED_KEPT), None)
 
+    def keep_ticking(self) -> None:
+        """Real time, once `finished`: go on ticking the hardware, unrecorded, until stopped.
+
+        A launcher then stops the boards in order while their inputs still come; a plant that
+        fell silent first would show as the wheels' and the master's STATUS_TIMEOUT on the
+        HMI in the last instants of every ride.
+        """
+        self.lingering = True
+
     def on_task(self, task: str, now: float) -> list[Frame]:
         self._now = now
-        if self.finished:
+        if self.finished and not self.lingering:
             return []
         self.drive_misses += 2 - len(self._drives)
         return self._advance(self._held["L"], self._held["R"])
@@ -223,6 +235,8 @@ class PlantBoard(Board):
         t, y, tick = plant.t, plant.state, plant.tick
         push_force, push_height = self.scenario.push_at(t)
         plant.advance(left_nm, right_nm)
+        if self.lingering:
+            return self._publish()
         if t >= 0.0:
             truth = plant.truth(t, y, push_force)
             g, tau, h = balance_truth(plant.model, y, push_force, push_height, truth["lean"])

@@ -400,3 +400,47 @@ def test_the_nodes_stop_when_the_launcher_is_killed(tmp_path: Path, specs) -> No
     assert not alive
     master = json.loads((tmp_path / "master.json").read_text())  # a clean stop: it reported
     assert master["node"] == "master"
+
+
+def test_a_realtime_run_stops_its_boards_in_order_while_the_plant_still_ticks(
+    tmp_path: Path, specs
+) -> None:
+    """At a real-time scenario's end the plant ticks on until the boards have stopped one by
+    one, master first: no board sees its inputs lapse, so the HMI's last screens show every
+    node STOPPED and never a STATUS_TIMEOUT (which a plant that stopped first caused)."""
+    vehicle, io = specs
+    duration_s = 2.0
+    result = subprocess.run(
+        [sys.executable, "-m", "escooter", "run", "--mode", "realtime", "--scenario", "push",
+         "--duration", str(duration_s), "--vehicle", vehicle, "--io", io,
+         "--log-dir", str(tmp_path), "--json"],
+        cwd=ROOT, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    screens = [
+        line for line in (tmp_path / "hmi.out").read_text().splitlines() if "faults=" in line
+    ]
+    assert screens and all(" faults=none " in line for line in screens), screens
+    assert "MASTER:up:STOPPED WHEEL_L:up:STOPPED WHEEL_R:up:STOPPED" in screens[-1], screens[-1]
+
+    def stamps(log: str, can_id: str, data: str | None = None) -> list[float]:
+        out = []
+        for line in (tmp_path / log).read_text().splitlines():
+            stamp, _, frame = line.split()
+            ident, payload = frame.split("#")
+            if ident == can_id and (data is None or payload == data):
+                out.append(float(stamp.strip("()")))
+        return out
+
+    heartbeats = {"MASTER": "701", "WHEEL_L": "702", "WHEEL_R": "703", "HMI": "704"}
+    stopped = {node: stamps("vehicle.log", ident, "04") for node, ident in heartbeats.items()}
+    assert all(stopped.values()), stopped  # each said STOPPED (NMT 4) on its way out
+    assert stopped["MASTER"][0] < min(stopped["WHEEL_L"][0], stopped["WHEEL_R"][0])
+    assert max(stopped["WHEEL_L"][0], stopped["WHEEL_R"][0]) < stopped["HMI"][0]
+    assert max(stamps("io.log", "010")) > stopped["HMI"][0]  # PLANT_TICK went on meanwhile
+    report = json.loads((tmp_path / "plant.json").read_text())
+    rate_hz = report["ticks"] and 1.0 / report["control_period_s"]
+    # Only the scenario is recorded, not the ticks after its end.
+    assert report["finished"] and report["metrics"]["rows"] == pytest.approx(
+        duration_s * rate_hz, abs=2
+    )

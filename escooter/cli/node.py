@@ -49,6 +49,7 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
         "stops with zero torque and exits 1 (default: the runtime's BUS_GRACE_S, 2 s)",
     )
     p.add_argument("--ready-file", type=Path, metavar="FILE", help=argparse.SUPPRESS)
+    p.add_argument("--done-file", type=Path, metavar="FILE", help=argparse.SUPPRESS)
     p.set_defaults(func=run)
 
 
@@ -76,6 +77,7 @@ def run(args: argparse.Namespace) -> int:
             args.log_dir,
             args.expect,
             ready_file=args.ready_file,
+            done_file=args.done_file,
             **({} if args.bus_grace is None else {"bus_grace_s": args.bus_grace}),
         )
     except NodeError as e:

@@ -36,7 +36,8 @@ kill -INT "$c0" "$c1" 2>/dev/null
 wait "$c0" "$c1" 2>/dev/null
 echo "VMSTAGE frames $(up) vcan0=$(wc -l < "$out/candump_vcan0.log") vcan1=$(wc -l < "$out/candump_vcan1.log")"
 if [ "$rc" != 0 ]; then
-    why=$(tail -1 "$out/run.err")
+    # The launcher's last line only points at the logs: the cause is the line before it.
+    why=$(grep -v -e '^escooter run exited' -e '^$' "$out/run.err" | tail -1)
     case $why in *"the plant exited"*) why="$why; plant: $(tail -1 "$out/plant.out" 2>/dev/null)" ;; esac
     echo "VMFAIL escooter run exited $rc: $why"; done_rc 20
 fi
