@@ -26,15 +26,24 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import FrameType
 from typing import Any, TextIO
 
+from escooter.bus_check import check_bus_is_free
 from escooter.recorder import Recorder, Recording
 from firmware.boards.base import IO, VEHICLE
-from firmware.runtime.bus import BusOpenError, BusSpec, SpecError, resolve_spec
+from firmware.runtime.bus import (
+    LOOPBACK_INTERFACE,
+    ROLES,
+    BusOpenError,
+    BusSpec,
+    SpecError,
+    resolve_spec,
+)
+from firmware.runtime.loopback import free_ports
 from firmware.runtime.stats import percentile
 
 log = logging.getLogger(__name__)
@@ -95,6 +104,8 @@ class LaunchConfig:
     nodes: tuple[str, ...] = tuple(BOARDS)
     hmi_on_terminal: bool = False  # the HMI draws on this process's stdout (launch_bus.sh)
     python: str = sys.executable
+    # Told the buses once they are chosen, before anything starts (where to sniff them).
+    announce: Callable[[Mapping[str, BusSpec]], None] | None = None
 
 
 @dataclass
@@ -328,6 +339,29 @@ class LaunchResult:
     error: str | None = None
 
 
+def _resolve_buses(config: LaunchConfig) -> tuple[dict[str, BusSpec], set[str]]:
+    """Both buses' SPECs, and which of them are this run's own: a loopback bus whose port
+    nobody named gets a port picked free now, so that two launches on one host never meet
+    (the others may be shared: `check_bus_is_free`)."""
+    try:
+        specs = {role: resolve_spec(role, getattr(config, role)) for role in (VEHICLE, IO)}
+    except SpecError as error:
+        raise LaunchError(str(error)) from error
+    private = [
+        role
+        for role, spec in specs.items()
+        if spec.interface == LOOPBACK_INTERFACE
+        and ("port" not in spec.options or getattr(config, role) is None)
+    ]
+    for role, port in zip(private, free_ports(len(private)), strict=True):
+        spec = specs[role]
+        channel = spec.channel or ROLES[role].group
+        specs[role] = BusSpec(
+            spec.interface, channel, spec.bitrate, options={**spec.options, "port": port}
+        )
+    return specs, set(private)
+
+
 def launch(config: LaunchConfig) -> LaunchResult:
     """Run the plant and `config.nodes` as processes and record both buses.
 
@@ -336,10 +370,17 @@ def launch(config: LaunchConfig) -> LaunchResult:
 
     :raises LaunchError: a bus that cannot be opened (before anything was started).
     """
-    try:
-        specs = {role: resolve_spec(role, getattr(config, role)) for role in (VEHICLE, IO)}
-    except SpecError as error:
-        raise LaunchError(str(error)) from error
+    specs, private = _resolve_buses(config)
+    if config.announce is not None:
+        config.announce(specs)
+    shared = {role: spec for role, spec in specs.items() if role not in private}
+    if shared:
+        try:
+            clash = check_bus_is_free(shared, [BOARDS[name][1] for name in config.nodes])
+        except BusOpenError as error:
+            raise LaunchError(str(error)) from error
+        if clash is not None:
+            raise LaunchError(clash)
     config.log_dir.mkdir(parents=True, exist_ok=True)
     ready = config.log_dir / ".plant.ready"
     done = config.log_dir / ".plant.done"

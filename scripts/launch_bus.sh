@@ -35,7 +35,8 @@ if why=$(scripts/vcan_up.sh vcan0 vcan1 2>&1); then
 else
     why=${why#vcan_up: }
     echo "launch_bus: ${why%%;*}, so the buses run on the loopback multicast fallback (this host only)" >&2
-    buses=(--vehicle loopback:239.74.67.1,port=43110 --io loopback:239.74.67.2,port=43111)
+    # Unnamed ports: this run gets buses of its own (a second launch never meets it).
+    buses=(--vehicle loopback --io loopback)
 fi
 
 mkdir -p "$log_dir"

@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from escooter.cli.common import (
+    PROG,
     CliError,
     add_bus_args,
     add_scenario_args,
@@ -16,6 +19,9 @@ from escooter.cli.common import (
     load_scenario,
 )
 from escooter.exit_codes import EXIT_FAILURE
+
+if TYPE_CHECKING:
+    from firmware.runtime.bus import BusSpec
 
 
 def add_subparser(subparsers: argparse._SubParsersAction) -> None:
@@ -92,6 +98,14 @@ def _summary(m: dict[str, Any], log_dir: Path) -> str:
     )
 
 
+def _announce_buses(specs: Mapping[str, BusSpec]) -> None:
+    """Where the run's buses are, before it starts: a private fallback's ports are new."""
+    from firmware.runtime.bus import sniff_hint
+
+    for role, spec in specs.items():
+        sys.stderr.write(f"{PROG} run: {role} bus {spec}; sniff it with: {sniff_hint(spec)}\n")
+
+
 def run(args: argparse.Namespace) -> int:
     from escooter.launch import LaunchConfig, LaunchError, launch, parse_nodes
     from firmware.runtime.bus import sniff_hint
@@ -108,6 +122,7 @@ def run(args: argparse.Namespace) -> int:
             io=args.io,
             nodes=parse_nodes(args.nodes),
             hmi_on_terminal=args.hmi_terminal,
+            announce=_announce_buses,
         )
         result = launch(config)
     except LaunchError as e:
