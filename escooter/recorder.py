@@ -5,21 +5,29 @@ A thread per bus reads in batches (wait for a frame, take all that are queued, n
 up for every frame; the time stamps are the bus's, so the log loses nothing by it. What is
 still queued when it stops goes into the log too, and frames the kernel dropped before the
 recorder read them (a full socket buffer) are counted and warned of.
+
+Each batch goes to its log in one unbuffered write. A write that fails (the disk is full,
+ENOSPC, or any other OSError) stops the recording for good: the log is cut back to the end
+of the last batch written whole, so that what was recorded stays a readable candump log,
+`failure` says what happened, and `on_failure` is called (`escooter run` stops the ride
+then). Closing never raises for the disk.
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import logging
 import threading
 import time
 from collections import Counter
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TextIO
+from typing import BinaryIO
 
 import can
+import cantools.database
 
 import can_db
 from can_db.bus_load import frame_bits_worst_case
@@ -39,6 +47,38 @@ CLOSE_DRAIN_S = 5.0  # at most, to read what the recorder had not read yet when 
 
 
 CAN_ERR_FLAG = 0x20000000
+
+
+def open_log(path: Path) -> BinaryIO:
+    """A log file, unbuffered: a batch is one write, all of it on disk or a failure."""
+    return open(path, "wb", buffering=0)  # noqa: SIM115 - closed in Recorder.close()
+
+
+LogOpener = Callable[[Path], BinaryIO]
+
+
+@dataclass(frozen=True)
+class RecorderFailure:
+    """The write that stopped the recording."""
+
+    path: Path
+    error: OSError
+    kept_frames: int  # frames in that log, all readable
+    last_timestamp: float | None  # of the last frame kept in any log
+
+    @property
+    def disk_full(self) -> bool:
+        return self.error.errno == errno.ENOSPC
+
+    def __str__(self) -> str:
+        reason = self.error.strerror or str(self.error)
+        upto = "" if self.last_timestamp is None else f" (up to {self.last_timestamp:.6f})"
+        what = "the disk is full" if self.disk_full else "the log cannot be written"
+        return (
+            f"{what}: writing {self.path} failed ({reason}); the recording stopped there and "
+            f"{self.path.name} keeps the {self.kept_frames} frame(s) before it{upto}, readable; "
+            "free some space (or pass another --log-dir) and run again"
+        )
 
 
 def read_log(path: Path, codec: Codec) -> list[tuple[float, str, dict[str, float]]]:
@@ -88,6 +128,12 @@ class Recording:
     # role → frames the kernel dropped before the recorder read them (a full socket buffer;
     # only where the interface says, as the loopback fallback does)
     dropped: Counter[str] = field(default_factory=Counter)
+    # (time stamp, EMCY message, error code) of every emergency that reports a fault: a
+    # board that went safe. Not NO_ERROR (a fault cleared) nor BUS_OFF_RECOVERED.
+    emergencies: list[tuple[float, str, str]] = field(default_factory=list)
+
+
+NOT_A_FAULT = ("NO_ERROR", "BUS_OFF_RECOVERED")  # EMCY codes that stop nothing
 
 
 class Recorder:
@@ -97,18 +143,32 @@ class Recorder:
     database that defines its ID.
     """
 
-    def __init__(self, specs: Mapping[str, BusSpec], log_dir: Path) -> None:
+    def __init__(
+        self,
+        specs: Mapping[str, BusSpec],
+        log_dir: Path,
+        opener: LogOpener = open_log,
+        on_failure: Callable[[RecorderFailure], None] | None = None,
+    ) -> None:
         self._dbs = {VEHICLE: can_db.load_vehicle(), IO: can_db.load_io()}
         self._by_id = {role: {m.frame_id: m for m in db.messages} for role, db in self._dbs.items()}
         self._stop = threading.Event()
         self._lock = threading.Lock()
         self.recording = Recording()
+        self.failure: RecorderFailure | None = None
+        self._on_failure = on_failure
         self.paths = {role: log_dir / f"{role}.log" for role in (VEHICLE, IO)}
-        self._writers: dict[str, TextIO] = {
-            role: open(path, "w", buffering=1 << 16)  # noqa: SIM115 - closed in close()
-            for role, path in self.paths.items()
-        }
+        self._writers: dict[str, BinaryIO] = {}
+        self._kept_bytes: Counter[str] = Counter()  # of whole batches, per log
+        self._kept_frames: Counter[str] = Counter()
+        self._last_kept: float | None = None
         self._buses: list[can.BusABC] = []
+        try:
+            for role, path in self.paths.items():
+                self._writers[role] = opener(path)
+        except OSError:
+            self.close()
+            raise
         groups: dict[str, list[str]] = {}
         for role in (VEHICLE, IO):
             groups.setdefault(str(specs[role]), []).append(role)
@@ -161,10 +221,11 @@ class Recorder:
     def _file(self, msgs: list[can.Message], roles: tuple[str, ...]) -> None:
         rec = self.recording
         with self._lock:
+            lines: dict[str, list[str]] = {}
             for msg in msgs:
                 role = self._role_of(msg, roles)
                 message = self._by_id[role].get(msg.arbitration_id)
-                self._writers[role].write(candump_line(msg, LOG_CHANNELS[role]))
+                lines.setdefault(role, []).append(candump_line(msg, LOG_CHANNELS[role]))
                 rec.first.setdefault(role, msg.timestamp)
                 rec.last[role] = msg.timestamp
                 if message is None:
@@ -175,6 +236,46 @@ class Recorder:
                     rec.vehicle_bits += frame_bits_worst_case(msg.dlc, msg.is_extended_id)
                 if message.name == "TORQUE_CMD":
                     rec.torque_cmd_times.append(msg.timestamp)
+                elif message.name.startswith("EMCY_"):
+                    code = self._emergency_code(message, msg)
+                    if code not in NOT_A_FAULT:
+                        rec.emergencies.append((msg.timestamp, message.name, code))
+            for role, batch in lines.items():
+                self._write(role, batch, msgs[-1].timestamp)
+
+    @staticmethod
+    def _emergency_code(message: cantools.database.Message, msg: can.Message) -> str:
+        try:
+            code = message.decode(bytes(msg.data), decode_choices=True)["ERROR_CODE"]
+        except (cantools.database.DecodeError, KeyError, ValueError):
+            return "UNDECODABLE"
+        return str(code)
+
+    def _write(self, role: str, lines: list[str], last_timestamp: float) -> None:
+        """One batch into its log, whole; the first failure stops every log."""
+        if self.failure is not None:
+            return
+        data = memoryview("".join(lines).encode("ascii"))
+        writer = self._writers[role]
+        try:
+            while data:
+                written = writer.write(data)
+                data = data[written or 0 :]
+        except OSError as error:
+            # Cut the log back to its last whole batch: a half line would make the rest
+            # unreadable to candump-format readers.
+            with contextlib.suppress(OSError):
+                writer.truncate(self._kept_bytes[role])
+            self.failure = RecorderFailure(
+                self.paths[role], error, self._kept_frames[role], self._last_kept
+            )
+            log.error("recorder: %s", self.failure)
+            if self._on_failure is not None:
+                self._on_failure(self.failure)
+            return
+        self._kept_bytes[role] += sum(map(len, lines))  # ASCII: a character is a byte
+        self._kept_frames[role] += len(lines)
+        self._last_kept = last_timestamp
 
     def close(self) -> None:
         """Stop the threads, shut the buses down, flush the logs; safe to call twice."""
@@ -203,4 +304,5 @@ class Recorder:
                 bus.shutdown()
         self._buses = []
         for writer in self._writers.values():
-            writer.close()
+            with contextlib.suppress(OSError):  # nothing is buffered: nothing is lost here
+                writer.close()

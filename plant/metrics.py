@@ -3,6 +3,10 @@
 Every value is a plain JSON type (bool, int, float, str or None); a quantity that cannot be
 computed (no rows, no push, a run shorter than the window it needs, a non-finite value) is
 None rather than NaN, so `json.dumps(..., allow_nan=False)` always works.
+
+Two verdicts stay apart: `fell`, the body fell (past FALL_TILT_DEG); `ended_early`, the
+record stops before the scenario's end, for whatever reason (a fall ends a run early too,
+but so does a node stopped by a signal, or a bus lost, with the rider upright).
 """
 
 from __future__ import annotations
@@ -16,6 +20,12 @@ from plant.scenario import Scenario
 from plant.trajectory import Trajectory
 
 FALL_TILT_DEG = 45.0  # past this the rider is on the ground, whatever the controller does
+# The plant stops the moment the tilt passes FALL_TILT_DEG (plant.hardware), so its record
+# ends one period before: the last row, carried on one period at its rate, lands within
+# 0.5 deg of the plant's fallen state (measured at 50-1000 Hz with pushes of 3-20 kN for
+# 0.2 s). A run that ended early with that extrapolation this close to the limit fell; one
+# that was cut short upright (a stopped node, a signal) did not.
+FALL_EXTRAPOLATION_SLACK_DEG = 1.0
 SETTLE_BAND_DEG = 0.5  # "returns to equilibrium": the tilt stays within ±0.5°
 # A tilt that enters the band in the last moments of a run has not shown it stays there:
 # ask for this long inside the band (or the rest of the run if shorter) before calling it
@@ -75,6 +85,22 @@ def settle_index(t: np.ndarray, tilt_deg: np.ndarray, start_s: float) -> int | N
     return first
 
 
+def body_fell(traj: Trajectory, dt: float, ended_early: bool) -> bool:
+    """Whether the body fell: its tilt passed FALL_TILT_DEG (or went non-finite, which the
+    plant also stops at), in the record or, for a run that ended early, within the period
+    after its last row (see FALL_EXTRAPOLATION_SLACK_DEG). A run that stopped short upright
+    did not fall: that is `ended_early` alone."""
+    if not len(traj):
+        return False
+    theta_deg = np.degrees(traj["theta"])
+    if not np.all(np.isfinite(theta_deg)) or np.max(np.abs(theta_deg)) > FALL_TILT_DEG:
+        return True
+    if not ended_early:
+        return False
+    ahead = theta_deg[-1] + np.degrees(traj["theta_dot"][-1]) * dt
+    return bool(not np.isfinite(ahead) or abs(ahead) > FALL_TILT_DEG - FALL_EXTRAPOLATION_SLACK_DEG)
+
+
 def compute_metrics(traj: Trajectory, scenario: Scenario) -> dict[str, Any]:
     """Fall, tilt, settling, torque, tracking and adaptation figures of one run."""
     n = len(traj)
@@ -88,7 +114,7 @@ def compute_metrics(traj: Trajectory, scenario: Scenario) -> dict[str, Any]:
     ended_early = simulated_s is None or simulated_s < scenario.duration_s - 0.75 * dt
     finite_tilt = bool(np.all(np.isfinite(theta_deg)))
     max_tilt = float(np.max(np.abs(theta_deg))) if n and finite_tilt else None
-    fell = ended_early or not finite_tilt or (max_tilt is not None and max_tilt > FALL_TILT_DEG)
+    fell = body_fell(traj, dt, ended_early)
 
     last_push = None
     if n:
@@ -96,7 +122,7 @@ def compute_metrics(traj: Trajectory, scenario: Scenario) -> dict[str, Any]:
         last_push = started[-1] if started else None
 
     settle_time: float | None = None
-    if fell:
+    if fell or not n:
         settled = False
     elif last_push is not None:
         i = settle_index(t, theta_deg, last_push.at_s)

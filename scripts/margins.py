@@ -182,6 +182,8 @@ def judge(criterion: str, m: dict[str, Any]) -> str | None:
     """None if the run passes its criterion, else why not."""
     if m["fell"]:
         return "fell"
+    if m["ended_early"]:  # cut short upright: no verdict on the margin, so not a pass
+        return "ended early"
     sat = m["saturated_fraction"] or 0.0
     if criterion in ("balance", "no-fall") and sat > MAX_SATURATED_FRACTION:
         return f"saturated {100 * sat:.0f} %"

@@ -212,7 +212,9 @@ def test_unwritable_output_directory(fake_sim: FakeSim, tmp_path: Path, capsys) 
     blocker.write_text("not a directory")
     status, _, err = run(capsys, "sim", "--duration", "1", "--out", str(blocker / "sub"))
     assert status == 2
-    assert err.startswith("escooter: error: cannot write the results") and err.count("\n") == 1
+    assert err.startswith("escooter: error: --out ") and err.count("\n") == 1
+    assert "give --out a directory you can write" in err
+    assert fake_sim.calls == []  # refused before the run, not after it
 
 
 def test_heavy_rider_warns_once_on_one_line(fake_sim: FakeSim, tmp_path: Path, capsys) -> None:

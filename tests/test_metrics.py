@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from collections.abc import Callable
@@ -112,12 +113,53 @@ def test_a_fall() -> None:
     assert_plain_json(m)
 
 
-def test_a_run_that_stopped_early_fell() -> None:
+def test_a_run_cut_short_upright_ended_early_but_did_not_fall() -> None:
+    """A node stopped by a signal at t = 3 s, the body at 0.39 deg: not a fall."""
     s = push_scenario(5.0)
-    m = compute_metrics(make_traj(3.0, lambda t: 0.0 * t), s)
-    assert m["fell"] is True and m["ended_early"] is True
+    m = compute_metrics(make_traj(3.0, lambda t: 0.39 + 0.0 * t), s)
+    assert m["ended_early"] is True and m["fell"] is False
     assert m["duration_s"] == pytest.approx(3.0 + DT)  # its last period ends at 3 s + dt
     assert m["requested_duration_s"] == 5.0
+
+
+def test_a_record_that_stops_one_period_short_of_the_limit_fell() -> None:
+    """The plant stops when the tilt passes 45 deg, so its record ends below: 44.6 deg and
+    falling at 3 rad/s is past the limit one period later."""
+    s = push_scenario(5.0)
+    rate_dps = math.degrees(3.0)
+
+    def theta(t: np.ndarray) -> np.ndarray:
+        return np.maximum(0.0, 44.6 - rate_dps * (t[-1] - t))  # upright until the fall
+
+    traj = make_traj(2.5, theta, theta_dot=lambda t: np.full_like(t, 3.0))
+    m = compute_metrics(traj, s)
+    assert m["ended_early"] is True and m["fell"] is True
+    assert m["max_tilt_deg"] < FALL_TILT_DEG
+    assert m["settled"] is False
+    # The same record at the scenario's end, at rest: upright to the last row, no fall.
+    still = make_traj(2.5, lambda t: 30.0 + 0.0 * t)
+    assert compute_metrics(still, s)["fell"] is False
+
+
+def test_the_closed_loop_fall_and_cut_short_runs_are_told_apart() -> None:
+    """The real plant and boards: a 6 kN shove at shoulder height fells the rider (the
+    record ends below 45 deg); the same run stopped at 0.5 s, before the push, did not."""
+    from escooter.bench import LockstepBench
+    from plant.scenario import Push
+
+    s = dataclasses.replace(
+        push_scenario(3.0), pushes=(Push(at_s=1.0, force_n=6000.0, duration_s=0.2, height_m=1.5),)
+    )
+    bench = LockstepBench(s)
+    m = compute_metrics(bench.run(), s)
+    assert bench.boards.plant.plant.fell
+    assert m["fell"] is True and m["ended_early"] is True
+    assert m["max_tilt_deg"] < FALL_TILT_DEG  # the crossing itself is never recorded
+    bench = LockstepBench(s)
+    bench.advance_to(round(0.5 * RATE_HZ) + bench.boards.plant.plant.hold_ticks)
+    bench.stop()
+    m = compute_metrics(bench.boards.plant.trajectory, s)
+    assert m["ended_early"] is True and m["fell"] is False
 
 
 def test_full_length_run_did_not_end_early_whether_it_stamps_t_or_t_minus_dt() -> None:
@@ -211,7 +253,8 @@ def test_torque_saturation_tracking_and_adaptation() -> None:
 
 def test_empty_trajectory() -> None:
     m = compute_metrics(Trajectory(torque_limit_nm=80.0), push_scenario())
-    assert m["fell"] is True and m["rows"] == 0 and m["duration_s"] is None
+    assert m["ended_early"] is True and m["rows"] == 0 and m["duration_s"] is None
+    assert m["fell"] is False  # nothing ran: nothing fell
     assert_plain_json(m)
 
 

@@ -219,8 +219,8 @@ def test_a_rate_out_of_range_exits_2_with_one_line(
     assert out == ""
     lines = err.strip().splitlines()
     assert len(lines) == 1, err
-    assert "controller.rate_hz must be between 50 and 1000 Hz, got 5000" in lines[0]
-    assert "set rate_hz in [controller]" in lines[0]  # what to do about it
+    assert "controller.rate_hz must be >= 50 and <= 1000 Hz, got 5000" in lines[0]
+    assert "200 is the default" in lines[0]  # what to do about it
     assert not (tmp_path / "out").exists()
 
 
@@ -319,9 +319,12 @@ def test_extra_vehicle_fields_and_top_level_keys() -> None:
         ({"push": [{"at_s": 1.0}, {"force": 3}]}, r"unknown key 'force' in \[\[push\]\] #2"),
         ({"speed": [{"at_s": 0, "mps": 0, "x": 1}]}, r"unknown key 'x' in \[\[speed\]\] #1"),
         ({"steer": [{"at_s": 0, "rate": 1}]}, r"unknown key 'rate' in \[\[steer\]\] #1"),
-        ({"vehicle": {"rider_mass_kg": -5.0}}, r"\[vehicle\]: vehicle.rider_mass_kg must be"),
+        (
+            {"vehicle": {"rider_mass_kg": -5.0}},
+            r"\[vehicle\] rider_mass_kg must be > 0 and <= 300 kg",
+        ),
         ({"vehicle": {"rider_mass_kg": "heavy"}}, r"\[vehicle\] rider_mass_kg must be a number"),
-        ({"vehicle": {"imu_height_m": -0.1}}, r"imu_height_m must be a finite number >= 0"),
+        ({"vehicle": {"imu_height_m": -0.1}}, r"\[vehicle\] imu_height_m must be >= 0 and <= 2 m"),
         ({"vehicle": 3}, r"'vehicle' must be a table"),
         ({"duration_s": 0.0}, r"duration_s must be > 0"),
         ({"duration_s": "5"}, r"duration_s must be a number"),
@@ -330,7 +333,7 @@ def test_extra_vehicle_fields_and_top_level_keys() -> None:
         ({"controller": {"kind": "mpc"}}, r"\[controller\]: controller.kind must be one of"),
         (
             {"controller": {"rate_hz": 0}},
-            r"\[controller\]: controller.rate_hz must be between 50 and 1000 Hz, got 0",
+            r"\[controller\]: controller.rate_hz must be >= 50 and <= 1000 Hz, got 0",
         ),
         ({"push": [{"height_m": 0.1}]}, r"0.1 m above the ground, below the axle \(0.2 m\)"),
         ({"controller": {"delay_periods": -1}}, r"controller.delay_periods must be >= 0"),
@@ -344,7 +347,7 @@ def test_extra_vehicle_fields_and_top_level_keys() -> None:
         ({"speed": [{"at_s": 1}]}, r"\[\[speed\]\] #1 is missing 'mps'"),
         ({"speed": []}, r"\[\[speed\]\] is empty"),
         ({"noise": "yes"}, r"noise must be true or false"),
-        ({"initial_tilt_deg": 95}, r"initial_tilt_deg must be within"),
+        ({"initial_tilt_deg": 95}, r"initial_tilt_deg must be >= -45 and <= 45 deg, got 95"),
     ],
 )
 def test_bad_documents_say_what_and_where(doc: dict, pattern: str) -> None:
@@ -354,7 +357,7 @@ def test_bad_documents_say_what_and_where(doc: dict, pattern: str) -> None:
 
 def test_file_errors_name_the_file(tmp_path: Path) -> None:
     path = write(tmp_path, "duration_s = 5\n[vehicle]\nrider_mass_kg = -1\n")
-    with pytest.raises(ScenarioError, match=r"s\.toml: \[vehicle\]: .*rider_mass_kg"):
+    with pytest.raises(ScenarioError, match=r"s\.toml: \[vehicle\] rider_mass_kg"):
         load(path)
 
 

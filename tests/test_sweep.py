@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 
 from escooter import cli
+from escooter.exit_codes import EXIT_FELL, EXIT_OK
 from escooter.sweep.document import scenario_to_document, set_field
 from escooter.sweep.results import PARAM_PREFIX, cell, read_rows
 from escooter.sweep.spec import load_sweep
@@ -187,8 +188,8 @@ def test_a_row_rerun_alone_with_escooter_sim_gives_its_metrics(
     assert command[:3] == ["escooter", "sim", "--scenario"]
     status = cli.main([*command[1:], "--json", "--out", str(tmp_path / "sim")])
     metrics = json.loads(capsys.readouterr().out)
-    assert status == 0
     row = next(r for r in read_rows(out / "results.csv") if r["index"] == index)
+    assert status == (EXIT_FELL if row["fell"] else EXIT_OK)  # the row's verdict, as a status
     # Byte for byte as results.csv wrote them: the same floats, not close ones.
     assert {k: cell(v) for k, v in metrics.items()} == {k: cell(row[k]) for k in metrics}
 

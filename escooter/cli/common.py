@@ -6,8 +6,10 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+import tempfile
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import TextIO
 
 from escooter.exit_codes import EXIT_USAGE
@@ -201,7 +203,38 @@ def clock_mode(name: str):  # -> firmware.boards.base.Mode
     return Mode.LOCKSTEP if name == "lockstep" else Mode.REALTIME
 
 
+def check_specs(args: argparse.Namespace) -> None:
+    """--vehicle and --io parsed (and the python-can config contexts read) before anything
+    starts: a SPEC with a syntax error is bad input, exit 2, in every subcommand alike."""
+    from firmware.runtime.bus import SpecError, resolve_spec
+
+    for role in ("vehicle", "io"):
+        text = getattr(args, role, None)
+        try:
+            resolve_spec(role, text)
+        except SpecError as e:
+            flag = f"--{role} {text}" if text is not None else f"the {role} bus's config"
+            raise CliError(f"{flag}: {e}") from e
+
+
+def writable_dir(path: Path, flag: str) -> Path:
+    """`path` made if missing and shown to take a file, before anything starts (a plant
+    would find out only when it writes its results, after the whole scenario).
+
+    :raises CliError: (exit 2) naming the flag, the path, why, and what to do.
+    """
+    fix = f"give {flag} a directory you can write"
+    if path.exists() and not path.is_dir():
+        raise CliError(f"{flag} {str(path)!r} is not a directory: {fix}")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError as e:
+        reason = e.strerror or str(e)
+        raise CliError(f"{flag} {str(path)!r}: cannot write there ({reason}): {fix}") from e
+    return path
+
+
 def error(message: str) -> None:
     sys.stderr.write(f"{PROG}: error: {' '.join(str(message).split())}\n")
-
-

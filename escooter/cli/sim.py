@@ -14,10 +14,12 @@ from escooter.cli.common import (
     Progress,
     ProgressLine,
     add_scenario_choice,
+    error,
     fmt,
     load_scenario,
+    writable_dir,
 )
-from escooter.exit_codes import EXIT_FAILURE, EXIT_OK
+from escooter.exit_codes import EXIT_FAILURE, epilog, ride_status
 from plant.scenario import CONTROLLER_KINDS, MODELS, Scenario
 from plant.trajectory import Trajectory
 
@@ -32,6 +34,7 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
             "deterministic scheduler (the same as a lock-step `escooter run`, float for "
             "float), print a summary, and write trajectory.csv, metrics.json and PNG figures."
         ),
+        epilog=epilog(),
     )
     add_scenario_choice(p)
     p.add_argument("--model", choices=MODELS, help="plant model (default: the scenario's)")
@@ -65,7 +68,9 @@ def _run_scenario(scenario: Scenario, progress: Progress | None) -> Trajectory:
 
 def _summary(m: dict[str, Any], files: list[Path], out_dir: Path) -> str:
     if m["fell"]:
-        verdict = "FELL" + (" (the run ended early)" if m["ended_early"] else "")
+        verdict = "FELL"
+    elif m["ended_early"]:
+        verdict = "ENDED EARLY (the rider upright)"
     elif m["settle_time_s"] is not None:
         verdict = f"balanced; settled {m['settle_time_s']:.2f} s after the push"
     elif m["settled"]:
@@ -104,6 +109,7 @@ def run(args: argparse.Namespace) -> int:
     out_dir: Path = (
         args.out if args.out is not None else Path("out") / _safe_dir_name(scenario.name)
     )
+    writable_dir(out_dir, "--out")  # before the run, not after it
 
     progress = ProgressLine(sys.stderr, scenario.duration_s) if sys.stderr.isatty() else None
     try:
@@ -126,4 +132,9 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(metrics, indent=2, allow_nan=False))
     else:
         print(_summary(metrics, files, out_dir))
-    return EXIT_OK
+    status = ride_status(fell=metrics["fell"], ended_early=metrics["ended_early"])
+    if metrics["fell"]:
+        error(f"the rider fell at t = {fmt(metrics['duration_s'], '.3f', ' s')} (exit {status})")
+    elif metrics["ended_early"]:
+        error(f"the run ended early at {fmt(metrics['duration_s'], '.3f', ' s')} (exit {status})")
+    return status

@@ -8,7 +8,7 @@ import logging
 import shlex
 from pathlib import Path
 
-from escooter.cli.common import PROG, CliError
+from escooter.cli.common import PROG, CliError, writable_dir
 from escooter.exit_codes import EXIT_FAILURE, EXIT_OK
 
 log = logging.getLogger(__name__)
@@ -97,6 +97,7 @@ def run(args: argparse.Namespace) -> int:
         return _rerun(spec, out_dir, args.rerun)
     if args.dask is not None and args.workers is not None:
         raise CliError("--workers is for the local pool; a Dask cluster has its own workers")
+    writable_dir(out_dir, "--out")  # before the first run, not at its first row
 
     try:
         outcome = run_sweep(spec, out_dir, workers=args.workers, dask_address=args.dask)

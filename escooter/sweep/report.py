@@ -2,8 +2,10 @@
 figures, the survival map (rider mass × push impulse, a panel per controller) and the
 metrics' distributions.
 
-A run survived when it ran (no error) and did not fall. Metric statistics are over the runs
-that survived: the settling time or the RMS tilt of a run that fell is not a figure of merit.
+A run survived when it ran (no error), did not fall and was not cut short (`ended_early`
+without a fall: in a sweep of `escooter sim` runs only a fall ends a run early, but a
+results.csv may come from elsewhere). Metric statistics are over the runs that survived: the
+settling time or the RMS tilt of a run that fell is not a figure of merit.
 """
 
 from __future__ import annotations
@@ -29,7 +31,17 @@ PERCENTILES = (5, 50, 95)
 
 
 def survived(row: dict[str, Any]) -> bool:
-    return row.get("error") is None and row.get("fell") is False
+    # Rows of an older results.csv have no ended_early column: None, not cut short.
+    return row.get("error") is None and row.get("fell") is False and not row.get("ended_early")
+
+
+def fell(row: dict[str, Any]) -> bool:
+    return row.get("error") is None and row.get("fell") is True
+
+
+def cut_short(row: dict[str, Any]) -> bool:
+    """Ended early with the rider upright."""
+    return row.get("error") is None and row.get("fell") is False and bool(row.get("ended_early"))
 
 
 def numeric_metrics(rows: list[dict[str, Any]]) -> list[str]:
@@ -63,7 +75,8 @@ def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
             "controller": kind,
             "runs": len(group),
             "errors": errors,
-            "fell": len(group) - errors - len(alive),
+            "fell": sum(fell(r) for r in group),
+            "ended_early": sum(cut_short(r) for r in group),
             "survived": len(alive),
             "survival_rate": len(alive) / len(group),
         }
@@ -86,7 +99,7 @@ def write_summary(summary: list[dict[str, Any]], path: Path) -> None:
 
 def format_summary(summary: list[dict[str, Any]]) -> str:
     """The table printed at the end of a sweep: median [5th–95th percentile] of survivors."""
-    head = ["controller", "runs", "survived", "fell", "errors"]
+    head = ["controller", "runs", "survived", "fell", "cut short", "errors"]
     head += [f"{label} ({unit})" for _, label, unit in SHOWN]
     lines = [head]
     for s in summary:
@@ -95,6 +108,7 @@ def format_summary(summary: list[dict[str, Any]]) -> str:
             str(s["runs"]),
             f"{100.0 * s['survival_rate']:.1f} %",
             str(s["fell"]),
+            str(s["ended_early"]),
             str(s["errors"]),
         ]
         for name, _, _ in SHOWN:
@@ -126,7 +140,7 @@ def _edges(values: np.ndarray, most: int = 12) -> np.ndarray:
 
 def survival_map(rows: list[dict[str, Any]], path: Path) -> Path:
     """Survival rate per (rider mass, push impulse) cell, a panel per controller, with each
-    run drawn over it (o survived, x fell)."""
+    run drawn over it (o survived, x fell or was cut short)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -153,7 +167,15 @@ def survival_map(rows: list[dict[str, Any]], path: Path) -> Path:
             rate = np.where(runs > 0, kept / runs, np.nan)
         mesh = ax.pcolormesh(xe, ye, rate.T, cmap="RdYlGn", vmin=0.0, vmax=1.0, alpha=0.75)
         ax.scatter(mass[alive], impulse[alive], s=9, marker="o", c="k", lw=0, label="survived")
-        ax.scatter(mass[~alive], impulse[~alive], s=14, marker="x", c="k", lw=0.8, label="fell")
+        ax.scatter(
+            mass[~alive],
+            impulse[~alive],
+            s=14,
+            marker="x",
+            c="k",
+            lw=0.8,
+            label="fell or cut short",
+        )
         ax.set_title(f"{kind}: {100.0 * alive.mean():.0f} % of {len(group)} survived")
         ax.set_xlabel("rider mass (kg)")
         ax.grid(alpha=0.2)
