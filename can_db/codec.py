@@ -6,6 +6,11 @@ and checking the end-to-end protection of `can_db.e2e` (CRC-8, rolling counters)
 layout of every message is read from cantools' objects once and compiled to code
 (`can_db.compiled`); messages it cannot compile (multiplexed ones) go through cantools.
 The CRC is encoded at 0, computed over the other bytes, then patched into its byte.
+
+Secured messages (a ``*_MAC`` signal, `can_db.secoc`): a plain `Codec` writes and checks
+the CRC of authentication off in the MAC field's first byte; a codec given a node's
+`SecOCSession` (`Codec.with_session`) writes the MAC instead and verifies it in
+`decode_checked`, where a frame that fails comes back with the reason "auth".
 """
 
 from __future__ import annotations
@@ -21,7 +26,8 @@ import can
 from cantools.database.can import Database, Message, Signal
 
 from can_db.compiled import Checks, MessagePlan, compile_message
-from can_db.e2e import COUNTER_SUFFIX, CRC_SUFFIX, crc8_j1850
+from can_db.e2e import COUNTER_SUFFIX, CRC_SUFFIX, MAC_SUFFIX, crc8_j1850
+from can_db.secoc import SecOCSession, SecuredLayout
 
 log = logging.getLogger(__name__)
 
@@ -34,6 +40,7 @@ REASON_LENGTH = "length"
 REASON_CRC = "crc"
 REASON_RANGE = "range"
 REASON_CHOICE = "choice"
+REASON_AUTH = "auth"  # a secured frame's MAC did not verify with a fresh freshness value
 _REASONS = {
     "length": REASON_LENGTH,
     "crc": REASON_CRC,
@@ -114,6 +121,45 @@ def _crc_byte_index(message: Message, signal: Signal) -> int:
     return signal.start // 8
 
 
+def _secured_layout(message: Message, mac: Signal, counter: Signal | None) -> SecuredLayout:
+    """Where `message` keeps its MAC and truncated freshness; the DBC must make it plain
+    bytes (little-endian, unsigned, whole bytes, raw = physical) and give a counter."""
+    where = f"{message.name}.{mac.name}"
+    if (
+        mac.byte_order != "little_endian"
+        or mac.start % 8
+        or mac.length % 8
+        or not 16 <= mac.length <= 64
+        or mac.is_signed
+        or mac.is_float
+        or mac.scale != 1
+        or mac.offset != 0
+    ):
+        raise ValueError(
+            f"{where} must be an unsigned little-endian field of 2 to 8 whole bytes with "
+            f"scale 1 and offset 0 to hold a MAC (got start bit {mac.start}, length "
+            f"{mac.length}); fix the DBC or rename it so it does not end in {MAC_SUFFIX}"
+        )
+    if counter is None:
+        raise ValueError(
+            f"{message.name} has a MAC but no {COUNTER_SUFFIX} signal, whose bits are the "
+            "truncated freshness value: add one to the DBC"
+        )
+    if len(message.senders) != 1:
+        raise ValueError(f"{message.name} is secured but has senders {message.senders}: give one")
+    return SecuredLayout(
+        name=message.name,
+        frame_id=message.frame_id,
+        sender=message.senders[0],
+        length=message.length,
+        mac_signal=mac.name,
+        mac_byte=mac.start // 8,
+        mac_bytes=mac.length // 8,
+        counter=counter.name,
+        counter_bits=counter.length,
+    )
+
+
 def _is_integral(signal: Signal) -> bool:
     return (
         not signal.is_float
@@ -173,6 +219,8 @@ class _Spec:
     raw_choices: tuple[tuple[str, frozenset[int]], ...]
     # The compiled bit-field codec (`can_db.compiled`); None: cantools does the work.
     plan: MessagePlan | None
+    # Secured messages: where the MAC is (a codec with a key verifies it in decode_checked).
+    secured: SecuredLayout | None = None
 
 
 def _raw_extremes(signal: Signal) -> tuple[int, int] | None:
@@ -208,7 +256,9 @@ def _in_order(message: Message) -> bool:
     return list(decoded) == [s.name for s in message.signals]
 
 
-def _build_spec(message: Message, crc: tuple[str, int] | None) -> _Spec:
+def _build_spec(
+    message: Message, crc: tuple[str, int] | None, secured: SecuredLayout | None = None
+) -> _Spec:
     crc_name, crc_byte = crc if crc is not None else (None, 0)
     crc_signal = message.get_signal_by_name(crc_name) if crc_name is not None else None
     tx = []
@@ -266,6 +316,7 @@ def _build_spec(message: Message, crc: tuple[str, int] | None) -> _Spec:
         _scaled_type(s) is (int if integral else float)
         for s, (_, integral) in zip(message.signals, rx, strict=True)
     )
+    checks = None if raw_choices else Checks(tuple(ranges), tuple(choices), _REASONS)
     return _Spec(
         message=message,
         name=message.name,
@@ -284,11 +335,9 @@ def _build_spec(message: Message, crc: tuple[str, int] | None) -> _Spec:
         choices=tuple(choices),
         raw_choices=tuple(raw_choices),
         plan=compile_message(
-            message,
-            {t.name: (t.low, t.high) for t in tx if t.bounded},
-            crc,
-            None if raw_choices else Checks(tuple(ranges), tuple(choices), _REASONS),
+            message, {t.name: (t.low, t.high) for t in tx if t.bounded}, crc, checks
         ),
+        secured=secured,
     )
 
 
@@ -297,7 +346,9 @@ class Codec:
 
     Stateless apart from lookup tables built once here (and `decode_checked`'s cache of the
     latest payload of each message, a pure function of it), so one instance may serve any
-    number of boards; rolling counters live with the sender (`RollingCounter`).
+    number of boards; rolling counters live with the sender (`RollingCounter`). The one
+    exception is a codec made by `with_session`: it carries one node's authentication
+    state, so it serves that node alone.
     """
 
     def __init__(self, db: Database) -> None:
@@ -307,28 +358,54 @@ class Codec:
         self._by_id: dict[int, Message] = {
             m.frame_id: m for m in db.messages if not m.is_extended_frame
         }
+        # Message → (the signal holding its CRC, its byte): the CRC signal, or for a secured
+        # message the MAC's first byte (authentication off).
         self._crc: dict[str, tuple[str, int]] = {}
         self._counter: dict[str, str] = {}
+        self._secured: dict[str, SecuredLayout] = {}
         for message in db.messages:
             crcs = [s for s in message.signals if s.name.endswith(CRC_SUFFIX)]
+            macs = [s for s in message.signals if s.name.endswith(MAC_SUFFIX)]
             counters = [s for s in message.signals if s.name.endswith(COUNTER_SUFFIX)]
-            if len(crcs) > 1 or len(counters) > 1:
+            if len(crcs) + len(macs) > 1 or len(counters) > 1:
                 raise ValueError(
-                    f"{message.name} has several {CRC_SUFFIX}/{COUNTER_SUFFIX} signals "
-                    f"({[s.name for s in crcs + counters]}): keep at most one of each"
+                    f"{message.name} has several {CRC_SUFFIX}/{MAC_SUFFIX}/{COUNTER_SUFFIX} "
+                    f"signals ({[s.name for s in crcs + macs + counters]}): keep at most one "
+                    f"counter and one CRC or MAC"
                 )
             if crcs:
                 self._crc[message.name] = (crcs[0].name, _crc_byte_index(message, crcs[0]))
+            if macs:
+                layout = _secured_layout(message, macs[0], counters[0] if counters else None)
+                self._secured[message.name] = layout
+                self._crc[message.name] = (macs[0].name, layout.mac_byte)
             if counters:
                 self._counter[message.name] = counters[0].name
         self._specs: dict[str, _Spec] = {
-            m.name: _build_spec(m, self._crc.get(m.name)) for m in db.messages
+            m.name: _build_spec(m, self._crc.get(m.name), self._secured.get(m.name))
+            for m in db.messages
         }
         self._specs_by_id: dict[int, _Spec] = {
             frame_id: self._specs[m.name] for frame_id, m in self._by_id.items()
         }
         # decode_checked's cache: frame ID → (payload, values, fault) of its latest call.
         self._last_checked: dict[int, tuple[bytes, SignalValues, str | None]] = {}
+        self._session: SecOCSession | None = None
+
+    def with_session(self, session: SecOCSession) -> Codec:
+        """This codec for one node, with its authentication (`can_db.secoc`): the same
+        compiled tables, the node's key and freshness. With a key, secured frames get their
+        MAC on encode and have it verified by `decode_checked`; without one (authentication
+        off) they carry the CRC as from a plain codec, and a frame that fails it is logged
+        as perhaps authenticated."""
+        twin = copy.copy(self)
+        twin._session = session
+        twin._last_checked = {}  # the plain cache holds CRC verdicts, not MAC ones
+        return twin
+
+    @property
+    def session(self) -> SecOCSession | None:
+        return self._session
 
     @property
     def db(self) -> Database:
@@ -359,9 +436,15 @@ class Codec:
         return repr(attribute.value) if attribute is not None else "(unnamed)"
 
     def is_protected(self, name: str) -> bool:
-        """True when `name` carries a CRC that `encode` fills and `check` verifies."""
+        """True when `name` carries a CRC (or a MAC) that `encode` fills and `check` (or a
+        session codec's `decode_checked`) verifies."""
         self.message(name)
         return name in self._crc
+
+    def secured(self, name: str) -> SecuredLayout | None:
+        """Where secured message `name` keeps its MAC, None for one without a MAC."""
+        self.message(name)
+        return self._secured.get(name)
 
     def counter_signal(self, name: str) -> str | None:
         """The name of `name`'s rolling counter signal, or None if it has none."""
@@ -435,6 +518,8 @@ class Codec:
             # limits. Anything else (None) takes the general path below, with its messages.
             data = plan.encode_checked(signals)
             if data is not None:
+                if spec.secured is not None and self._session is not None:
+                    data = self._protect(spec.secured, data, signals)
                 return EncodedMessage.standard(spec.frame_id, data)
         known = spec.known
         given = signals.keys()
@@ -482,7 +567,18 @@ class Codec:
             else:
                 values[crc_name] = crc
                 data = pack(values)
+        if spec.secured is not None and self._session is not None:
+            data = self._protect(spec.secured, data, signals)
         return EncodedMessage.standard(spec.frame_id, data)
+
+    def _protect(
+        self, layout: SecuredLayout, data: bytes | bytearray, signals: Mapping[str, object]
+    ) -> bytearray:
+        """`data` with its MAC (authentication on), else as it is (the CRC is in)."""
+        frame = bytearray(data)
+        assert self._session is not None
+        self._session.protect(layout, frame, int(signals[layout.counter]))  # type: ignore[call-overload]
+        return frame
 
     def name_of(self, msg: can.Message) -> str | None:
         """The message name for `msg`'s ID, None if this database does not define it."""
@@ -528,6 +624,8 @@ class Codec:
         if spec is None:
             return None
         data = bytes(msg.data)
+        if spec.secured is not None and self._session is not None:
+            return self._decode_secured(spec, data, self._session)
         # One frame on a bus reaches several receivers, which often share this codec: the
         # latest payload of each message is decoded once for all of them.
         last = self._last_checked.get(spec.frame_id)
@@ -548,6 +646,32 @@ class Codec:
         # A fresh copy for each caller: a board may keep or change the dict it was given.
         self._last_checked[spec.frame_id] = (data, dict(values), fault)
         return spec.name, values, fault
+
+    def _decode_secured(
+        self, spec: _Spec, data: bytes, session: SecOCSession
+    ) -> tuple[str, SignalValues, str | None]:
+        """decode_checked of a secured message for a node with a session: no cache (the
+        verdict depends on the node's freshness)."""
+        layout = spec.secured
+        assert layout is not None
+        if not session.authenticated:
+            fault = self._frame_fault(spec, data)
+            if fault == REASON_CRC:
+                session.crc_failed(layout)
+            if fault is not None:
+                return spec.name, {}, fault
+            values = self._values(spec, data)
+            fault = self._value_fault(spec, data, values)
+            return spec.name, ({} if fault is not None else values), fault
+        if len(data) != spec.length:
+            return spec.name, {}, REASON_LENGTH
+        # The MAC before the values' checks, as SecOC verifies before anything reads the
+        # frame: a forged frame is "auth" whatever it holds.
+        values = self._values(spec, data)
+        if not session.verify(layout, data, int(values[layout.counter])):
+            return spec.name, {}, REASON_AUTH
+        fault = self._value_fault(spec, data, values)
+        return spec.name, ({} if fault is not None else values), fault
 
     @staticmethod
     def _values(spec: _Spec, data: bytes) -> SignalValues:
@@ -599,7 +723,9 @@ class Codec:
 
         Reasons, in the order checked: "length" (DLC differs from the DBC), "crc" (the CRC
         byte does not match), "range" (a value outside its DBC [min, max]), "choice" (an
-        enumerated signal holds a number its VAL_ table does not name).
+        enumerated signal holds a number its VAL_ table does not name). A secured message's
+        MAC field is checked as with authentication off (its CRC); the MAC itself needs the
+        receiver's freshness, which a session codec's `decode_checked` has.
         """
         spec = self._spec(name)
         data = bytes(data)

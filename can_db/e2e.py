@@ -9,6 +9,9 @@ vehicle DBC the CRC is always the last byte, so the CRC covers bytes 0 â€¦ DLCâˆ
 The sender owns a `RollingCounter` per message and passes its value; the receiver owns a
 `CounterCheck` per message and feeds it the decoded counter of every frame that passed
 `Codec.check`.
+
+A *secured* message has a ``*_MAC`` signal in place of the CRC (`can_db.secoc`); without
+authentication its first byte carries this CRC, over the other bytes, the rest zero.
 """
 
 from __future__ import annotations
@@ -17,6 +20,10 @@ import enum
 
 CRC_SUFFIX = "_CRC"
 COUNTER_SUFFIX = "_COUNTER"
+# A secured message's MAC (`can_db.secoc`): in place of the CRC, filled by the codec too.
+MAC_SUFFIX = "_MAC"
+# The signals a sender never gives: the codec computes them.
+FILLED_SUFFIXES = (CRC_SUFFIX, MAC_SUFFIX)
 
 
 def _crc8_j1850_table() -> tuple[int, ...]:

@@ -106,6 +106,10 @@ class LaunchConfig:
     python: str = sys.executable
     # Told the buses once they are chosen, before anything starts (where to sniff them).
     announce: Callable[[Mapping[str, BusSpec]], None] | None = None
+    # SecOC (escooter.keys): the key file every node is given; None: each finds the
+    # per-user one. no_auth: every node runs with authentication off.
+    secoc_key: Path | None = None
+    no_auth: bool = False
 
 
 @dataclass
@@ -150,6 +154,10 @@ def _node_argv(config: LaunchConfig, specs: Mapping[str, BusSpec]) -> list[str]:
         argv += ["--duration", repr(config.duration)]
     if config.seed is not None:
         argv += ["--seed", str(config.seed)]
+    if config.no_auth:
+        argv.append("--no-auth")
+    elif config.secoc_key is not None:
+        argv += ["--secoc-key", str(config.secoc_key)]
     return argv
 
 

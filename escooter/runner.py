@@ -49,6 +49,7 @@ import can_db
 from can_db.codec import Codec
 from escooter.bench import make_boards
 from escooter.exit_codes import EXIT_FAILURE, EXIT_OK, EXIT_USAGE
+from escooter.keys import KeyFileError, Security
 from firmware.boards.base import IO, VEHICLE, Board, Mode
 from firmware.boards.hmi import HmiBoard
 from firmware.runtime.bus import BusOpenError, BusSpec, SpecError, open_bus, resolve_spec
@@ -485,6 +486,7 @@ def run_node(
     ready_file: Path | None = None,
     done_file: Path | None = None,
     bus_grace_s: float = BUS_GRACE_S,
+    security: Security | None = None,
 ) -> int:
     """Run one node in this process; returns the exit status.
 
@@ -493,6 +495,8 @@ def run_node(
     :param ready_file: the plant writes its pid there once it listens on the vehicle bus.
     :param done_file: the plant writes it at the scenario's end and ticks on (`run_plant`).
     :param bus_grace_s: how long a lost bus is reopened before the node stops.
+    :param security: the node's SecOC key or authentication off (`escooter.keys`); None:
+        the per-user key, made on first use.
     :raises NodeError: a bus that cannot be opened, bad arguments, a board that never came,
         a bus lost and not back within `bus_grace_s`.
     """
@@ -502,7 +506,20 @@ def run_node(
     buses, specs = open_buses(vehicle_spec, io_spec)
     log.info("%s: vehicle bus %s, io bus %s", choice.attr, specs[VEHICLE], specs[IO])
     try:
-        node = Node(board, buses, mode, reopen=reopener(specs), bus_grace_s=bus_grace_s)
+        if security is None:
+            try:
+                security = Security.from_options()
+            except KeyFileError as error:
+                raise NodeError(str(error), EXIT_USAGE) from error
+        security.announce(choice.attr)
+        node = Node(
+            board,
+            buses,
+            mode,
+            codecs=security.codecs(board.node),
+            reopen=reopener(specs),
+            bus_grace_s=bus_grace_s,
+        )
     except Exception:
         for bus in {id(b): b for b in buses.values()}.values():
             bus.shutdown()

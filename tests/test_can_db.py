@@ -24,7 +24,13 @@ from can_db import (
 )
 from can_db.bus_load import bus_load_percent, frame_bits_worst_case, lowest_bitrate
 from can_db.codec import Codec, FrameError, extend_tick, tick_low
-from can_db.e2e import CounterCheck, CounterStatus, RollingCounter, crc8_j1850
+from can_db.e2e import (
+    FILLED_SUFFIXES,
+    CounterCheck,
+    CounterStatus,
+    RollingCounter,
+    crc8_j1850,
+)
 
 BOTH = pytest.mark.parametrize("load", [load_vehicle, load_io], ids=["vehicle", "io"])
 
@@ -46,10 +52,10 @@ def _mid_value(signal: Signal) -> float | int:
 def _forge(codec: Codec, name: str, values: dict[str, float]) -> bytes:
     """A payload with a *valid* CRC but values the codec's own encode refuses to send."""
     message = codec.message(name)
-    crc_name = next(s.name for s in message.signals if s.name.endswith("_CRC"))
-    data = message.encode({**values, crc_name: 0}, strict=False)
-    body = data[:-1]  # the CRC is the last byte in escooter.dbc
-    return message.encode({**values, crc_name: crc8_j1850(body)}, strict=False)
+    crc = next(s for s in message.signals if s.name.endswith(FILLED_SUFFIXES))
+    data = message.encode({**values, crc.name: 0}, strict=False)
+    i = crc.start // 8  # the CRC's byte (a MAC field's first, with authentication off)
+    return message.encode({**values, crc.name: crc8_j1850(data[:i] + data[i + 1 :])}, strict=False)
 
 
 # --- the databases -------------------------------------------------------------------------
@@ -204,7 +210,9 @@ def test_round_trip_every_message(load, name: str) -> None:
     db = load()
     message: Message = db.get_message_by_name(name)
     codec = Codec(db)
-    values = {s.name: _mid_value(s) for s in message.signals if not s.name.endswith("_CRC")}
+    values = {
+        s.name: _mid_value(s) for s in message.signals if not s.name.endswith(FILLED_SUFFIXES)
+    }
     frame = codec.encode(message.name, values)
     assert frame.arbitration_id == message.frame_id and not frame.is_extended_id
     assert frame.dlc == message.length
@@ -224,12 +232,14 @@ def test_encode_accepts_choice_names_and_fills_crc(vehicle: Codec) -> None:
         {"TORQUE_L": 12.34, "TORQUE_R": -56.78, "MODE": "BALANCE", "TORQUE_CMD_COUNTER": 9},
     )
     data = bytes(frame.data)
-    assert data[-1] == crc8_j1850(data[:-1])
+    # A secured message without a session: the MAC field holds the CRC of authentication
+    # off in its first byte (byte 5), over the other bytes, and zeros.
+    assert data[5] == crc8_j1850(data[:5] + data[6:]) and data[6:] == b"\0\0"
     _, decoded = vehicle.decode(frame)
     assert decoded["MODE"] == 1 and decoded["TORQUE_CMD_COUNTER"] == 9
     assert decoded["TORQUE_L"] == pytest.approx(12.34) and decoded["TORQUE_R"] == -56.78
     # A stale CRC handed in (re-encoding a decoded frame) is replaced, not trusted.
-    again = vehicle.encode("TORQUE_CMD", {**decoded, "TORQUE_CMD_CRC": 0})
+    again = vehicle.encode("TORQUE_CMD", {**decoded, "TORQUE_CMD_MAC": 0})
     assert bytes(again.data) == data
 
 
@@ -298,7 +308,7 @@ def test_adaptive_estimates_travel_as_float32(vehicle: Codec) -> None:
 def test_defaults_are_encodable(vehicle: Codec) -> None:
     for name in vehicle.names:
         defaults = vehicle.defaults(name)
-        assert not any(k.endswith("_CRC") for k in defaults)
+        assert not any(k.endswith(FILLED_SUFFIXES) for k in defaults)
         assert vehicle.check(name, vehicle.encode(name, defaults).data) is None
 
 
@@ -307,8 +317,8 @@ def test_decode_foreign_and_malformed_frames(vehicle: Codec) -> None:
     extended = can.Message(arbitration_id=0x110, data=bytes(6), is_extended_id=True)
     assert vehicle.decode(extended) is None
     with pytest.raises(FrameError) as caught:
-        vehicle.decode(can.Message(arbitration_id=0x110, data=bytes(8), is_extended_id=False))
-    assert caught.value.reason == "length"
+        vehicle.decode(can.Message(arbitration_id=0x110, data=bytes(6), is_extended_id=False))
+    assert caught.value.reason == "length"  # TORQUE_CMD has 8 bytes since it has a MAC
 
 
 def test_tick_low_and_extend() -> None:
@@ -390,9 +400,10 @@ def test_vehicle_bus_load() -> None:
     assert 10.0 < load_1m < 15.0  # < 25 % required, ≲ 15 % aimed at
     assert bus_load_percent(db, 500_000) == pytest.approx(2 * load_1m)
     assert lowest_bitrate(db, limit_percent=50.0) == 500_000
-    # Emergency frames only add when something happens: a burst of all four at 5 ms still fits.
+    # Emergency frames only add when something happens: a burst of all four at 5 ms still
+    # fits (25.5 %: the MACs of TORQUE_CMD and WHEEL_STATUS_L/R add 0.8 % to every period).
     burst = {emcy_name(n): 5 for n in NODE_IDS}
-    assert bus_load_percent(db, 1_000_000, periods_override=burst) < 25.0
+    assert bus_load_percent(db, 1_000_000, periods_override=burst) < 27.0
 
 
 # --- command-line tools --------------------------------------------------------------------
@@ -465,7 +476,7 @@ def _reference_check(message: Message, data: bytes) -> str | None:
     """The check, signal by signal, with a second (raw) decode for the choices."""
     if len(data) != message.length:
         return "length"
-    crc = next((s for s in message.signals if s.name.endswith("_CRC")), None)
+    crc = next((s for s in message.signals if s.name.endswith(FILLED_SUFFIXES)), None)
     if crc is not None:
         i = crc.start // 8
         if data[i] != crc8_j1850(data[:i] + data[i + 1 :]):
@@ -493,7 +504,7 @@ def _typed(values: dict[str, float | int]) -> dict[str, tuple[type, float | int 
 def _payloads(message: Message, rng) -> list[bytes]:
     """Random payloads, half of them with a correct CRC (so that the value checks run),
     plus a short and a long one."""
-    crc = next((s for s in message.signals if s.name.endswith("_CRC")), None)
+    crc = next((s for s in message.signals if s.name.endswith(FILLED_SUFFIXES)), None)
     out = []
     for k in range(300):
         data = bytearray(rng.randbytes(message.length))
@@ -561,7 +572,7 @@ def test_encode_is_the_strict_double_encode(load, name: str) -> None:
 
     codec = Codec(load())
     message = codec.message(name)
-    crc = next((s.name for s in message.signals if s.name.endswith("_CRC")), None)
+    crc = next((s.name for s in message.signals if s.name.endswith(FILLED_SUFFIXES)), None)
     rng = random.Random(name)
     for _ in range(100):
         values: dict[str, float] = {}
@@ -654,5 +665,5 @@ def test_encode_with_values_outside_the_fast_path(vehicle: Codec) -> None:
     with pytest.raises(TypeError, match="must be a number"):
         vehicle.encode("TORQUE_CMD", {**base, "TORQUE_L": None})
     # A CRC handed in is allowed and replaced.
-    with_crc = vehicle.encode("TORQUE_CMD", {**base, "TORQUE_CMD_CRC": 17})
+    with_crc = vehicle.encode("TORQUE_CMD", {**base, "TORQUE_CMD_MAC": 17})
     assert bytes(with_crc.data) == bytes(vehicle.encode("TORQUE_CMD", base).data)

@@ -19,6 +19,7 @@ from cantools.database.can import Database, Message
 from can_db import load_io, load_vehicle
 from can_db.codec import Codec
 from can_db.compiled import compile_message
+from can_db.e2e import FILLED_SUFFIXES
 
 ROUNDS = 300
 
@@ -167,7 +168,7 @@ def test_a_raw_value_outside_its_field_is_refused() -> None:
     plan = compile_message(load_vehicle().get_message_by_name("TORQUE_CMD"))
     assert plan is not None
     values = dict.fromkeys(("TORQUE_L", "TORQUE_R", "MODE", "TORQUE_CMD_COUNTER"), 0.0)
-    values["TORQUE_CMD_CRC"] = 0.0
+    values["TORQUE_CMD_MAC"] = 0.0
     values["TORQUE_L"] = 400.0  # 40000 raw: beyond a signed 16-bit field
     with pytest.raises(ValueError, match="TORQUE_L: raw value 40000 does not fit"):
         plan.encode(values)
@@ -191,7 +192,7 @@ def test_the_checked_encode_is_the_general_path(codec: Codec, name: str) -> None
     plan = compile_message(message)
     assert plan is not None
     rng = random.Random(f"checked {name}")
-    crc = next((s.name for s in message.signals if s.name.endswith("_CRC")), None)
+    crc = next((s.name for s in message.signals if s.name.endswith(FILLED_SUFFIXES)), None)
     for _ in range(ROUNDS):
         values = {k: v for k, v in random_raw(rng, message).items() if k != crc}
         if rng.random() < 0.5:  # ints where the raw grid allows, as boards send counters
@@ -212,7 +213,7 @@ def test_the_checked_encode_leaves_the_odd_cases_to_the_general_path() -> None:
         {**base, "TORQUE_L": 100.5},  # outside the DBC limits
         {**base, "TORQUE_L": float("nan")},
         {**base, "MODE": True},  # a bool is no plain number here
-        {**base, "TORQUE_CMD_CRC": 0},  # the CRC given too
+        {**base, "TORQUE_CMD_MAC": 0},  # the CRC given too
         {k: v for k, v in base.items() if k != "MODE"},  # one missing
     ]
     for values in odd:
@@ -238,7 +239,7 @@ def test_the_checked_decode_is_decode_plus_check(codec: Codec, name: str) -> Non
     random payloads (most with a bad CRC) and on good frames with random values."""
     message = codec.message(name)
     rng = random.Random(f"checked decode {name}")
-    crc = next((s.name for s in message.signals if s.name.endswith("_CRC")), None)
+    crc = next((s.name for s in message.signals if s.name.endswith(FILLED_SUFFIXES)), None)
     payloads = [rng.randbytes(message.length) for _ in range(ROUNDS)]
     payloads += [rng.randbytes(message.length + 1), b""]
     for _ in range(ROUNDS):

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from escooter.cli.common import (
     PROG,
@@ -16,6 +17,9 @@ from escooter.cli.common import (
     load_scenario,
 )
 from firmware.wheel_driver import SIDES
+
+if TYPE_CHECKING:
+    from escooter.keys import Security
 
 
 def add_subparser(subparsers: argparse._SubParsersAction) -> None:
@@ -48,9 +52,40 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
         help="how long a lost bus (adapter unplugged, bus-off) is reopened before the node "
         "stops with zero torque and exits 1 (default: the runtime's BUS_GRACE_S, 2 s)",
     )
+    add_auth_args(p)
     p.add_argument("--ready-file", type=Path, metavar="FILE", help=argparse.SUPPRESS)
     p.add_argument("--done-file", type=Path, metavar="FILE", help=argparse.SUPPRESS)
     p.set_defaults(func=run)
+
+
+def add_auth_args(p: argparse.ArgumentParser) -> None:
+    """--secoc-key / --no-auth, for `escooter node` and `escooter run` alike."""
+    p.add_argument(
+        "--secoc-key",
+        type=Path,
+        metavar="FILE",
+        help="the boards' shared AES-128 key (32 hex digits, mode 0600) that authenticates "
+        "TORQUE_CMD and WHEEL_STATUS_L/R (default: the per-user key, "
+        "$XDG_CONFIG_HOME/escooter/secoc.key or ~/.config/escooter/secoc.key, made on "
+        "first use; docs/security.md)",
+    )
+    p.add_argument(
+        "--no-auth",
+        action="store_true",
+        help="authentication off, for hardware without AES: a CRC only, and anyone on the "
+        "bus can command torque (a warning says so)",
+    )
+
+
+def security_of(args: argparse.Namespace) -> Security:
+    """The `Security` the options ask for; a CliError (exit 2) for a key file that cannot be
+    used."""
+    from escooter.keys import KeyFileError, Security  # the runtime's imports: only when run
+
+    try:
+        return Security.from_options(args.secoc_key, args.no_auth)
+    except KeyFileError as error:
+        raise CliError(str(error)) from error
 
 
 def run(args: argparse.Namespace) -> int:
@@ -66,6 +101,7 @@ def run(args: argparse.Namespace) -> int:
     if args.bus_grace is not None and not 0 < args.bus_grace < float("inf"):
         raise CliError(f"--bus-grace {args.bus_grace}: give a positive number of seconds")
     scenario = load_scenario(args)
+    security = security_of(args)
     try:
         return run_node(
             args.kind,
@@ -78,6 +114,7 @@ def run(args: argparse.Namespace) -> int:
             args.expect,
             ready_file=args.ready_file,
             done_file=args.done_file,
+            security=security,
             **({} if args.bus_grace is None else {"bus_grace_s": args.bus_grace}),
         )
     except NodeError as e:

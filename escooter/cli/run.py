@@ -18,6 +18,7 @@ from escooter.cli.common import (
     fmt,
     load_scenario,
 )
+from escooter.cli.node import add_auth_args, security_of
 from escooter.exit_codes import EXIT_FAILURE
 
 if TYPE_CHECKING:
@@ -66,6 +67,7 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
         help="let the HMI draw its LCD on this terminal (else into DIR/hmi.out)",
     )
     p.add_argument("--json", action="store_true", help="print only the metrics, as JSON, on stdout")
+    add_auth_args(p)
     p.set_defaults(func=run)
 
 
@@ -111,6 +113,12 @@ def run(args: argparse.Namespace) -> int:
     from firmware.runtime.bus import sniff_hint
 
     scenario = load_scenario(args)  # fails here, once, rather than in every node
+    security = security_of(args)  # the key read (or made) once, before any node starts
+    if security.key is None:
+        sys.stderr.write(
+            f"{PROG} run: warning: authentication OFF (--no-auth): any sender on the bus "
+            "can command torque\n"
+        )
     try:
         config = LaunchConfig(
             log_dir=args.log_dir,
@@ -123,6 +131,8 @@ def run(args: argparse.Namespace) -> int:
             nodes=parse_nodes(args.nodes),
             hmi_on_terminal=args.hmi_terminal,
             announce=_announce_buses,
+            secoc_key=None if security.key is None else Path(security.source),
+            no_auth=security.key is None,
         )
         result = launch(config)
     except LaunchError as e:

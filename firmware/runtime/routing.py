@@ -27,7 +27,7 @@ from can.interfaces.virtual import VirtualBus
 
 import can_db
 from can_db.codec import Codec
-from can_db.e2e import CRC_SUFFIX, CounterCheck
+from can_db.e2e import FILLED_SUFFIXES, CounterCheck
 from firmware.boards.base import IO, VEHICLE, Board, Mode
 from firmware.runtime.clock import TICK_FRAME
 from firmware.runtime.inproc import InProcBus
@@ -163,7 +163,7 @@ def message_info(codec: Codec, name: str, node: str) -> MessageInfo:
     message = codec.message(name)
     names = frozenset(s.name for s in message.signals)
     protected = codec.is_protected(name)
-    crc = {s.name for s in message.signals if protected and s.name.endswith(CRC_SUFFIX)}
+    crc = {s.name for s in message.signals if protected and s.name.endswith(FILLED_SUFFIXES)}
     counter = codec.counter_signal(name)
     bits = message.get_signal_by_name(counter).length if counter else 0
     required = names - crc
