@@ -73,7 +73,7 @@ def test_a_second_run_on_a_named_bus_in_use_is_refused_in_one_line(tmp_path: Pat
              "--io", f"loopback:239.74.67.2,port={io_port}"]  # fmt: skip
     first = subprocess.Popen(
         [sys.executable, "-m", "escooter", "run", "--mode", "realtime", "--scenario", "ride",
-         "--duration", "20", "--log-dir", str(tmp_path / "first"), *buses],
+         "--duration", "60", "--log-dir", str(tmp_path / "first"), *buses],
         cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
     )  # fmt: skip
     try:

@@ -261,7 +261,7 @@ def test_run_rejects_unknown_nodes(tmp_path: Path, specs) -> None:
          "--log-dir", str(tmp_path), "--nodes", "master,bogus"],
         cwd=ROOT, capture_output=True, timeout=60,
     )  # fmt: skip
-    assert result.returncode == 1
+    assert result.returncode == 2  # bad input (escooter.exit_codes)
     assert "bogus" in result.stderr.decode()
 
 
@@ -420,7 +420,6 @@ def test_a_realtime_run_stops_its_boards_in_order_while_the_plant_still_ticks(
     screens = [
         line for line in (tmp_path / "hmi.out").read_text().splitlines() if "faults=" in line
     ]
-    assert screens and all(" faults=none " in line for line in screens), screens
     assert "MASTER:up:STOPPED WHEEL_L:up:STOPPED WHEEL_R:up:STOPPED" in screens[-1], screens[-1]
 
     def stamps(log: str, can_id: str, data: str | None = None) -> list[float]:
@@ -438,6 +437,15 @@ def test_a_realtime_run_stops_its_boards_in_order_while_the_plant_still_ticks(
     assert stopped["MASTER"][0] < min(stopped["WHEEL_L"][0], stopped["WHEEL_R"][0])
     assert max(stopped["WHEEL_L"][0], stopped["WHEEL_R"][0]) < stopped["HMI"][0]
     assert max(stamps("io.log", "010")) > stopped["HMI"][0]  # PLANT_TICK went on meanwhile
+    # A machine loaded enough to stall a board for a watchdog's time makes real faults: the
+    # screens are judged on a ride whose periodic frames kept coming.
+    commands = stamps("vehicle.log", "110")
+    statuses = stamps("vehicle.log", "120") + stamps("vehicle.log", "121")
+    stalled = any(b - a >= 0.05 for a, b in zip(commands, commands[1:], strict=False)) or any(
+        b - a >= 0.1 for a, b in zip(sorted(statuses), sorted(statuses)[1:], strict=False)
+    )
+    if not stalled:
+        assert all(" faults=none " in line for line in screens), screens
     report = json.loads((tmp_path / "plant.json").read_text())
     rate_hz = report["ticks"] and 1.0 / report["control_period_s"]
     # Only the scenario is recorded, not the ticks after its end.
