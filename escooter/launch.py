@@ -17,6 +17,7 @@ not launched may never come (real hardware cannot follow a lock-step clock at al
 
 from __future__ import annotations
 
+import _thread
 import contextlib
 import ctypes
 import json
@@ -33,6 +34,7 @@ from types import FrameType
 from typing import Any, TextIO
 
 from escooter.bus_check import check_bus_is_free
+from escooter.exit_codes import EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_TERMINATED
 from escooter.recorder import Recorder, Recording
 from firmware.boards.base import IO, VEHICLE
 from firmware.runtime.bus import (
@@ -317,6 +319,8 @@ def run_metrics(
         mode=config.mode,
         frames=dict(sorted(recording.frames.items())),
         unknown_frames=sum(recording.unknown.values()),
+        # A board that went safe: [time stamp, EMCY message, error code] (a safety stop).
+        emergencies=[list(e) for e in recording.emergencies],
         recorder_dropped=sum(recording.dropped.values()),
         lost_frames=lost,
         bad_frames=bad,
@@ -395,9 +399,15 @@ def launch(config: LaunchConfig) -> LaunchResult:
     for stale in (ready, done, config.log_dir / "plant.json"):
         stale.unlink(missing_ok=True)
     try:
-        recorder = Recorder(specs, config.log_dir)
+        # A log that cannot be written (a full disk) stops the ride: the main thread hears
+        # of it as of a SIGTERM (`on_signal`), from the recorder's thread.
+        recorder = Recorder(
+            specs, config.log_dir, on_failure=lambda _: _thread.interrupt_main(signal.SIGTERM)
+        )
     except BusOpenError as error:
         raise LaunchError(str(error)) from error
+    except OSError as error:
+        raise LaunchError(f"cannot write the logs in {config.log_dir}: {error}") from error
 
     common = _node_argv(config, specs)
     base = [config.python, "-m", "escooter", "node"]
@@ -420,6 +430,8 @@ def launch(config: LaunchConfig) -> LaunchResult:
     children = [plant, *boards]
 
     def on_signal(signum: int, frame: FrameType | None) -> None:
+        if recorder.failure is not None:
+            raise LaunchError(f"stopped the ride: {recorder.failure}")
         raise _InterruptedError(signum)
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
@@ -434,9 +446,10 @@ def launch(config: LaunchConfig) -> LaunchResult:
         if done.exists():
             _stop_in_order(plant, boards)
     except LaunchError as e:
-        status, error = 1, str(e)
+        status, error = EXIT_FAILURE, str(e)
     except _InterruptedError as e:
-        status, error = 130, f"interrupted by {e}: stopped every node"
+        status = EXIT_TERMINATED if e.signum == signal.SIGTERM else EXIT_INTERRUPTED
+        error = f"interrupted by {e}: stopped every node"
     finally:
         try:
             for signum in previous:  # a second Ctrl-C must not cut the clean-up short
@@ -448,5 +461,7 @@ def launch(config: LaunchConfig) -> LaunchResult:
                 signal.signal(signum, handler)
             time.sleep(RECORDER_SETTLE_S)
             recorder.close()
+    if recorder.failure is not None and error is None:  # in the last frames, after the ride
+        status, error = EXIT_FAILURE, str(recorder.failure)
     metrics = run_metrics(config, specs, recorder.recording, children)
     return LaunchResult(status, metrics, specs, error)

@@ -269,8 +269,10 @@ class Recorder:
             self.failure = RecorderFailure(
                 self.paths[role], error, self._kept_frames[role], self._last_kept
             )
-            log.error("recorder: %s", self.failure)
-            if self._on_failure is not None:
+            if self._on_failure is None:
+                log.error("recorder: %s", self.failure)
+            else:  # the caller says it, once, with what it did about it
+                log.info("recorder: %s", self.failure)
                 self._on_failure(self.failure)
             return
         self._kept_bytes[role] += sum(map(len, lines))  # ASCII: a character is a byte

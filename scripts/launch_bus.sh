@@ -7,6 +7,9 @@
 # SCENARIO (default ride) and LOG_DIR (default out/bus) may also come from the environment.
 # Uses vcan0/vcan1 when they exist or can be made (root and the vcan module); otherwise the
 # loopback multicast fallback, which never leaves this host. Ctrl-C stops every node cleanly.
+# Exit status: that of `escooter run`, passed through (escooter/exit_codes.py): 0 the ride
+# ran to its end, 2 bad input, 3 the rider fell, 130/143 SIGINT/SIGTERM, 1 a failure (a
+# node, a bus, a full disk), 4 a board's safety stop, 5 the run ended early.
 # Needs scripts/bootstrap.sh to have been run once (it creates .venv).
 set -euo pipefail
 cd "$(dirname "$0")/.."

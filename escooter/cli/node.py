@@ -13,8 +13,10 @@ from escooter.cli.common import (
     add_bus_args,
     add_scenario_args,
     bus_epilog,
+    check_specs,
     clock_mode,
     load_scenario,
+    writable_dir,
 )
 from firmware.wheel_driver import SIDES
 
@@ -101,6 +103,9 @@ def run(args: argparse.Namespace) -> int:
     if args.bus_grace is not None and not 0 < args.bus_grace < float("inf"):
         raise CliError(f"--bus-grace {args.bus_grace}: give a positive number of seconds")
     scenario = load_scenario(args)
+    check_specs(args)  # a SPEC's syntax is bad input (exit 2), found before anything starts
+    if args.log_dir is not None:
+        writable_dir(args.log_dir, "--log-dir")
     security = security_of(args)
     try:
         return run_node(

@@ -14,12 +14,14 @@ from escooter.cli.common import (
     CliError,
     add_bus_args,
     add_scenario_args,
+    check_specs,
     error,
     fmt,
     load_scenario,
+    writable_dir,
 )
 from escooter.cli.node import add_auth_args, security_of
-from escooter.exit_codes import EXIT_FAILURE
+from escooter.exit_codes import EXIT_FAILURE, epilog, ride_status
 
 if TYPE_CHECKING:
     from firmware.runtime.bus import BusSpec
@@ -44,7 +46,8 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
             "lock-step resend, are in repeated_frames), deadline_misses, latency_ms (lock-step: "
             "publication of a tick to both drives in), period_jitter_ms (real time: p99 of "
             "|TORQUE_CMD interval - control period|), bus_load_percent (vehicle bus, worst-case "
-            "bit stuffing, at the SPEC's bitrate or 1 Mbit/s), realtime_factor and nodes."
+            "bit stuffing, at the SPEC's bitrate or 1 Mbit/s), realtime_factor, nodes, and "
+            "emergencies (the EMCYs of boards that went safe). " + epilog()
         ),
     )
     add_bus_args(p)
@@ -77,7 +80,7 @@ def _summary(m: dict[str, Any], log_dir: Path) -> str:
     frames = m.get("frames") or {}
     verdict = "n/a"
     if "fell" in m:
-        verdict = "FELL" if m["fell"] else "balanced"
+        verdict = "FELL" if m["fell"] else "ENDED EARLY" if m.get("ended_early") else "balanced"
     nodes = ", ".join(f"{n} pid {v['pid']} exit {v['exit_code']}" for n, v in m["nodes"].items())
     return "\n".join(
         [
@@ -113,6 +116,12 @@ def run(args: argparse.Namespace) -> int:
     from firmware.runtime.bus import sniff_hint
 
     scenario = load_scenario(args)  # fails here, once, rather than in every node
+    check_specs(args)  # a SPEC's syntax too: bad input, before anything starts
+    writable_dir(args.log_dir, "--log-dir")
+    try:
+        nodes = parse_nodes(args.nodes)
+    except LaunchError as e:
+        raise CliError(f"run: {e}") from e  # bad input: exit 2
     security = security_of(args)  # the key read (or made) once, before any node starts
     if security.key is None:
         sys.stderr.write(
@@ -128,7 +137,7 @@ def run(args: argparse.Namespace) -> int:
             seed=args.seed,
             vehicle=args.vehicle,
             io=args.io,
-            nodes=parse_nodes(args.nodes),
+            nodes=nodes,
             hmi_on_terminal=args.hmi_terminal,
             announce=_announce_buses,
             secoc_key=None if security.key is None else Path(security.source),
@@ -145,4 +154,23 @@ def run(args: argparse.Namespace) -> int:
             print(f"sniff {role:7s}  {sniff_hint(spec)}")
     if result.error is not None:
         error(f"run: {result.error}")
-    return result.status
+    m = result.metrics
+    status = ride_status(
+        result.status,
+        fell=bool(m.get("fell")),
+        safety_stop=bool(m.get("emergencies")),
+        ended_early=bool(m.get("ended_early", not m.get("plant_finished"))),
+    )
+    if status != result.status:
+        error(f"run: {_verdict(m)} (exit {status})")
+    return status
+
+
+def _verdict(m: Mapping[str, Any]) -> str:
+    if m.get("fell"):
+        return f"the rider fell (max tilt {fmt(m.get('max_tilt_deg'), '.1f', ' deg')})"
+    emergencies = m.get("emergencies") or []
+    if emergencies:
+        _, sender, code = emergencies[0]
+        return f"safety stop: {len(emergencies)} EMCY, the first {sender} {code}"
+    return f"the run ended early, at {fmt(m.get('duration_s'), '.3f', ' s')}"
