@@ -9,6 +9,7 @@ on a normal ride, and whose wheels must still catch a stalled master within the 
 
 from __future__ import annotations
 
+import importlib
 import json
 import os
 import signal
@@ -175,17 +176,25 @@ def test_no_fault_when_the_drive_loop_itself_stopped():
     assert w.board.armed and w.board.active_faults() == []
 
 
-def test_master_lost_is_active_until_its_heartbeat_is_back():
+def test_master_lost_is_latched_when_its_heartbeat_is_back():
+    """Issue 12 §5: a master that stalled past the heartbeat timeout and resumes is not
+    followed again silently: the wheel stays safe (zero torque) and says so."""
     w = Wheel()
     assert w.board.on_node_lost("MASTER", 0.3) == []  # never heard: not monitored yet
     w.frame(heartbeat())
-    lost = w.board.on_node_lost("MASTER", 0.7)
+    w.run(3)
+    lost = [f for f in w.board.on_node_lost("MASTER", w.now) if f.name == "EMCY_WHEEL_L"]
     assert lost[0].signals["ERROR_CODE"] == "HEARTBEAT_LOST"
     assert lost[0].signals["FAULT_NODE"] == can_db.NODE_IDS["MASTER"]
     assert w.status()["FAULT_MASTER_LOST"] == 1
-    back = w.board.on_node_back("MASTER", 0.8)
-    assert back[0].signals["ERROR_CODE"] == "NO_ERROR"
-    assert w.status()["FAULT_MASTER_LOST"] == 0
+    assert w.board.on_node_back("MASTER", w.now) == []  # no NO_ERROR: nothing cleared
+    w.frame(heartbeat())
+    w.sent.clear()
+    w.run(5)  # the master's commands again, for 60 N·m? 5 N·m: none reaches the motor
+    drives = [f.signals["DRIVE_TORQUE"] for f in w.sent if f.name == "MOTOR_DRIVE_L"]
+    assert drives and all(d == 0.0 for d in drives)
+    assert w.status()["FAULT_MASTER_LOST"] == 1
+    assert w.board.safe and "MASTER_LOST" in w.board.active_faults()
 
 
 def test_a_bad_command_shows_in_the_next_status_only():
@@ -288,7 +297,10 @@ def realtime_ride(log_dir: Path, duration_s: float, stall_s: float | None = None
         if run.poll() is None:
             run.kill()
             run.wait()
-    assert run.returncode == 0, err.decode()
+    # A stall the boards report is a safety stop (escooter.exit_codes, issue 12 §7).
+    safety_stop = getattr(importlib.import_module("escooter.exit_codes"), "EXIT_SAFETY_STOP", 0)
+    allowed = {0} if stall_s is None else {0, safety_stop}
+    assert run.returncode in allowed, err.decode()
     return read_vehicle_log(log_dir / "vehicle.log")
 
 

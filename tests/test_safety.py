@@ -153,17 +153,53 @@ def test_wheel_watchdog_fires_when_the_master_goes_silent():
 
 
 @pytest.mark.slow
-def test_master_faults_when_a_wheel_heartbeat_is_missing():
+def test_master_faults_when_a_wheel_goes_quiet_by_its_status_not_its_heartbeat():
+    """Issue 12 §3: the wheel's status (3 periods), not its heartbeat (300 ms), finds it."""
     with Rig() as rig:
         assert wait_for(lambda: rig.master.output is not None)
         assert wait_for(lambda: rig.master.output.state is MasterState.BALANCING)
         time.sleep(0.3)
         killed = rig.silence("WHEEL_R")
         assert wait_for(lambda: rig.first("EMCY_MASTER", killed) is not None)
+        assert wait_for(lambda: rig.first("TORQUE_CMD", rig.first("EMCY_MASTER", killed)))
         fault_at = rig.first("EMCY_MASTER", killed)
-        assert 0.3 - 0.11 <= fault_at - killed < 0.3 + 0.1  # heartbeats are 100 ms apart
+        # 15 ms of watchdog; threads on virtual buses time no better than tens of ms.
+        assert fault_at - killed < 0.3 - 0.11  # well before the heartbeat could
+        assert rig.codes("EMCY_MASTER")[0] == "WHEEL_STATUS_TIMEOUT"
+        first = next(s for t, n, s in rig.seen if n == "EMCY_MASTER" and t >= killed)
+        assert first["FAULT_NODE"] == can_db.NODE_IDS["WHEEL_R"]
         assert wait_for(lambda: rig.first("TORQUE_CMD", fault_at, MODE=2) is not None)
         assert "WHEEL_R" in rig.master.faults
+        # Zero to both wheels from the fault on.
+        after = [s for t, n, s in list(rig.seen) if n == "TORQUE_CMD" and t > fault_at]
+        assert after and all(s["TORQUE_L"] == 0 and s["TORQUE_R"] == 0 for s in after)
+
+
+@pytest.mark.slow
+def test_a_spoofed_heartbeat_does_not_keep_a_dead_wheel_alive():
+    """A 1-byte HEARTBEAT_WHEEL_R from someone else while WHEEL_R is dead: found anyway."""
+    with Rig() as rig:
+        assert wait_for(lambda: rig.master.output is not None)
+        assert wait_for(lambda: rig.master.output.state is MasterState.BALANCING)
+        spoofer = rig.buses(["vehicle"])["vehicle"]
+        stop = threading.Event()
+
+        def spoof() -> None:
+            while not stop.wait(0.1):
+                spoofer.send(rig.vehicle.encode("HEARTBEAT_WHEEL_R", {"NMT_STATE": 5}))
+
+        thread = threading.Thread(target=spoof)
+        time.sleep(0.2)
+        killed = rig.silence("WHEEL_R")
+        thread.start()  # the dead wheel's heartbeat goes on, from someone else
+        try:
+            assert wait_for(lambda: rig.codes("EMCY_MASTER"), timeout=2.0)
+            assert rig.codes("EMCY_MASTER")[0] == "WHEEL_STATUS_TIMEOUT"
+            assert "WHEEL_R" in rig.master.faults
+            assert rig.first("EMCY_MASTER", killed) - killed < 0.15
+        finally:
+            stop.set()
+            thread.join(2.0)
 
 
 @pytest.mark.slow
@@ -195,3 +231,107 @@ def test_a_master_stall_is_an_active_fault_until_its_commands_are_back():
         history = rig.wheels[0].fault_history  # ... and kept
         assert set(history) == {"TORQUE_CMD_TIMEOUT"} and history["TORQUE_CMD_TIMEOUT"] >= 1
         assert rig.master.faults == set()  # 100 ms is well within its 300 ms heartbeat
+
+
+class Sender:
+    """A second sender on the vehicle bus, in a thread, at `period_s`, for the rig."""
+
+    def __init__(self, rig: Rig, name: str, signals: dict, period_s: float = PERIOD_S) -> None:
+        self.bus = rig.buses(["vehicle"])["vehicle"]
+        self.rig, self.name, self.signals, self.period_s = rig, name, signals, period_s
+        self.sent: list[float] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run)
+
+    def _run(self) -> None:
+        counter = 7
+        codec = self.rig.vehicle
+        while not self._stop.wait(self.period_s):
+            signals = dict(self.signals)
+            if codec.counter_signal(self.name):
+                signals[codec.counter_signal(self.name)] = counter % 16
+                counter += 1
+            self.bus.send(codec.encode(self.name, signals))
+            self.sent.append(time.time() - self.rig.wall_t0)
+
+    def __enter__(self) -> Sender:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+
+
+def detail_name(rig: Rig, signals: dict) -> str:
+    choices = rig.vehicle.message("EMCY_WHEEL_L").get_signal_by_name("FAULT_DETAIL").choices
+    return str(choices[int(signals["FAULT_DETAIL"])])
+
+
+@pytest.mark.slow
+def test_an_interleaved_second_torque_sender_makes_the_command_invalid():
+    """Issue 12 §1: a rogue TORQUE_CMD stream (60 N·m, CRC right, its own counter) beside
+    the master's: the wheels' E2E supervision sees wrong sequences, TORQUE_CMD goes
+    INVALID, each wheel goes safe (zero torque) with EMCY BAD_FRAME naming the cause and
+    FAULT_CMD_BAD in its status; the rogue's torque is never what the wheel holds."""
+    with Rig() as rig:
+        assert wait_for(lambda: rig.master.output is not None)
+        assert wait_for(lambda: rig.master.output.state is MasterState.BALANCING)
+        time.sleep(0.2)
+        rogue = {"TORQUE_L": 60.0, "TORQUE_R": 60.0, "MODE": 1}
+        with Sender(rig, "TORQUE_CMD", rogue) as sender:
+            assert wait_for(lambda: all(w.safe for w in rig.wheels), timeout=2.0)
+            start = sender.sent[0]
+            time.sleep(0.1)
+        for side in ("L", "R"):
+            emcy = rig.first(f"EMCY_WHEEL_{side}", start)
+            assert emcy is not None and emcy - start < 0.1
+            assert rig.codes(f"EMCY_WHEEL_{side}") == ["BAD_FRAME"]
+            signals = next(s for t, n, s in rig.seen if n == f"EMCY_WHEEL_{side}")
+            assert detail_name(rig, signals) in {"WRONG_SEQUENCE", "COUNTER_REPEATED", "AUTH"}
+            assert rig.first(f"WHEEL_STATUS_{side}", emcy, FAULT_CMD_BAD=1) is not None
+        for wheel in rig.wheels:
+            assert wheel.driver.command(0.0) == 0.0 and wheel._command == 0.0
+            assert "CMD_BAD" in wheel.active_faults()
+
+
+@pytest.mark.slow
+def test_a_master_stalled_past_the_heartbeat_timeout_stays_lost_and_goes_safe():
+    """Issue 12 §5: SIGSTOP-like 0.4 s stall of the master. The wheels declare it lost and
+    stay safe when it is back (latched: no silent recovery); the master skips the periods
+    it missed instead of running them late and goes safe (CONTROL_STALL)."""
+    with Rig() as rig:
+        assert wait_for(lambda: rig.master.output is not None)
+        assert wait_for(lambda: rig.master.output.state is MasterState.BALANCING)
+        time.sleep(0.2)
+        stalled = time.time() - rig.wall_t0
+        rig.stall("MASTER", 0.4)
+        assert wait_for(lambda: rig.first("EMCY_MASTER", stalled) is not None, timeout=3.0)
+        assert "CONTROL_STALL" in rig.codes("EMCY_MASTER")
+        assert rig.master.stale_periods >= 10  # skipped, not sent in a burst
+        back = rig.first("EMCY_MASTER", stalled)
+        time.sleep(0.2)
+        for side, wheel in zip(("L", "R"), rig.wheels, strict=True):
+            assert "HEARTBEAT_LOST" in rig.codes(f"EMCY_WHEEL_{side}")
+            assert "NO_ERROR" not in rig.codes(f"EMCY_WHEEL_{side}")
+            assert wheel.safe and "MASTER_LOST" in wheel.active_faults()
+            assert rig.first(f"WHEEL_STATUS_{side}", back + 0.1, FAULT_MASTER_LOST=1)
+        after = [s for t, n, s in list(rig.seen) if n == "TORQUE_CMD" and t > back]
+        assert all(s["TORQUE_L"] == 0 and s["TORQUE_R"] == 0 for s in after)
+
+
+@pytest.mark.slow
+def test_a_second_master_heartbeat_is_a_duplicate_node_id():
+    """Issue 12 §4: another MASTER heartbeating beside the real one (here saying STOPPED,
+    the probe's): each wheel reports DUPLICATE_NODE_ID about the master and goes safe."""
+    with Rig() as rig:
+        assert wait_for(lambda: rig.master.output is not None)
+        assert wait_for(lambda: rig.master.output.state is MasterState.BALANCING)
+        start = time.time() - rig.wall_t0
+        with Sender(rig, "HEARTBEAT_MASTER", {"NMT_STATE": 4}, period_s=0.1):
+            assert wait_for(lambda: all(w.duplicates for w in rig.wheels), timeout=3.0)
+        for side, wheel in zip(("L", "R"), rig.wheels, strict=True):
+            assert wheel.duplicates == {"MASTER"} and wheel.safe
+            emcy = next(s for t, n, s in list(rig.seen) if n == f"EMCY_WHEEL_{side}" and t >= start)
+            assert emcy["FAULT_NODE"] == can_db.NODE_IDS["MASTER"]
+            assert "DUPLICATE_NODE_ID" in rig.codes(f"EMCY_WHEEL_{side}")

@@ -47,9 +47,18 @@ class Frame:
 class Received:
     frame: Frame
     # None for a good frame, else why it is bad: the codec's check reason ("crc", "range",
-    # "length", "choice") or "repeated" (the same rolling counter twice in a row).
+    # "length", "choice"), "auth" (its MAC) or "repeated" (the same rolling counter twice).
     fault: str | None = None
     lost: int = 0  # frames missing before this one, by its rolling counter
+    # For a message of `Board.supervised`: its E2E status ("ok", "repeated",
+    # "wrong_sequence", "error"; firmware.runtime.e2e_supervision), else None.
+    e2e: str | None = None
+    # False when the E2E supervision says its values must not be acted on (the stream is
+    # INVALID, or this frame is out of sequence or bad); True for unsupervised messages.
+    usable: bool = True
+    # Real time: seconds between the frame's bus time stamp and its handling (a board that
+    # stalled reads a backlog of old frames); 0 in lock-step.
+    age: float = 0.0
 
 
 class Board:
@@ -85,6 +94,11 @@ class Board:
         following CiA 301 takes that as "not up yet" (no fault), and a node whose last
         heartbeat said STOPPED as stopped in order."""
         return {}
+
+    def supervised(self) -> frozenset[str]:
+        """Protected messages whose stream the runtime supervises end to end (counter, CRC,
+        arrival time: `firmware.runtime.e2e_supervision`); see `on_e2e_invalid`."""
+        return frozenset()
 
     def listens(self) -> frozenset[str]:
         """Extra message names this board wants beyond the DBC's receivers, e.g. a bench
@@ -128,6 +142,22 @@ class Board:
         return []
 
     def on_node_back(self, node: str, now: float) -> list[Frame]:
+        return []
+
+    def on_e2e_invalid(self, name: str, cause: str, now: float) -> list[Frame]:
+        """The stream of supervised message `name` went INVALID (`cause`: the E2E status
+        that tipped it, e.g. "wrong_sequence", "error", "no_new_data", "repeated"). Its
+        frames come with ``usable`` False until `on_e2e_valid`."""
+        return []
+
+    def on_e2e_valid(self, name: str, now: float) -> list[Frame]:
+        """The stream of `name` is VALID again after `on_e2e_invalid`."""
+        return []
+
+    def on_duplicate(self, name: str, node: str, now: float) -> list[Frame]:
+        """A frame `name` shows a second node with id `node`: this board's own id used by
+        another sender, or two producers of `node`'s heartbeat. Called for every such
+        frame; CANopen's answer is not to go (or stay) operational."""
         return []
 
     def on_bus_lost(self, bus: str, now: float) -> list[Frame]:

@@ -14,7 +14,12 @@ strings, in node order then DBC order:
 - ``MASTER:TILT_CUTOFF``, ``WHEEL_L:CMD_TIMEOUT`` …: the ``FAULT_*`` bits of the latest
   fresh MASTER_STATUS / WHEEL_STATUS_* frame, named after the DBC signal without
   ``FAULT_``; the senders keep a bit set while the fault is active, so it goes off the
-  screen when the fault clears.
+  screen when the fault clears;
+- ``MASTER:STATUS_INVALID`` / ``WHEEL_L:STATUS_INVALID``: the E2E supervision of that
+  status frame says INVALID (two senders, a frozen counter, corrupt frames): its values
+  are not shown until it is VALID again;
+- ``MASTER:DUPLICATE`` …: a second node with that id (two producers of its heartbeat, or
+  a frame of the HMI's own id from another sender: ``HMI:DUPLICATE``); latched.
 
 A node is watched (heartbeat and status) once it has been heard, as a CANopen heartbeat
 consumer starts monitoring a node with its first heartbeat: at power-up nothing is a
@@ -211,6 +216,8 @@ class HmiBoard(Board):
         self._presses = 0
         self._frames_seen = 0
         self._bad_frames = 0
+        self._invalid: set[str] = set()  # nodes whose status stream is E2E INVALID
+        self._duplicates: set[str] = set()  # nodes seen twice (latched)
 
     def _fault_bits(self, message: str) -> list[str]:
         return [
@@ -232,6 +239,33 @@ class HmiBoard(Board):
     def watches(self) -> Mapping[str, float]:
         return dict(self._watch_timeout)
 
+    def supervised(self) -> frozenset[str]:
+        return frozenset({MASTER_STATUS, *WHEEL_STATUS.values()})
+
+    def _node_of_status(self, name: str) -> str | None:
+        return "MASTER" if name == MASTER_STATUS else self._wheel_by_frame.get(name)
+
+    def on_e2e_invalid(self, name: str, cause: str, now: float) -> list[Frame]:
+        node = self._node_of_status(name)
+        if node is not None:
+            self._invalid.add(node)
+            log.warning("HMI: %s is INVALID (%s): not shown", name, cause)
+        return []
+
+    def on_e2e_valid(self, name: str, now: float) -> list[Frame]:
+        node = self._node_of_status(name)
+        if node is not None:
+            self._invalid.discard(node)
+        return []
+
+    def on_duplicate(self, name: str, node: str, now: float) -> list[Frame]:
+        if node not in self._duplicates:
+            self._duplicates.add(node)
+            log.warning("HMI: a second %s on the bus (%s)", node, name)
+            if node == self.node:
+                self.nmt = NmtState.PRE_OPERATIONAL  # its own id taken: no process data
+        return []
+
     def heartbeats(self) -> Mapping[str, float]:
         return dict(self._heartbeat_timeout)
 
@@ -241,7 +275,7 @@ class HmiBoard(Board):
 
     def on_frame(self, rx: Received, now: float) -> list[Frame]:
         self._frames_seen += 1
-        if rx.fault is not None:
+        if rx.fault is not None or not rx.usable:
             # A bad frame's values may be garbage (or absent): count it, show nothing of it.
             self._bad_frames += 1
             log.debug("HMI: ignoring bad %s (%s)", rx.frame.name, rx.fault)
@@ -348,6 +382,10 @@ class HmiBoard(Board):
         for node in WATCHED_NODES:
             if self._lost[node]:
                 faults.append(f"{node}:LOST")
+            if node in self._duplicates:
+                faults.append(f"{node}:DUPLICATE")
+            if node in self._invalid:
+                faults.append(f"{node}:STATUS_INVALID")
             feed = feeds[node]
             if feed.stale and not self._stopped(node):
                 faults.append(f"{node}:STATUS_TIMEOUT")
@@ -358,6 +396,8 @@ class HmiBoard(Board):
                     for bit in bits[node]
                     if int(signals.get(bit, 0))
                 )
+        if self.node in self._duplicates:
+            faults.append(f"{self.node}:DUPLICATE")
         return faults
 
     def view(self) -> HmiView:

@@ -30,14 +30,18 @@ still missing when the first control period runs is announced then (HEARTBEAT_LO
 
 from __future__ import annotations
 
+import logging
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 
-from can_db import emcy_name
+from can_db import NODE_IDS, emcy_name
 from firmware.boards.base import VEHICLE, Board, Frame, Mode, NmtState, Received
+from firmware.boards.wheel import MASTER_HEARTBEAT_TIMEOUT_S as PEER_TIMEOUT_S
 from firmware.master import MasterConfig, MasterController, MasterOutput, MasterState
 from firmware.samples import STANDSTILL, ImuSample, WheelStatus
+
+log = logging.getLogger(__name__)
 
 COUNTER_MODULO = 16
 WHEEL_HEARTBEAT_TIMEOUT_S = 0.3
@@ -50,6 +54,26 @@ MODE_OFF, MODE_BALANCE, MODE_FAULT_STOP = 0, 1, 2
 SAMPLES = ("IMU_ACCEL", "IMU_GYRO", "POT_SAMPLE")
 BUS_FAULT = "BUS_"  # + the role, in `faults`
 SIDES = ("L", "R")
+WHEELS = {"L": "WHEEL_L", "R": "WHEEL_R"}
+IMU_WATCHED = "IMU_ACCEL"  # one of the IMU's two frames stands for the sample's arrival
+# What the controller uses times out after this many periods (issue 12 §3); a watchdog
+# lapse is a fault only while the other half of the hardware shows the plant running:
+# the wheels' statuses (answers to encoder samples) for the IMU, the IMU for a wheel.
+STATUS_TIMEOUT_PERIODS = 3
+# The ticks the IMU (or the wheels) must have gone on past the silent one, at the lapse
+# (2: the tick after it may still be in flight) or at a later frame (3).
+RUNNING_AT_LAPSE_TICKS, RUNNING_LATER_TICKS = 2, 3
+# A real-time sample older than this many periods is stale: a period skipped, not run late.
+FRESHNESS_PERIODS = 2
+IMU_TIMEOUT, BAD_FRAME, STALL, DUPLICATE = "IMU_TIMEOUT", "BAD_FRAME", "STALL", "DUPLICATE"
+# EMCY FAULT_DETAIL of the E2E cause that made a stream INVALID (the DBC's VAL_ table).
+E2E_DETAIL = {
+    "wrong_sequence": "WRONG_SEQUENCE",
+    "no_new_data": "NO_NEW_DATA",
+    "repeated": "COUNTER_REPEATED",
+    "error": "CRC",
+}
+TICK_MODULO = 1 << 16  # TICK_LOW
 
 
 @dataclass(frozen=True)
@@ -84,9 +108,29 @@ class MasterBoard(Board):
         self._missing: set[str] = set()
         self.waits = 0  # control periods run without a wheel status of the previous tick
         self.skipped = 0  # lock-step: ticks never run, a sample of theirs lost
+        self.stale_periods = 0  # real time: periods skipped, their samples already stale
+        self.longest_stall_s = 0.0  # real time: the oldest stale sample's age
+        self._stale_run: tuple[int, float] = (0, 0.0)  # skipped in a row, the oldest's age
+        # The watchdogs of §3: the last tick heard of the IMU and of each wheel's status
+        # (unwrapped against the IMU's), and which watch has lapsed.
+        self._imu_tick: int | None = None
+        self._status_tick: dict[str, int | None] = dict.fromkeys(SIDES)
+        self._lapsed: set[str] = set()
+        self.duplicates: set[str] = set()
 
     def heartbeats(self) -> Mapping[str, float]:
         return {"WHEEL_L": WHEEL_HEARTBEAT_TIMEOUT_S, "WHEEL_R": WHEEL_HEARTBEAT_TIMEOUT_S}
+
+    @property
+    def _period_s(self) -> float:
+        return 1.0 / self.config.controller.rate_hz
+
+    def watches(self) -> Mapping[str, float]:
+        timeout = STATUS_TIMEOUT_PERIODS * self._period_s
+        return {IMU_WATCHED: timeout, **{f"WHEEL_STATUS_{side}": timeout for side in SIDES}}
+
+    def supervised(self) -> frozenset[str]:
+        return frozenset({"IMU_ACCEL", "IMU_GYRO", "WHEEL_STATUS_L", "WHEEL_STATUS_R"})
 
     def tasks(self) -> Mapping[str, float]:
         if self.config.mode is Mode.LOCKSTEP:
@@ -111,12 +155,27 @@ class MasterBoard(Board):
     def on_frame(self, rx: Received, now: float) -> list[Frame]:
         frame = rx.frame
         name = frame.name
-        if rx.fault not in (None, "repeated"):
+        if rx.fault not in (None, "repeated") or not rx.usable:
             return []
         if name in SAMPLES:
-            return self._on_sample(name, frame.signals)
+            # Late or not, the IMU is alive.
+            out = self._imu_heard(int(frame.signals["TICK_LOW"])) if name == IMU_WATCHED else []
+            if self.config.mode is Mode.REALTIME and rx.age > FRESHNESS_PERIODS * self._period_s:
+                return out + self._stale(name, rx.age)
+            if self._stale_run[0] and name == SAMPLES[0]:
+                count, oldest = self._stale_run
+                self._stale_run = (0, 0.0)
+                log.warning(
+                    "MASTER: skipped %d control periods whose samples were up to %.0f ms old "
+                    "(this board stalled)",
+                    count,
+                    1e3 * oldest,
+                )
+            return out + self._on_sample(name, frame.signals)
+        out = []
         if name.startswith("WHEEL_STATUS_"):
             s = frame.signals
+            out = self._status_heard(name[-1], int(s["WHEEL_STATUS_COUNTER"]))
             self._hear(
                 name[-1],
                 int(s["WHEEL_STATUS_COUNTER"]),
@@ -126,7 +185,109 @@ class MasterBoard(Board):
         elif name.startswith("WHEEL_POS_"):
             s = frame.signals
             self._hear(name[-1], int(s["WHEEL_POS_COUNTER"]), angle=s["WHEEL_ANGLE"])
-        return self._maybe_control()
+        return out + self._maybe_control()
+
+    # -- the timeouts on what the controller uses (issue 12 §3) ---------------------------
+
+    def _watching(self) -> bool:
+        """Armed: once the first control period ran, until the master stops."""
+        return self.output is not None and self.nmt is NmtState.OPERATIONAL
+
+    def _imu_heard(self, tick: int) -> list[Frame]:
+        self._imu_tick = tick
+        self._lapsed.discard(IMU_WATCHED)
+        out = []
+        for side in SIDES:
+            if f"WHEEL_STATUS_{side}" in self._lapsed:
+                out += self._check_status(side, RUNNING_LATER_TICKS)
+        return out
+
+    def _status_heard(self, side: str, counter: int) -> list[Frame]:
+        if self._imu_tick is None:
+            self._status_tick[side] = counter
+            return []
+        # The 4-bit counter is the tick mod 16: the tick nearest the IMU's.
+        ahead = (counter - self._imu_tick) % COUNTER_MODULO
+        if ahead >= COUNTER_MODULO // 2:
+            ahead -= COUNTER_MODULO
+        self._status_tick[side] = self._imu_tick + ahead
+        self._lapsed.discard(f"WHEEL_STATUS_{side}")
+        if IMU_WATCHED in self._lapsed:
+            return self._check_imu(RUNNING_LATER_TICKS)
+        return []
+
+    def _ticks_past(self, tick: int | None, since: int | None) -> int:
+        if tick is None or since is None:
+            return 0
+        return (tick - since) % TICK_MODULO
+
+    def _check_status(self, side: str, ticks: int) -> list[Frame]:
+        wheel = WHEELS[side]
+        if not self._watching() or wheel in self.faults:
+            return []
+        if self._ticks_past(self._imu_tick, self._status_tick[side]) < ticks:
+            return []
+        return self._fault(wheel) + [self._emergency("WHEEL_STATUS_TIMEOUT", about=wheel)]
+
+    def _check_imu(self, ticks: int) -> list[Frame]:
+        if not self._watching() or IMU_TIMEOUT in self.faults:
+            return []
+        newest = max((t for t in self._status_tick.values() if t is not None), default=None)
+        if self._ticks_past(newest, self._imu_tick) < ticks:
+            return []
+        return self._fault(IMU_TIMEOUT) + [self._emergency("IMU_TIMEOUT")]
+
+    def on_timeout(self, watched: str, now: float) -> list[Frame]:
+        """A wheel's status or the IMU silent for 3 periods: FAULT, zero torque to both,
+        if the plant is shown running by the other (the module docstring)."""
+        self._lapsed.add(watched)
+        if watched == IMU_WATCHED:
+            return self._check_imu(RUNNING_AT_LAPSE_TICKS)
+        return self._check_status(watched[-1], RUNNING_AT_LAPSE_TICKS)
+
+    # -- E2E, stalls, duplicates (issue 12 §1, §4, §5) ------------------------------------
+
+    def on_e2e_invalid(self, name: str, cause: str, now: float) -> list[Frame]:
+        """A supervised stream went INVALID: FAULT (FAULT_BAD_FRAME), zero torque."""
+        about = WHEELS[name[-1]] if name.startswith("WHEEL_STATUS_") else None
+        return self._fault(BAD_FRAME, *([about] if about else [])) + [
+            self._emergency("BAD_FRAME", about=about, detail=E2E_DETAIL.get(cause, "CRC"))
+        ]
+
+    def _stale(self, name: str, age: float) -> list[Frame]:
+        """A sample read after its freshness window (this board stalled): the period is
+        skipped, not run late and sent in a burst; a stall beyond the wheels' timeout of
+        this board's heartbeat (they have gone safe, latched) makes the master go safe."""
+        if name == SAMPLES[0]:
+            self.stale_periods += 1
+            count, oldest = self._stale_run
+            self._stale_run = (count + 1, max(oldest, age))
+        self.longest_stall_s = max(self.longest_stall_s, age)
+        if age <= PEER_TIMEOUT_S or STALL in self.faults or self.output is None:
+            return []
+        return self._fault(STALL) + [self._emergency("CONTROL_STALL")]
+
+    def on_duplicate(self, name: str, node: str, now: float) -> list[Frame]:
+        """Another MASTER on the bus, or a wheel's heartbeat from two producers: FAULT,
+        zero torque; with its own id taken the master leaves OPERATIONAL (pre-operational,
+        as CANopen's answer to a duplicate id)."""
+        if node in self.duplicates:
+            return []
+        self.duplicates.add(node)
+        if node == self.node:
+            self.nmt = NmtState.PRE_OPERATIONAL
+        about = None if node == self.node else node
+        return self._fault(DUPLICATE, *([about] if about else [])) + [
+            self._emergency("DUPLICATE_NODE_ID", about=about, detail="DUPLICATE_SENDER")
+        ]
+
+    def _fault(self, *names: str) -> list[Frame]:
+        """FAULT for these reasons: a zero-torque command at once if this is the first (the
+        control periods command zero from then on; one more out-of-turn TORQUE_CMD each
+        time would look like a second sender to the wheels' E2E supervision)."""
+        tripped = bool(self.faults)
+        self.faults.update(names)
+        return [] if tripped else [_zero_torque(MODE_FAULT_STOP)]
 
     def _hear(self, side: str, counter: int, **values: float) -> None:
         heard = self._heard[side]
@@ -296,11 +457,11 @@ class MasterBoard(Board):
                 "YAW": yaw,
                 "STATE": int(state),
                 "FAULT_TILT_CUTOFF": int("TILT_CUTOFF" in self.faults),
-                "FAULT_IMU_TIMEOUT": 0,
+                "FAULT_IMU_TIMEOUT": int(IMU_TIMEOUT in self.faults),
                 "FAULT_WHEEL_L": int("WHEEL_L" in self.faults),
                 "FAULT_WHEEL_R": int("WHEEL_R" in self.faults),
                 "FAULT_HMI_LOST": 0,
-                "FAULT_BAD_FRAME": 0,
+                "FAULT_BAD_FRAME": int(bool({BAD_FRAME, DUPLICATE} & self.faults)),
                 "FAULT_BUS_ERROR": int(any(f.startswith(BUS_FAULT) for f in self.faults)),
                 "TORQUE_SATURATED": int(saturated),
             },
@@ -311,8 +472,7 @@ class MasterBoard(Board):
         if self.output is None:
             self._missing.add(node)  # nothing commanded yet: see _control
             return []
-        self.faults.add(node)
-        return [_zero_torque(MODE_FAULT_STOP), self._emergency("HEARTBEAT_LOST")]
+        return self._fault(node) + [self._emergency("HEARTBEAT_LOST", about=node)]
 
     def on_node_back(self, node: str, now: float) -> list[Frame]:
         """A wheel late at boot is taken back; after the first control period, not."""
@@ -321,8 +481,7 @@ class MasterBoard(Board):
 
     def on_bus_lost(self, bus: str, now: float) -> list[Frame]:
         """No samples (io) or no wheels to command (vehicle): FAULT, zero torque."""
-        self.faults.add(BUS_FAULT + bus.upper())
-        return [_zero_torque(MODE_FAULT_STOP), self._emergency("BUS_ERROR")]
+        return self._fault(BUS_FAULT + bus.upper()) + [self._emergency("BUS_ERROR")]
 
     def on_bus_back(self, bus: str, now: float) -> list[Frame]:
         return [self._emergency("BUS_OFF_RECOVERED")]
@@ -331,11 +490,20 @@ class MasterBoard(Board):
         super().stop(now)
         return [_zero_torque(MODE_OFF)]
 
-    def _emergency(self, code: str, register: int = 1) -> Frame:
+    def _emergency(
+        self, code: str, register: int = 1, about: str | None = None, detail: str = "NONE"
+    ) -> Frame:
+        """An emergency frame; `about`: the node the fault concerns (None: this board);
+        `detail`: FAULT_DETAIL by its VAL_ name."""
         return Frame(
             VEHICLE,
             emcy_name(self.node),
-            {"ERROR_CODE": code, "ERROR_REGISTER": register, "FAULT_NODE": 0, "FAULT_DETAIL": 0},
+            {
+                "ERROR_CODE": code,
+                "ERROR_REGISTER": register,
+                "FAULT_NODE": 0 if about is None else NODE_IDS[about],
+                "FAULT_DETAIL": detail,
+            },
         )
 
 

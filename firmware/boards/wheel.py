@@ -58,6 +58,17 @@ MASTER_HEARTBEAT_TIMEOUT_S = 0.3
 # command watchdog lapsing while it does not (the plant stopped: no motor to drive) is no
 # fault, as a watchdog checked in the control loop is not checked when the loop stops.
 DRIVE_LOOP_ALIVE_PERIODS = 2
+# A command older than this many periods (the samples it answers, against the latest
+# encoder sample) is never applied: after a stall of the master or of this board it
+# answers samples the plant has long moved past.
+FRESHNESS_PERIODS = 2
+AHEAD_TICKS = 4  # a command this far ahead of the encoder samples read overtook them
+# EMCY FAULT_DETAIL of the E2E cause that made TORQUE_CMD INVALID (the DBC's VAL_ table).
+E2E_DETAIL = {
+    "wrong_sequence": "WRONG_SEQUENCE",
+    "no_new_data": "NO_NEW_DATA",
+    "repeated": "COUNTER_REPEATED",
+}
 RAMP_NM_PER_S = 800.0  # zero from the full 80 N·m in 0.1 s
 MODE_OFF, MODE_BALANCE = 0, 1
 MASTER = "MASTER"
@@ -102,9 +113,19 @@ class WheelBoard(Board):
         self.bad_commands = 0
         self.lost_commands = 0
         self.stale_drives = 0  # lock-step: drives sent without their own command (loss)
+        self.stale_commands = 0  # real time: commands older than the freshness window
+        self._applied_at: float | None = None  # real time: when a command was last applied
+        self._cmd_invalid = False  # TORQUE_CMD's E2E stream is INVALID: safe, CMD_BAD active
+        self._last_bad: str | None = None  # the reason of the last rejected TORQUE_CMD
+        # Nodes whose id another sender uses (this board's own, or a second MASTER):
+        # latched, safe, not operational with its own id taken.
+        self.duplicates: set[str] = set()
 
     def watches(self) -> Mapping[str, float]:
         return {"TORQUE_CMD": COMMAND_TIMEOUT_S}
+
+    def supervised(self) -> frozenset[str]:
+        return frozenset({"TORQUE_CMD"})
 
     def heartbeats(self) -> Mapping[str, float]:
         return {"MASTER": MASTER_HEARTBEAT_TIMEOUT_S}
@@ -131,19 +152,27 @@ class WheelBoard(Board):
         fault = self.driver.fault
         active = {
             CMD_TIMEOUT: bool(fault & Fault.COMMAND_TIMEOUT),
-            CMD_BAD: bool(fault & Fault.BAD_COMMAND),
-            MASTER_LOST: self._master_lost,
+            CMD_BAD: bool(fault & Fault.BAD_COMMAND) or self._cmd_invalid,
+            MASTER_LOST: self._master_lost or MASTER in self.duplicates,
             BUS_ERROR: self._bus_fault,
         }
-        return [name for name, on in active.items() if on]
+        return [name for name, on in active.items() if on] + (
+            ["DUPLICATE_ID"] if self.duplicates else []
+        )
+
+    @property
+    def safe(self) -> bool:
+        """Held at zero torque whatever comes: no command it could trust (the TORQUE_CMD
+        stream INVALID, the master lost, a second node with an id it depends on)."""
+        return self._cmd_invalid or self._master_lost or bool(self.duplicates)
 
     def on_frame(self, rx: Received, now: float) -> list[Frame]:
         name = rx.frame.name
         if name == f"ENCODER_{self.suffix}":
             self._last_sample_at = now
-            return self._on_encoder(rx.frame.signals)
+            return self._check_command_age(now) + self._on_encoder(rx.frame.signals)
         if name == "TORQUE_CMD":
-            return self._on_command(rx)
+            return self._on_command(rx, now)
         if name == MASTER_HEARTBEAT and rx.fault is None:
             self._master_nmt = int(rx.frame.signals["NMT_STATE"])
             if self._master_nmt != NmtState.OPERATIONAL:
@@ -172,8 +201,8 @@ class WheelBoard(Board):
                     "WHEEL_SPEED": status.speed_rad_s,
                     "WHEEL_TORQUE": status.torque_nm,
                     "FAULT_CMD_TIMEOUT": int(bool(fault & Fault.COMMAND_TIMEOUT)),
-                    "FAULT_CMD_BAD": int(bool(fault & Fault.BAD_COMMAND)),
-                    "FAULT_MASTER_LOST": int(self._master_lost),
+                    "FAULT_CMD_BAD": int(bool(fault & Fault.BAD_COMMAND) or self._cmd_invalid),
+                    "FAULT_MASTER_LOST": int(self._master_lost or MASTER in self.duplicates),
                     "FAULT_ENCODER": 0,
                     "FAULT_OVERSPEED": 0,
                     "FAULT_BUS_ERROR": int(self._bus_fault),
@@ -191,7 +220,11 @@ class WheelBoard(Board):
         self.driver.fault &= ~Fault.BAD_COMMAND  # the DBC: "since the last status frame"
         self._drive = None
         out = list(self._status)
-        if (self.config.mode is Mode.REALTIME and self._timed_out) or VEHICLE in self.buses_lost:
+        if (
+            (self.config.mode is Mode.REALTIME and self._timed_out)
+            or VEHICLE in self.buses_lost
+            or self.safe
+        ):
             # No commands to answer: the ramp to zero is paced by the encoder's samples (and
             # without a vehicle bus no command can come, even in lock-step).
             self._ramp_to_zero(1.0 / self.config.driver.rate_hz)
@@ -227,13 +260,19 @@ class WheelBoard(Board):
         for counter in [c for c in self._commands if c not in keep]:
             del self._commands[counter]
 
-    def _on_command(self, rx: Received) -> list[Frame]:
-        if rx.fault not in (None, "repeated"):
+    def _on_command(self, rx: Received, now: float) -> list[Frame]:
+        if rx.fault not in (None, "repeated") or not rx.usable:
             self.bad_commands += 1
             self.driver.fault |= Fault.BAD_COMMAND
+            self._last_bad = rx.fault
             return []
-        if VEHICLE in self.buses_lost:
-            return []  # a bus that cannot carry this board's status must not steer it
+        if VEHICLE in self.buses_lost or self.safe:
+            # A bus that cannot carry this board's status must not steer it; nor may a
+            # command when the board is safe (the module docstring).
+            return []
+        if self.config.mode is Mode.REALTIME and self._stale(rx):
+            self.stale_commands += 1  # answers samples long gone: never to the motor
+            return []
         self.lost_commands += rx.lost
         signals = rx.frame.signals
         side = f"TORQUE_{self.suffix}"
@@ -248,6 +287,7 @@ class WheelBoard(Board):
             # it answers, so the plant can measure the whole chain's latency.
             self._command = command
             self._timed_out = False
+            self._applied_at = now
             return [self._drive_frame(command, self._tick_of(counter)), *out]
         self._command = command
         self._timed_out = False
@@ -286,9 +326,34 @@ class WheelBoard(Board):
         ahead = (counter - self._tick) % COUNTER_MODULO
         return self._tick + 1 if ahead == 1 else self._tick - (-ahead % COUNTER_MODULO)
 
+    def _stale(self, rx: Received) -> bool:
+        """Older than the freshness window: it answers samples more than two encoder
+        periods before the latest (its counter is their tick mod 16), or it waited on the
+        bus longer than the watchdog (a counter that old may alias)."""
+        if rx.age > COMMAND_TIMEOUT_S:
+            return True
+        if self._tick is None:
+            return False
+        behind = (self._tick - int(rx.frame.signals["TORQUE_CMD_COUNTER"])) % COUNTER_MODULO
+        # Up to AHEAD_TICKS in front: its encoder samples are late or lost, not it.
+        return FRESHNESS_PERIODS < behind < COUNTER_MODULO - AHEAD_TICKS
+
+    def _check_command_age(self, now: float) -> list[Frame]:
+        """Real time, in the drive loop: no command *applied* for the watchdog's time and two
+        periods more is a timeout too. The runtime's watchdog (first, at its deadline) is fed
+        by every good frame, a stale one as well; this one only by what reached the motor."""
+        period = 1.0 / self.config.driver.rate_hz
+        if (
+            self.config.mode is Mode.REALTIME
+            and self._applied_at is not None
+            and now - self._applied_at > COMMAND_TIMEOUT_S + DRIVE_LOOP_ALIVE_PERIODS * period
+        ):
+            return self.on_timeout("TORQUE_CMD", now)
+        return []
+
     def on_timeout(self, watched: str, now: float) -> list[Frame]:
         """No valid TORQUE_CMD for 50 ms: if armed and driving, ramp to zero and say so."""
-        if not self._armed or not self._drive_loop_runs(now):
+        if self._timed_out or not self._armed or not self._drive_loop_runs(now):
             return []
         self._timed_out = True
         self.driver.fault |= Fault.COMMAND_TIMEOUT
@@ -311,13 +376,50 @@ class WheelBoard(Board):
         if node != MASTER or self._master_nmt in (None, NmtState.STOPPED):
             return []
         self._master_lost = True
-        return [self._emergency("HEARTBEAT_LOST", about=MASTER)]
+        return self._go_safe() + [self._emergency("HEARTBEAT_LOST", about=MASTER)]
 
     def on_node_back(self, node: str, now: float) -> list[Frame]:
-        if node != MASTER or not self._master_lost:
+        """The master's heartbeat is back: the fault stays latched (module docstring)."""
+        return []
+
+    def _go_safe(self) -> list[Frame]:
+        """Zero torque at once (not ramped: no command it holds can be trusted)."""
+        self._command = 0.0
+        self._commands.clear()
+        self._pending = False
+        self._timed_out = True
+        if self.config.mode is Mode.REALTIME and self._tick is not None:
+            return [self._drive_frame(0.0)]
+        return []  # lock-step: the next encoder sample drives zero
+
+    def on_e2e_invalid(self, name: str, cause: str, now: float) -> list[Frame]:
+        """TORQUE_CMD's stream is INVALID (two senders, a frozen counter, corrupt frames):
+        safe, CMD_BAD active, an emergency BAD_FRAME naming the cause."""
+        if name != "TORQUE_CMD" or self._cmd_invalid:
             return []
-        self._master_lost = False
+        self._cmd_invalid = True
+        detail = E2E_DETAIL.get(cause) or (self._last_bad or "crc").upper()
+        return self._go_safe() + [self._emergency("BAD_FRAME", detail=detail)]
+
+    def on_e2e_valid(self, name: str, now: float) -> list[Frame]:
+        if name != "TORQUE_CMD" or not self._cmd_invalid:
+            return []
+        self._cmd_invalid = False
         return self._cleared()
+
+    def on_duplicate(self, name: str, node: str, now: float) -> list[Frame]:
+        """Another sender uses this board's id, or a second MASTER heartbeats: latched safe,
+        and with its own id taken this board leaves OPERATIONAL (CANopen's pre-operational:
+        its heartbeat says so), as one that saw it at boot never becomes operational."""
+        if node in self.duplicates:
+            return []
+        self.duplicates.add(node)
+        if node == self.node:
+            self.nmt = NmtState.PRE_OPERATIONAL
+        about = None if node == self.node else node
+        return self._go_safe() + [
+            self._emergency("DUPLICATE_NODE_ID", about=about, detail="DUPLICATE_SENDER")
+        ]
 
     def _cleared(self) -> list[Frame]:
         """An active fault went away: NO_ERROR once none is left (CiA 301's error reset)."""
@@ -347,8 +449,11 @@ class WheelBoard(Board):
         self._pending = False
         return [self._drive_frame(0.0)]
 
-    def _emergency(self, code: str, register: int = 1, about: str | None = None) -> Frame:
-        """An emergency frame; `about`: the node the fault concerns (None: this board)."""
+    def _emergency(
+        self, code: str, register: int = 1, about: str | None = None, detail: str = "NONE"
+    ) -> Frame:
+        """An emergency frame; `about`: the node the fault concerns (None: this board);
+        `detail`: FAULT_DETAIL by its VAL_ name."""
         if code != "NO_ERROR":
             self.fault_history[code] += 1
         return Frame(
@@ -358,6 +463,6 @@ class WheelBoard(Board):
                 "ERROR_CODE": code,
                 "ERROR_REGISTER": register,
                 "FAULT_NODE": 0 if about is None else NODE_IDS[about],
-                "FAULT_DETAIL": 0,
+                "FAULT_DETAIL": detail,
             },
         )

@@ -69,6 +69,7 @@ import can_db
 from can_db.codec import Codec
 from firmware.boards.base import IO, VEHICLE, Board, Frame, Mode, NmtState, Received
 from firmware.runtime.clock import TICK_FRAME, NodeClock, tick_time
+from firmware.runtime.e2e_supervision import E2EConfig, E2EState, E2ESupervisor
 from firmware.runtime.receive import Receiver
 from firmware.runtime.routing import (
     PLANT_NODE,
@@ -98,6 +99,43 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 MAX_FRAMES_PER_POLL = 1000  # per bus: a flooded bus must not starve the timers
+
+
+# The counter of an io sample: the tick it belongs to (plant_io.dbc has no *_COUNTER).
+IO_COUNTER_SIGNAL = "TICK_LOW"
+
+
+def supervise(board: Board, codecs: Mapping[str, Codec], receiver: Receiver) -> None:
+    """Give `receiver` an E2E state machine for each of `board.supervised()` (its period
+    from the DBC's GenMsgCycleTime, its counter the ``*_COUNTER`` or, on the io bus,
+    TICK_LOW) and a spacing check for each heartbeat it consumes."""
+    for name in sorted(board.supervised()):
+        role = next((r for r in ROLE_ORDER if r in codecs and name in codecs[r].names), None)
+        if role is None:
+            raise ValueError(
+                f"node {board.node} supervises {name!r}, in none of its buses' databases "
+                f"({sorted(codecs)}); fix the name in supervised()"
+            )
+        codec = codecs[role]
+        cycle_ms = codec.cycle_ms(name)
+        if not cycle_ms:
+            raise ValueError(
+                f"node {board.node} supervises {name!r}, which has no GenMsgCycleTime: "
+                "its arrival cannot be judged"
+            )
+        counter = codec.counter_signal(name)
+        signals = {s.name: s for s in codec.message(name).signals}
+        if counter is None and IO_COUNTER_SIGNAL in signals:
+            counter = IO_COUNTER_SIGNAL
+        bits = signals[counter].length if counter is not None else 4
+        config = E2EConfig(period_s=cycle_ms / 1000.0, counter_bits=bits)
+        receiver.supervise(role, name, E2ESupervisor(config), counter)
+    if VEHICLE in codecs:
+        for other in board.heartbeats():
+            name = can_db.heartbeat_name(other)
+            cycle_ms = codecs[VEHICLE].cycle_ms(name)
+            if cycle_ms:
+                receiver.watch_heartbeat(name, other, cycle_ms / 1000.0)
 
 
 class Node:
@@ -175,7 +213,7 @@ class Node:
         # The services, each given only what it works with.
         self._outbox = Outbox()
         self._clock = NodeClock(self.mode, clock, str(self))
-        self._receiver = Receiver(self.stats)
+        self._receiver = Receiver(self.stats, node=board.node, realtime=self.mode is Mode.REALTIME)
         self._timers = Timers(
             board,
             self._outbox,
@@ -188,6 +226,7 @@ class Node:
         self._routing = Routing(
             board, buses, codecs, self.mode, self._timers, self._receiver.checks
         )
+        supervise(board, codecs, self._receiver)
         self._supervisor = BusSupervisor(
             board.node,
             board,
@@ -286,10 +325,16 @@ class Node:
         else:
             if self._supervisor.losses:
                 self._supervisor.frame_seen(route)
-            accepted = self._receiver.accept(msg, route)
-            if accepted is not None:
-                entry, signals, fault, lost = accepted
-                if fault is None:
+            accepted = self._receiver.accept(msg, route, self._clock.now)
+            if accepted is not None and accepted.entry.own:
+                # A frame of this board's own id from another sender: the board's only.
+                name = accepted.entry.name
+                self._outbox.put(self.board.on_duplicate(name, accepted.duplicate_of, self.now))
+            elif accepted is not None:
+                entry, signals, fault = accepted.entry, accepted.signals, accepted.fault
+                e2e = accepted.e2e
+                usable = e2e is None or e2e.usable
+                if fault is None and usable:
                     if entry.tick:
                         self._clock.advance(tick_time(signals), self._timers)
                     now = self._clock.now
@@ -297,8 +342,33 @@ class Node:
                         self._timers.heard(entry.watches, entry.consumer, now)
                 else:
                     now = self._clock.now
-                received = Received(Frame(entry.role, entry.name, signals), fault, lost)
-                self._outbox.put(self.board.on_frame(received, now))
+                board = self.board
+                if accepted.duplicate_of is not None:
+                    self._outbox.put(board.on_duplicate(entry.name, accepted.duplicate_of, now))
+                if e2e is not None and e2e.state is not e2e.before:
+                    if e2e.state is E2EState.INVALID:
+                        cause = self._receiver.supervisors[entry.name][0].cause
+                        log.warning(
+                            "%s: %s is INVALID (%s): its frames are not used",
+                            self,
+                            entry.name,
+                            cause.value if cause else "?",
+                        )
+                        self._outbox.put(
+                            board.on_e2e_invalid(entry.name, cause.value if cause else "", now)
+                        )
+                    elif e2e.before is E2EState.INVALID:
+                        log.warning("%s: %s is VALID again", self, entry.name)
+                        self._outbox.put(board.on_e2e_valid(entry.name, now))
+                received = Received(
+                    Frame(entry.role, entry.name, signals),
+                    fault,
+                    accepted.lost,
+                    None if e2e is None else e2e.status.value,
+                    usable,
+                    accepted.age,
+                )
+                self._outbox.put(board.on_frame(received, now))
         if self._outbox.batches:
             self._flush()
 

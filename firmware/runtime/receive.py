@@ -8,40 +8,120 @@ mistake; a "repeated" one keeps its (intact but stale) values. Every message wit
 ``*_COUNTER`` signal is counter-checked, not only the CRC-protected ones: a counter without
 CRC (MASTER_STATUS) still tells stale from fresh.
 
+The messages of `Board.supervised` also go through their receiver-side E2E state machine
+(`firmware.runtime.e2e_supervision`): the frame's status and usability ride on the
+`Received`, and the node tells the board when a stream goes INVALID or VALID again.
+In real time ``Received.age`` is how long the frame waited between its bus time stamp and
+this receive (a stalled receiver reads a backlog of old frames), and the E2E arrival time
+is that time stamp; in lock-step both say nothing (time is the plant's).
+
 Frames with IDs in neither database, or meant for other boards only, are counted as
-``ignored_foreign``. Frames whose DBC sender is this board (the multicast echo, a bus
-looped back by mistake) are counted as ``ignored_own`` and dropped. Error frames are the
+``ignored_foreign``. Frames whose DBC sender is this board and that are its own echo
+(``is_rx`` False: the multicast echo, ``receive_own_messages``) are counted as
+``ignored_own`` and dropped. One that another sender put on the bus (``is_rx`` True) means
+a second node with this board's id: it is counted in ``duplicates`` and reported to the
+board (`Board.on_duplicate`). So is a heartbeat the board consumes that comes twice within
+half its period, twice within three periods: one producer sends one per period (its last,
+STOPPED one may be early once), two producers of one id interleave. Error frames are the
 bus supervision's (`firmware.runtime.supervision`), never the board's.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+import time
+from collections import Counter, deque
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
 from typing import Any
 
 import can
 
 from can_db.e2e import CounterCheck, CounterStatus
+from firmware.runtime.e2e_supervision import E2ECheck, E2ESupervisor
 from firmware.runtime.routing import Route, RxEntry
 from firmware.runtime.stats import NodeStats
 
 REASON_REPEATED = "repeated"
+# A time stamp further back than this is on another clock (an adapter's own), not late.
+MAX_PLAUSIBLE_AGE_S = 5.0
+# Heartbeats of one node closer than this share of their period are two producers ...
+HEARTBEAT_CLOSE_SHARE = 0.5
+# ... when it happens twice within this many periods.
+HEARTBEAT_CLOSE_WITHIN_PERIODS = 3.0
 
-# What `Receiver.accept` gives for a frame the board receives.
-Accepted = tuple[RxEntry, dict[str, Any], str | None, int]  # entry, signals, fault, lost
+
+@dataclass(frozen=True, slots=True)
+class Accepted:
+    """What `Receiver.accept` gives for a frame the board receives."""
+
+    entry: RxEntry
+    signals: dict[str, Any]
+    fault: str | None
+    lost: int
+    age: float = 0.0  # real time: seconds since its bus time stamp
+    e2e: E2ECheck | None = None  # its E2E verdict, for a supervised message
+    duplicate_of: str | None = None  # a node whose id another sender uses
+
+
+@dataclass
+class _HeartbeatSpacing:
+    """When one node's heartbeats came, to tell two producers of one id apart."""
+
+    period_s: float
+    last: float | None = None
+    close: deque[float] | None = None
+
+    def heard(self, at: float) -> bool:
+        """True when this heartbeat shows two producers (the module docstring)."""
+        last, self.last = self.last, at
+        if last is None or at - last >= HEARTBEAT_CLOSE_SHARE * self.period_s:
+            return False
+        close = self.close = self.close or deque(maxlen=2)
+        close.append(at)
+        return len(close) == 2 and close[1] - close[0] <= (
+            HEARTBEAT_CLOSE_WITHIN_PERIODS * self.period_s
+        )
 
 
 class Receiver:
     """Decodes and checks the frames of the node's receive tables."""
 
-    def __init__(self, stats: NodeStats) -> None:
+    def __init__(
+        self,
+        stats: NodeStats,
+        node: str = "",
+        realtime: bool = False,
+        wall_time: Callable[[], float] = time.time,
+    ) -> None:
         self._stats = stats
+        self._node = node
         # (role, name) → rolling-counter check of a received message (filled by `Routing`).
         self.checks: dict[tuple[str, str], CounterCheck] = {}
+        # Message name → its E2E state machine, the signal carrying its counter, its role.
+        self.supervisors: dict[str, tuple[E2ESupervisor, str | None, str]] = {}
+        # Heartbeat message name → its producer's node and when its heartbeats came.
+        self.heartbeat_spacing: dict[str, tuple[str, _HeartbeatSpacing]] = {}
+        self.duplicates: Counter[str] = Counter()  # by message name
+        self._realtime = realtime
+        self._wall_time = wall_time  # the clock of python-can's time stamps
 
-    def accept(self, msg: can.Message, route: Route) -> Accepted | None:
+    def supervise(
+        self, role: str, name: str, supervisor: E2ESupervisor, counter: str | None
+    ) -> None:
+        self.supervisors[name] = (supervisor, counter, role)
+
+    def watch_heartbeat(self, name: str, node: str, period_s: float) -> None:
+        self.heartbeat_spacing[name] = (node, _HeartbeatSpacing(period_s))
+
+    def _age(self, msg: can.Message) -> float:
+        if not self._realtime or not msg.timestamp:
+            return 0.0
+        age = self._wall_time() - msg.timestamp
+        return age if 0.0 < age < MAX_PLAUSIBLE_AGE_S else 0.0
+
+    def accept(self, msg: can.Message, route: Route, now: float = 0.0) -> Accepted | None:
         """The decoded, checked frame, or None for one this board does not receive (counted
-        as foreign or own). `msg` is no error frame."""
+        as foreign or own). `msg` is no error frame; `now` the node's time."""
         stats = self._stats
         # Only this board's frames and the ones it receives are in the table, so nothing
         # else is decoded (an extended or remote frame is never one of the DBC's).
@@ -51,10 +131,14 @@ class Receiver:
         if entry is None:
             stats.ignored_foreign += 1
             return None
-        if entry.own:
-            stats.ignored_own += 1
-            return None
         name = entry.name
+        if entry.own:
+            if not msg.is_rx:
+                stats.ignored_own += 1
+                return None
+            # Not this board's echo: another sender uses this board's id.
+            self.duplicates[name] += 1
+            return Accepted(entry, {}, None, 0, duplicate_of=self._node)
         stats.frames_rx[name] += 1
         decoded = entry.codec.decode_checked(msg)
         assert decoded is not None  # the table holds the codec's own IDs only
@@ -74,7 +158,24 @@ class Receiver:
             # A frame that failed the codec's check comes without values (decode_checked):
             # without them a careless board fails loudly (KeyError) instead of acting on them.
             stats.bad[name][fault] += 1
-        return entry, signals, fault, lost
+        age = self._age(msg)
+        arrival = now - age if self._realtime else None
+        e2e = None
+        supervised = self.supervisors.get(name)
+        if supervised is not None:
+            supervisor, counter_signal, _ = supervised
+            counter = None
+            if counter_signal is not None and counter_signal in signals:
+                counter = int(signals[counter_signal])
+            e2e = supervisor.frame(counter, fault, arrival)
+        duplicate_of = None
+        spacing = self.heartbeat_spacing.get(name)
+        if spacing is not None and fault is None:
+            node, heard = spacing
+            if heard.heard(now - age):
+                self.duplicates[name] += 1
+                duplicate_of = node
+        return Accepted(entry, signals, fault, lost, age, e2e, duplicate_of)
 
     def restart_message(self, name: str) -> None:
         """The counter checks of `name` start a new sequence (its watchdog lapsed: a 4-bit
@@ -82,6 +183,9 @@ class Receiver:
         for (_, checked), check in self.checks.items():
             if checked == name:
                 check.reset()
+        supervised = self.supervisors.get(name)
+        if supervised is not None:
+            supervised[0].restart()
 
     def restart_roles(self, roles: Iterable[str]) -> None:
         """The counter checks of these buses start afresh: frames were missed while the bus
@@ -90,3 +194,6 @@ class Receiver:
         for (role, _), check in self.checks.items():
             if role in roles:
                 check.reset()
+        for supervisor, _, role in self.supervisors.values():
+            if role in roles:
+                supervisor.restart()

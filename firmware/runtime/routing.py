@@ -250,6 +250,7 @@ class Routing:
                 "node the bus that carries it"
             )
         extra.update(watch.name for watch in timers.watches)
+        extra.update(self._board.supervised())
         listened.update((role, n) for n in extra for role in self.codecs if (role, n) in self.info)
         return listened
 
