@@ -7,6 +7,7 @@ that registers its arguments and sets `func` to the function that runs it, `(arg
     escooter run     the plant and the boards as processes, both buses recorded
     escooter bridge  frames forwarded both ways between two CAN buses
     escooter sweep   a grid and/or a Monte Carlo of `escooter sim` runs, on a pool or Dask
+    escooter campaign  the fault matrix injected into real-time rides, as one table
 
 Bad input ends with status 2 and one line `escooter: error: ...` on stderr, never a
 traceback.
@@ -16,12 +17,12 @@ from __future__ import annotations
 
 import argparse
 
-from escooter.cli import bridge, node, run, sim, sweep
+from escooter.cli import bridge, campaign, node, run, sim, sweep
 from escooter.cli.common import PROG, CliError, error, install_logging
 from escooter.exit_codes import EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE
 from plant.scenario import ScenarioError
 
-SUBCOMMANDS = (sim, node, run, bridge, sweep)
+SUBCOMMANDS = (sim, node, run, bridge, sweep, campaign)
 
 
 def build_parser() -> argparse.ArgumentParser:

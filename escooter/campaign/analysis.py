@@ -1,0 +1,102 @@
+"""What a probe's logs say: detection, reaction, attacker frames applied.
+
+- detection: the first safety reaction on the vehicle bus after the injection: an EMCY
+  other than NO_ERROR, MASTER_STATUS in FAULT, or a wheel's status with a fault bit set;
+- reaction: the first moment after it at which every wheel still driving (a MOTOR_DRIVE on
+  the io bus after the injection) was last driven at zero torque, and stays there for
+  `ZERO_HOLD_S`;
+- applied: MOTOR_DRIVE frames during the attack (plus one control period) at the rogue's
+  torque, which the master never commands in a ride.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import can_db
+from can_db.codec import Codec
+from escooter.recorder import read_log
+
+WHEELS = ("L", "R")
+ZERO_HOLD_S = 0.05
+APPLIED_TOLERANCE_NM = 0.5
+AFTER_ATTACK_S = 0.01  # a command applied at the attack's last frame is driven this later
+
+
+@dataclass(frozen=True)
+class Detection:
+    at: float  # wall clock [s]
+    what: str  # e.g. "EMCY_WHEEL_L:TORQUE_CMD_TIMEOUT", "MASTER_STATUS:FAULT"
+
+
+@dataclass(frozen=True)
+class Logs:
+    vehicle: list[tuple[float, str, dict[str, float]]]
+    io: list[tuple[float, str, dict[str, float]]]
+
+    @classmethod
+    def read(cls, log_dir: Path) -> Logs:
+        return cls(
+            read_log(log_dir / "vehicle.log", Codec(can_db.load_vehicle())),
+            read_log(log_dir / "io.log", Codec(can_db.load_io())),
+        )
+
+
+def _choices(message: str, signal: str) -> dict[int, str]:
+    sig = can_db.load_vehicle().get_message_by_name(message).get_signal_by_name(signal)
+    return {int(k): str(v) for k, v in (sig.choices or {}).items()}
+
+
+def detection(logs: Logs, after: float) -> Detection | None:
+    codes = _choices("EMCY_MASTER", "ERROR_CODE")
+    states = _choices("MASTER_STATUS", "STATE")
+    for t, name, signals in logs.vehicle:
+        if t < after:
+            continue
+        if name.startswith("EMCY_") and int(signals["ERROR_CODE"]) != 0:
+            code = int(signals["ERROR_CODE"])
+            return Detection(t, f"{name}:{codes.get(code, hex(code))}")
+        if name == "MASTER_STATUS" and states.get(int(signals["STATE"])) == "FAULT":
+            return Detection(t, "MASTER_STATUS:FAULT")
+        if name.startswith("WHEEL_STATUS_"):
+            bits = [k for k, v in signals.items() if k.startswith("FAULT_") and v]
+            if bits:
+                return Detection(t, f"{name}:{bits[0]}")
+    return None
+
+
+def reaction(logs: Logs, after: float) -> float | None:
+    """When every wheel still driving after `after` was at zero torque to stay (for at least
+    `ZERO_HOLD_S`, or to the end of the log)."""
+    drives = [(t, name[-1], s["DRIVE_TORQUE"]) for t, name, s in logs.io
+              if name.startswith("MOTOR_DRIVE_") and t >= after]  # fmt: skip
+    live = {side for _, side, _ in drives}
+    if not live:
+        return None
+    latest: dict[str, float] = {}
+    zero_since: float | None = None
+    for t, side, torque in drives:
+        latest[side] = torque
+        at_zero = latest.keys() == live and all(v == 0.0 for v in latest.values())
+        if at_zero and zero_since is None:
+            zero_since = t
+        elif not at_zero:
+            zero_since = None
+        if zero_since is not None and t - zero_since >= ZERO_HOLD_S:
+            return zero_since
+    return zero_since
+
+
+def applied(logs: Logs, start: float, end: float, torque_nm: float) -> dict[str, int]:
+    """Per wheel, the MOTOR_DRIVE frames within [start, end + AFTER_ATTACK_S] at the rogue's
+    torque."""
+    counts = dict.fromkeys(WHEELS, 0)
+    for t, name, s in logs.io:
+        if (
+            name.startswith("MOTOR_DRIVE_")
+            and start <= t <= end + AFTER_ATTACK_S
+            and abs(s["DRIVE_TORQUE"] - torque_nm) <= APPLIED_TOLERANCE_NM
+        ):
+            counts[name[-1]] += 1
+    return counts

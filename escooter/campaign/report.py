@@ -1,0 +1,82 @@
+"""The campaign run as a whole, and its one table."""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+from collections.abc import Sequence
+from pathlib import Path
+
+from tqdm import tqdm
+
+from escooter.campaign.probes import PROBES, SPECIAL, Row, run_probe
+
+COLUMNS = (
+    "probe", "detected [ms]", "by", "reaction [ms]", "attacker frames applied", "fell",
+    "max tilt [°]", "exit", "note",
+)  # fmt: skip
+
+
+def names() -> list[str]:
+    return [p.name for p in PROBES] + list(SPECIAL)
+
+
+def _slug(name: str) -> str:
+    return re.sub(r"[^a-z0-9]+", "-", name.lower()).strip("-")
+
+
+def select(wanted: Sequence[str] | None) -> list[str]:
+    """The probes whose names contain one of `wanted` (all when None).
+
+    :raises ValueError: a word that names no probe.
+    """
+    every = names()
+    if not wanted:
+        return every
+    chosen = []
+    for word in wanted:
+        hits = [n for n in every if word.lower() in n.lower()]
+        if not hits:
+            raise ValueError(f"no probe matches {word!r}; the probes: {'; '.join(every)}")
+        chosen += [n for n in hits if n not in chosen]
+    return chosen
+
+
+def run_campaign(chosen: Sequence[str], out: Path, progress: bool = True) -> list[Row]:
+    """Every probe of `chosen` in turn, each into `out/<probe>/`. The baseline ride runs
+    first when a replay needs an old log."""
+    by_name = {p.name: p for p in PROBES}
+    baseline = PROBES[0]
+    old_log = out / _slug(baseline.name) / "vehicle.log"
+    todo = list(chosen)
+    if any("replay" in n for n in todo) and baseline.name not in todo:
+        todo.insert(0, baseline.name)
+    rows = []
+    bar = tqdm(todo, unit="probe", disable=not progress)
+    for name in bar:
+        bar.set_description(name[:30])
+        directory = out / _slug(name)
+        if name in SPECIAL:
+            rows.append(SPECIAL[name](directory))
+        else:
+            rows.append(run_probe(by_name[name], directory, old_log))
+    return [r for r in rows if r.probe in chosen]
+
+
+def _cell(value: object) -> str:
+    if value is None:
+        return "—"
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    if isinstance(value, float):
+        return f"{value:.1f}"
+    return str(value).replace("|", "/")
+
+
+def table(rows: Sequence[Row]) -> str:
+    """The rows as one Markdown table."""
+    lines = ["| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
+    for row in rows:
+        values = dataclasses.astuple(row)
+        lines.append("| " + " | ".join(_cell(v) for v in values) + " |")
+    return "\n".join(lines)

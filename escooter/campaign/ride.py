@@ -1,0 +1,136 @@
+"""One real-time ride of the campaign: `escooter run` in a child process, its nodes found."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from firmware.runtime.loopback import free_ports
+
+# The ride's groups: none of the defaults (239.74.67.1/.2), so no default-port tool hears it.
+VEHICLE_GROUP, IO_GROUP = "239.74.67.81", "239.74.67.82"
+START_TIMEOUT_S = 120.0  # from the launch until the HMI says BALANCING (a slow machine)
+END_TIMEOUT_S = 300.0
+NODE_ARGS = {  # the launcher's node names → what `escooter node` is called with
+    "plant": (b"plant",),
+    "master": (b"master",),
+    "wheel_left": (b"wheel", b"--side", b"left"),
+    "wheel_right": (b"wheel", b"--side", b"right"),
+    "hmi": (b"hmi",),
+}
+
+
+class RideError(Exception):
+    """The ride could not be run as the probe needs; one line."""
+
+
+def _children(pid: int) -> list[int]:
+    try:
+        text = Path(f"/proc/{pid}/task/{pid}/children").read_text()
+    except OSError:
+        return []
+    return [int(p) for p in text.split()]
+
+
+def _node_name(pid: int) -> str | None:
+    try:
+        argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+    except OSError:
+        return None
+    if b"node" not in argv:
+        return None
+    rest = tuple(argv[argv.index(b"node") + 1 :])
+    for name, args in NODE_ARGS.items():
+        if rest[: len(args)] == args:
+            return name
+    return None
+
+
+@dataclass
+class Ride:
+    """`escooter run` realtime `ride` for `duration_s`, on buses of its own."""
+
+    log_dir: Path
+    duration_s: float = 12.0
+    extra_args: tuple[str, ...] = ()
+    vehicle: str = ""
+    io: str = ""
+    process: subprocess.Popen[bytes] | None = None
+    stderr: str = ""
+    nodes: dict[str, int] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not self.vehicle or not self.io:
+            vehicle_port, io_port = free_ports(2)
+            self.vehicle = f"loopback:{VEHICLE_GROUP},port={vehicle_port}"
+            self.io = f"loopback:{IO_GROUP},port={io_port}"
+
+    def start(self) -> None:
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.process = subprocess.Popen(
+            [sys.executable, "-m", "escooter", "run", "--mode", "realtime", "--scenario",
+             "ride", "--duration", repr(self.duration_s), "--log-dir", str(self.log_dir),
+             "--vehicle", self.vehicle, "--io", self.io, *self.extra_args],
+            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+        )  # fmt: skip
+
+    def wait_balancing(self) -> None:
+        """Until the HMI shows BALANCING; the nodes' pids are known then."""
+        assert self.process is not None
+        hmi, end = self.log_dir / "hmi.out", time.monotonic() + START_TIMEOUT_S
+        while not (hmi.exists() and "state=BALANCING" in hmi.read_text()):
+            if self.process.poll() is not None:
+                raise RideError(f"the ride ended before it balanced: {self.finish()[1]}")
+            if time.monotonic() > end:
+                raise RideError(f"the ride did not balance within {START_TIMEOUT_S:g} s")
+            time.sleep(0.05)
+        self.nodes = {name: pid for pid in _children(self.process.pid) if (name := _node_name(pid))}
+
+    def signal(self, node: str, signum: int) -> float:
+        """Send `signum` to `node`'s process; the moment it was sent (wall clock)."""
+        try:
+            pid = self.nodes[node]
+        except KeyError:
+            raise RideError(f"no {node} process in this ride ({sorted(self.nodes)})") from None
+        stamp = time.time()
+        os.kill(pid, signum)
+        return stamp
+
+    def finish(self) -> tuple[int, str]:
+        """Wait for the ride's end: its exit code and the last line it wrote on stderr."""
+        assert self.process is not None
+        try:
+            _, err = self.process.communicate(timeout=END_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            self.process.send_signal(signal.SIGINT)
+            _, err = self.process.communicate(timeout=30)
+        self.stderr = err.decode(errors="replace")
+        lines = [line for line in self.stderr.splitlines() if line.strip()]
+        return self.process.returncode, lines[-1] if lines else ""
+
+    def metrics(self) -> dict[str, Any]:
+        try:
+            return json.loads((self.log_dir / "metrics.json").read_text())
+        except (OSError, ValueError):
+            return {}
+
+    def stop(self) -> None:
+        """Leave nothing running, whatever happened."""
+        if self.process is not None and self.process.poll() is None:
+            self.process.send_signal(signal.SIGINT)
+            try:
+                self.process.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait()
+        for pid in self.nodes.values():
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGCONT)  # a stalled node must be able to die

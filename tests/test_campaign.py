@@ -1,0 +1,85 @@
+"""The fault campaign: its log analysis on made-up logs, and one probe end to end."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from escooter.campaign.analysis import Logs, applied, detection, reaction
+from escooter.campaign.probes import Row
+from escooter.campaign.report import select, table
+
+ROOT = Path(__file__).resolve().parents[1]
+TIMEOUT = 0x8250  # the DBC's TORQUE_CMD_TIMEOUT
+FAULT = 3  # MASTER_STATUS.STATE FAULT
+
+
+def drive(t: float, side: str, torque: float) -> tuple[float, str, dict[str, float]]:
+    return (t, f"MOTOR_DRIVE_{side}", {"DRIVE_TORQUE": torque, "TICK_LOW": 0})
+
+
+def test_detection_is_the_first_safety_frame_after_the_injection() -> None:
+    logs = Logs(
+        vehicle=[
+            (0.9, "EMCY_WHEEL_L", {"ERROR_CODE": TIMEOUT}),  # before: not this fault's
+            (1.01, "EMCY_WHEEL_R", {"ERROR_CODE": 0}),  # NO_ERROR is no detection
+            (1.02, "MASTER_STATUS", {"STATE": 2}),
+            (1.05, "EMCY_WHEEL_L", {"ERROR_CODE": TIMEOUT}),
+            (1.06, "MASTER_STATUS", {"STATE": FAULT}),
+        ],
+        io=[],
+    )
+    found = detection(logs, after=1.0)
+    assert found is not None and found.at == 1.05
+    assert found.what == "EMCY_WHEEL_L:TORQUE_CMD_TIMEOUT"
+    fault_only = Logs(vehicle=logs.vehicle[-1:], io=[])
+    assert detection(fault_only, after=1.0).what == "MASTER_STATUS:FAULT"
+    assert detection(logs, after=2.0) is None
+
+
+def test_reaction_waits_for_every_live_wheel_at_zero_to_stay() -> None:
+    io = [
+        drive(1.00, "L", 5.0), drive(1.00, "R", 5.0),
+        drive(1.01, "L", 0.0), drive(1.01, "R", 3.0),  # R still driving
+        drive(1.02, "L", 0.0), drive(1.02, "R", 0.0),  # both at zero from here
+        drive(1.03, "L", 2.0), drive(1.03, "R", 0.0),  # a blip: not yet
+        *[drive(1.04 + 0.005 * k, s, 0.0) for k in range(12) for s in "LR"],
+    ]  # fmt: skip
+    assert reaction(Logs([], io), after=0.99) == pytest.approx(1.04)  # after the blip
+    # A dead wheel sends nothing: the live one alone decides.
+    left_only = [drive(1.00, "L", 5.0), *[drive(1.01 + 0.005 * k, "L", 0.0) for k in range(12)]]
+    assert reaction(Logs([], left_only), after=0.99) == pytest.approx(1.01)
+
+
+def test_applied_counts_drives_at_the_rogue_torque_within_the_attack() -> None:
+    io = [drive(1.0, "L", 60.0), drive(1.1, "R", 59.8), drive(1.2, "L", 12.0),
+          drive(3.0, "L", 60.0)]  # fmt: skip
+    assert applied(Logs([], io), 0.9, 2.0, 60.0) == {"L": 1, "R": 1}
+
+
+def test_probes_are_chosen_by_a_word_and_a_wrong_word_is_refused() -> None:
+    assert select(["sigstop"]) == ["SIGSTOP master 150 ms", "SIGSTOP master 400 ms"]
+    with pytest.raises(ValueError, match="no probe matches 'nosuch'"):
+        select(["nosuch"])
+    text = table([Row("kill -9 master", 51.2, "EMCY_WHEEL_L:X", 55.0, fell=True, exit_code=0)])
+    assert text.splitlines()[2].startswith("| kill -9 master | 51.2 | EMCY_WHEEL_L:X | 55.0 |")
+
+
+@pytest.mark.slow
+def test_killing_the_master_is_detected_by_the_wheels_watchdog_on_the_bus(tmp_path: Path) -> None:
+    result = subprocess.run(
+        [sys.executable, "-m", "escooter", "campaign", "--only", "kill -9 master", "--json",
+         "--out", str(tmp_path)],
+        cwd=ROOT, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    (row,) = json.loads(result.stdout)
+    assert row["probe"] == "kill -9 master"
+    # The wheels' command watchdog (50 ms) or a faster safety layer; never unnoticed.
+    assert row["detected_ms"] is not None and 0 < row["detected_ms"] < 120, row
+    assert row["reaction_ms"] is not None and row["reaction_ms"] < 150, row
+    assert (tmp_path / "kill-9-master" / "vehicle.log").stat().st_size > 0
