@@ -15,67 +15,38 @@ balances, and reads the recorder's vehicle.log and io.log (candump -L time stamp
 from __future__ import annotations
 
 import argparse
-import os
 import signal
-import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import can_db
 from can_db.codec import Codec
+from escooter.campaign.ride import Ride, RideError
+from escooter.exit_codes import EXIT_OK, EXIT_SAFETY_STOP
 from escooter.recorder import read_log
-from firmware.runtime.loopback import free_ports
 
-ROOT = Path(__file__).resolve().parents[1]
 WHEELS = ("L", "R")
 
 
-def master_pid(launcher: int) -> int | None:
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            ppid = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
-            argv = (entry / "cmdline").read_bytes().split(b"\0")
-        except OSError:
-            continue
-        if ppid == launcher and b"node" in argv and argv[argv.index(b"node") + 1] == b"master":
-            return int(entry.name)
-    return None
-
-
 def one_run(log_dir: Path, duration_s: float, stall_s: float) -> None:
-    vehicle_port, io_port = free_ports(2)
-    run = subprocess.Popen(
-        [sys.executable, "-m", "escooter", "run", "--mode", "realtime", "--scenario", "ride",
-         "--duration", str(duration_s), "--log-dir", str(log_dir),
-         "--vehicle", f"loopback:239.74.67.73,port={vehicle_port}",
-         "--io", f"loopback:239.74.67.74,port={io_port}"],
-        cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-    )  # fmt: skip
+    ride = Ride(log_dir, duration_s)
     try:
+        ride.start()
         if stall_s > 0:
-            hmi = log_dir / "hmi.out"
-            while not (hmi.exists() and "BALANCING" in hmi.read_text()):
-                if run.poll() is not None:
-                    raise SystemExit(f"the run ended early: {run.stderr.read().decode()}")
-                time.sleep(0.05)
+            ride.wait_balancing()
             time.sleep(0.5)
-            pid = master_pid(run.pid)
-            if pid is None:
-                raise SystemExit("no master process found")
-            os.kill(pid, signal.SIGSTOP)
+            ride.signal("master", signal.SIGSTOP)
             time.sleep(stall_s)
-            os.kill(pid, signal.SIGCONT)
-        _, err = run.communicate(timeout=300)
+            ride.signal("master", signal.SIGCONT)
+        code, last_line = ride.finish()
+    except RideError as error:
+        raise SystemExit(str(error)) from error
     finally:
-        if run.poll() is None:
-            run.kill()
-            run.wait()
-    if run.returncode != 0:
-        raise SystemExit(f"escooter run failed: {err.decode()}")
+        ride.stop()
+    # A stall is a fault the wheels must stop for: EXIT_SAFETY_STOP is the right outcome.
+    if code not in (EXIT_OK, EXIT_SAFETY_STOP):
+        raise SystemExit(f"escooter run failed ({code}): {last_line}")
 
 
 def report(log_dir: Path) -> None:
