@@ -31,7 +31,7 @@ import cantools.database
 
 import can_db
 from can_db.bus_load import frame_bits_worst_case
-from can_db.codec import Codec
+from can_db.codec import Codec, FrameError
 from firmware.boards.base import IO, VEHICLE
 from firmware.runtime.bus import BusOpenError, BusSpec, open_bus
 from firmware.runtime.node import nonblocking_receiver
@@ -84,12 +84,21 @@ class RecorderFailure:
 def read_log(path: Path, codec: Codec) -> list[tuple[float, str, dict[str, float]]]:
     """A recorder's log decoded with `codec`: (time stamp, message name, signals) for each
     frame the database defines, in the log's order. python-can's `CanutilsLogReader` reads
-    the candump ``-L`` lines."""
+    the candump ``-L`` lines. A frame with a known ID that does not decode (the wrong
+    length: fuzz, a hostile sender) is left out, as the boards drop it, and counted in the
+    log at DEBUG."""
     frames = []
+    malformed = 0
     for msg in can.CanutilsLogReader(path):
-        decoded = codec.decode(msg)
+        try:
+            decoded = codec.decode(msg)
+        except FrameError:
+            malformed += 1
+            continue
         if decoded is not None:
             frames.append((msg.timestamp, decoded[0], dict(decoded[1])))
+    if malformed:
+        log.debug("%s: %d malformed frames left out", path, malformed)
     return frames
 
 
