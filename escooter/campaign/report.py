@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import json
+import logging
 import re
 from collections.abc import Sequence
 from pathlib import Path
@@ -11,6 +13,9 @@ from tqdm import tqdm
 
 from escooter.campaign.probes import PROBES, SPECIAL, Row, run_probe
 
+log = logging.getLogger(__name__)
+
+ROWS_FILE = "rows.jsonl"  # each row as it is done: a campaign cut short keeps what it had
 COLUMNS = (
     "probe", "detected [ms]", "by", "reaction [ms]", "attacker frames applied", "fell",
     "max tilt [°]", "exit", "note",
@@ -43,8 +48,9 @@ def select(wanted: Sequence[str] | None) -> list[str]:
 
 
 def run_campaign(chosen: Sequence[str], out: Path, progress: bool = True) -> list[Row]:
-    """Every probe of `chosen` in turn, each into `out/<probe>/`. The baseline ride runs
-    first when a replay needs an old log."""
+    """Every probe of `chosen` in turn, each into `out/<probe>/`, each row appended to
+    `out/rows.jsonl` as it is done. The baseline ride runs first when a replay needs an old
+    log."""
     by_name = {p.name: p for p in PROBES}
     baseline = PROBES[0]
     old_log = out / _slug(baseline.name) / "vehicle.log"
@@ -53,13 +59,21 @@ def run_campaign(chosen: Sequence[str], out: Path, progress: bool = True) -> lis
         todo.insert(0, baseline.name)
     rows = []
     bar = tqdm(todo, unit="probe", disable=not progress)
-    for name in bar:
-        bar.set_description(name[:30])
-        directory = out / _slug(name)
-        if name in SPECIAL:
-            rows.append(SPECIAL[name](directory))
-        else:
-            rows.append(run_probe(by_name[name], directory, old_log))
+    with open(out / ROWS_FILE, "a") as saved:
+        for name in bar:
+            bar.set_description(name[:30])
+            directory = out / _slug(name)
+            try:
+                if name in SPECIAL:
+                    row = SPECIAL[name](directory)
+                else:
+                    row = run_probe(by_name[name], directory, old_log)
+            except Exception as error:  # one probe's failure must not lose the others' rows
+                log.exception("probe %r failed", name)
+                row = Row(name, note=f"the probe itself failed: {type(error).__name__}: {error}")
+            rows.append(row)
+            saved.write(json.dumps(dataclasses.asdict(row)) + "\n")
+            saved.flush()
     return [r for r in rows if r.probe in chosen]
 
 
