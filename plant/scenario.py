@@ -100,7 +100,8 @@ class Range:
 
     def text(self) -> str:
         unit = f" {self.unit}" if self.unit else ""
-        return f"{'>' if self.low_open else '>='} {self.low:g} and <= {self.high:g}{unit}"
+        low, high = (str(v) if isinstance(v, int) else f"{v:g}" for v in (self.low, self.high))
+        return f"{'>' if self.low_open else '>='} {low} and <= {high}{unit}"
 
     def contains(self, x: float) -> bool:
         # A hair of tolerance: a yaw rate given in °/s is checked after the round trip

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from pathlib import Path
@@ -14,6 +15,7 @@ from plant.metrics import compute_metrics
 from plant.params import VehicleParams
 from plant.scenario import (
     BUILTIN_NAMES,
+    RANGES,
     ControllerSpec,
     Profile,
     Push,
@@ -379,3 +381,47 @@ def test_heavy_rider_warns(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> 
         s = load(write(tmp_path, "[vehicle]\nrider_mass_kg = 100.0\n"))
     assert s.vehicle.rider_mass_kg == 100.0
     assert any("100 kg" in r.getMessage() for r in caplog.records)
+
+
+def test_every_numeric_field_has_a_range_with_a_reason() -> None:
+    """One table (RANGES) bounds every number a scenario holds, each bound with its why."""
+    numeric = {"duration_s", "seed", "initial_tilt_deg", "noise_scale"}
+    numeric |= {f"vehicle.{f.name}" for f in dataclasses.fields(VehicleParams)}
+    numeric |= {
+        f"controller.{f.name}" for f in dataclasses.fields(ControllerSpec) if f.name != "kind"
+    }
+    numeric |= {f"push.{f.name}" for f in dataclasses.fields(Push)}
+    numeric |= {"speed.at_s", "speed.mps", "steer.at_s", "steer.yaw_rate_dps"}
+    assert set(RANGES) == numeric
+    for key, r in RANGES.items():
+        assert r.low < r.high and len(r.reason) > 10, key
+    for name in BUILTIN_NAMES:  # the built-ins sit inside their own ranges
+        builtin(name)
+
+
+@pytest.mark.parametrize(
+    ("change", "field"),
+    [
+        (lambda: {"duration_s": 1e12}, "duration_s"),
+        (lambda: {"vehicle": VehicleParams(rider_mass_kg=1e300)}, "rider_mass_kg"),
+        (lambda: {"steer": Profile.constant(math.radians(400.0))}, "yaw_rate_dps"),
+        (lambda: {"speed": Profile(((0.0, 0.0), (700.0, 1.0)))}, "at_s"),
+        (lambda: {"noise_scale": 1e6}, "noise_scale"),
+        (lambda: {"controller": ControllerSpec(delay_periods=16)}, "delay_periods"),
+        (lambda: {"steer": Profile.constant(math.radians(360.0))}, None),  # the bound itself
+    ],
+)
+def test_ranges_hold_for_scenarios_built_in_code_too(change, field: str | None) -> None:
+    """A sweep or a script replaces fields directly: the same table checks them."""
+    if field is None:
+        dataclasses.replace(builtin("push"), **change())  # in range: accepted
+        return
+    with pytest.raises(ScenarioError, match=field):
+        dataclasses.replace(builtin("push"), **change())
+
+
+def test_a_push_higher_than_a_body_is_refused() -> None:
+    with pytest.raises(
+        ScenarioError, match=r"push.height_m must be >= 0 and <= 3 m, got 1000000\.0"
+    ):
+        Push(at_s=1.0, force_n=1.0, duration_s=0.1, height_m=1e6)

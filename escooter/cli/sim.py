@@ -101,15 +101,15 @@ def _summary(m: dict[str, Any], files: list[Path], out_dir: Path) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    # Imported here so `escooter --help` stays quick (matplotlib is slow to import).
-    from escooter.figures import write_figures
-    from plant.metrics import compute_metrics
-
     scenario = load_scenario(args)
     out_dir: Path = (
         args.out if args.out is not None else Path("out") / _safe_dir_name(scenario.name)
     )
     writable_dir(out_dir, "--out")  # before the run, not after it
+    # Imported once the input is known good, so that `escooter --help` and a bad input
+    # stay quick (matplotlib is slow to import).
+    from escooter.figures import write_figures
+    from plant.metrics import compute_metrics
 
     progress = ProgressLine(sys.stderr, scenario.duration_s) if sys.stderr.isatty() else None
     try:
