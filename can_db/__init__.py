@@ -1,6 +1,7 @@
 """The CAN databases: the single source of truth for every frame on both buses.
 
-- `VEHICLE_DBC` (`escooter.dbc`): the vehicle bus between MASTER, WHEEL_L, WHEEL_R and HMI.
+- `VEHICLE_DBC` (`escooter.dbc`): the vehicle bus between MASTER, WHEEL_L, WHEEL_R and HMI
+  (and MASTER_B, the optional hot-standby master).
 - `IO_DBC` (`plant_io.dbc`): the emulated wiring between the PLANT and the boards.
 
 Their IDs are disjoint (the I/O bus lives below 0x080), so both may share one physical bus.
@@ -25,7 +26,10 @@ VEHICLE_DBC: Path = Path(__file__).resolve().parent / "escooter.dbc"
 IO_DBC: Path = Path(__file__).resolve().parent / "plant_io.dbc"
 
 # CANopen node ids; the DBC carries the same numbers as the "NodeId" node attribute.
-NODE_IDS: Mapping[str, int] = MappingProxyType({"MASTER": 1, "WHEEL_L": 2, "WHEEL_R": 3, "HMI": 4})
+# MASTER_B: the optional hot-standby master (firmware/boards/standby.py).
+NODE_IDS: Mapping[str, int] = MappingProxyType(
+    {"MASTER": 1, "WHEEL_L": 2, "WHEEL_R": 3, "HMI": 4, "MASTER_B": 5}
+)
 HEARTBEAT_BASE_ID = 0x700
 EMCY_BASE_ID = 0x080
 

@@ -17,6 +17,7 @@ from firmware.board_config import BoardConfig
 from firmware.boards.base import Board, Mode
 from firmware.boards.hmi import HmiBoard
 from firmware.boards.master import MasterBoard, MasterBoardConfig
+from firmware.boards.standby import StandbyMasterBoard
 from firmware.boards.wheel import WheelBoard, WheelBoardConfig
 from firmware.master import MasterConfig
 from firmware.runtime.node import Node
@@ -48,6 +49,8 @@ class Boards:
     wheel_left: WheelBoard
     wheel_right: WheelBoard
     hmi: HmiBoard
+    # The optional hot-standby master (`escooter node master_standby`): real time only.
+    master_standby: StandbyMasterBoard | None = None
 
     def in_order(self) -> list[Board]:
         """The lock-step scheduler's fixed order: the clock first."""
@@ -73,6 +76,11 @@ def make_boards(scenario: Scenario, mode: Mode, integrator: str = "rk4") -> Boar
         wheel_left=wheel("left"),
         wheel_right=wheel("right"),
         hmi=HmiBoard(mode=mode),
+        master_standby=(
+            StandbyMasterBoard(MasterBoard(MasterBoardConfig(config, mode)))
+            if mode is Mode.REALTIME
+            else None
+        ),
     )
 
 

@@ -56,13 +56,18 @@ BOARDS: dict[str, tuple[tuple[str, ...], str]] = {
     "wheel_left": (("wheel", "--side", "left"), "WHEEL_L"),
     "wheel_right": (("wheel", "--side", "right"), "WHEEL_R"),
     "hmi": (("hmi",), "HMI"),
+    # The optional hot-standby master (firmware/boards/standby.py): only when asked for.
+    "master_standby": (("master_standby",), "MASTER_B"),
 }
+DEFAULT_NODES = ("master", "wheel_left", "wheel_right", "hmi")
+# Either master may die while the other runs: the ride goes on (a takeover, or no standby).
+REDUNDANT = frozenset({"master", "master_standby"})
 ALIASES = {dbc.lower(): name for name, (_, dbc) in BOARDS.items()}
 DEFAULT_BITRATE = 1_000_000
 KILL_AFTER_S = 3.0
 # At a scenario's end: who stops first. The master first, so that no wheel or HMI sees its
 # commands or status lapse; the HMI last, so that it sees every node say STOPPED.
-STOP_ORDER = ("master", "wheel_left", "wheel_right", "hmi")
+STOP_ORDER = ("master", "master_standby", "wheel_left", "wheel_right", "hmi")
 # Until the plant listens: its imports alone took over 60 s in the QEMU guest on a slow host
 # (scripts/vcan_vm.sh); a plant that dies meanwhile is reported at once, not after this.
 READY_TIMEOUT_S = 600.0
@@ -76,10 +81,11 @@ class LaunchError(Exception):
     """The run could not be done; one line: which node or bus, and what to do."""
 
 
-def parse_nodes(text: str | None) -> tuple[str, ...]:
-    """`--nodes`: comma-separated master, wheel_left, wheel_right, hmi (or DBC names)."""
+def parse_nodes(text: str | None, mode: str | None = None) -> tuple[str, ...]:
+    """`--nodes`: comma-separated master, wheel_left, wheel_right, hmi, master_standby (or
+    DBC names); the standby only in real time (`mode`)."""
     if text is None:
-        return tuple(BOARDS)
+        return DEFAULT_NODES
     names: list[str] = []
     for raw in (part.strip().lower() for part in text.split(",")):
         if not raw:
@@ -91,6 +97,11 @@ def parse_nodes(text: str | None) -> tuple[str, ...]:
             )
         if name not in names:
             names.append(name)
+    if mode == "lockstep" and "master_standby" in names:
+        raise LaunchError(
+            "--nodes master_standby needs --mode realtime: in lock-step a master that stops "
+            "stops the plant's clock, so a standby has no silence to take over from"
+        )
     return tuple(names)
 
 
@@ -103,7 +114,7 @@ class LaunchConfig:
     seed: int | None = None
     vehicle: str | None = None
     io: str | None = None
-    nodes: tuple[str, ...] = tuple(BOARDS)
+    nodes: tuple[str, ...] = DEFAULT_NODES
     hmi_on_terminal: bool = False  # the HMI draws on this process's stdout (launch_bus.sh)
     python: str = sys.executable
     # Told the buses once they are chosen, before anything starts (where to sniff them).
@@ -250,16 +261,30 @@ def _wait_ready(plant: Child, ready: Path, timeout_s: float) -> None:
 
 def _supervise(plant: Child, boards: Sequence[Child], done: Path) -> None:
     """Until the plant exits or says the scenario is done; a board exiting first is an
-    error."""
+    error, but for one of two masters while the other runs (`REDUNDANT`)."""
     assert plant.process is not None
+    redundant = [b for b in boards if b.name in REDUNDANT]
+    gone: set[str] = set()
     while plant.process.poll() is None and not done.exists():
         for board in boards:
             code = board.exit_code
-            if code is not None:
-                raise LaunchError(
-                    f"node {board.name} (pid {board.pid}) exited early with status {code}: "
-                    f"see its output in {board.output.name if board.output else board.name}"
+            if code is None or board.name in gone:
+                continue
+            if board.name in REDUNDANT and any(
+                b.exit_code is None for b in redundant if b is not board
+            ):
+                gone.add(board.name)
+                log.warning(
+                    "%s (pid %d) exited with status %d; the other master rides on",
+                    board.name,
+                    board.pid,
+                    code,
                 )
+                continue
+            raise LaunchError(
+                f"node {board.name} (pid {board.pid}) exited early with status {code}: "
+                f"see its output in {board.output.name if board.output else board.name}"
+            )
         time.sleep(POLL_S)
     if plant.process.poll() is None:
         return

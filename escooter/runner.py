@@ -61,7 +61,7 @@ from plant.scenario import Scenario
 
 log = logging.getLogger(__name__)
 
-KINDS = ("master", "wheel", "hmi", "plant")
+KINDS = ("master", "wheel", "hmi", "plant", "master_standby")
 BOARD_NODES = ("MASTER", "WHEEL_L", "WHEEL_R", "HMI")  # the DBC names; the plant's --expect
 # Lock-step: wall time without a new tick before it is sent again. At least this, and at
 # least RESEND_LATENCY_FACTOR times the typical tick latency so far: a slow machine (the
@@ -179,10 +179,22 @@ def open_buses(
 
 
 def write_json(path: Path, data: Mapping[str, Any]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
+    """:raises NodeError: the file cannot be written (a full disk): one line."""
     tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2, allow_nan=False, default=_jsonable) + "\n")
-    os.replace(tmp, path)  # a launcher never reads half a file
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp.write_text(json.dumps(data, indent=2, allow_nan=False, default=_jsonable) + "\n")
+        os.replace(tmp, path)  # a launcher never reads half a file
+    except OSError as error:
+        tmp.unlink(missing_ok=True)
+        raise results_error(path, error) from error
+
+
+def results_error(path: Path, error: OSError) -> NodeError:
+    return NodeError(
+        f"cannot write {path}: {error.strerror or error}; free some space or give "
+        "--log-dir a directory you can write"
+    )
 
 
 def _jsonable(value: object) -> object:
@@ -378,7 +390,10 @@ def _write_plant_results(
         "stats": node.stats.as_dict(),
     }
     if log_dir is not None:
-        board.trajectory.write_csv(log_dir / "trajectory.csv")
+        try:
+            board.trajectory.write_csv(log_dir / "trajectory.csv")
+        except OSError as error:
+            raise results_error(log_dir / "trajectory.csv", error) from error
         if metrics is not None:
             write_json(log_dir / "metrics.json", metrics)
         write_json(log_dir / "plant.json", report)
@@ -437,7 +452,16 @@ def run_board(
 # plant → wheels → plant, the master runs beside it and the display reads in batches: plain
 # priorities, so that the recorder and the display keep up. Both need root; without it the
 # nodes run as they are.
-REALTIME_FIFO_PRIORITY = {"plant": 10, "master": 11, "wheel_left": 10, "wheel_right": 10}
+# The hot-standby master one step below the chain: its commands are needed only after a
+# takeover, and its warm periods must not delay the chain's (it still reads its samples well
+# within the period that it needs them in, to count the primary's silence).
+REALTIME_FIFO_PRIORITY = {
+    "plant": 10,
+    "master": 11,
+    "wheel_left": 10,
+    "wheel_right": 10,
+    "master_standby": 9,
+}
 NICENESS = {
     Mode.REALTIME: {"hmi": 5},
     Mode.LOCKSTEP: {"plant": -10, "master": -5, "wheel_left": -10, "wheel_right": -10, "hmi": 10},
@@ -503,6 +527,12 @@ def run_node(
     choice = NodeChoice(kind, side)
     expected = parse_expect(expect) if expect is None or isinstance(expect, str) else tuple(expect)
     board = getattr(make_boards(scenario, mode), choice.attr)
+    if board is None:  # the hot-standby master (firmware/boards/standby.py)
+        raise NodeError(
+            f"{choice.attr} runs in real time only (--mode realtime): in lock-step a master "
+            "that stops stops the plant's clock, so there is no silence to take over from",
+            EXIT_USAGE,
+        )
     buses, specs = open_buses(vehicle_spec, io_spec)
     log.info("%s: vehicle bus %s, io bus %s", choice.attr, specs[VEHICLE], specs[IO])
     try:

@@ -400,10 +400,11 @@ def test_vehicle_bus_load() -> None:
     assert 10.0 < load_1m < 15.0  # < 25 % required, ≲ 15 % aimed at
     assert bus_load_percent(db, 500_000) == pytest.approx(2 * load_1m)
     assert lowest_bitrate(db, limit_percent=50.0) == 500_000
-    # Emergency frames only add when something happens: a burst of all four at 5 ms still
-    # fits (25.5 %: the MACs of TORQUE_CMD and WHEEL_STATUS_L/R add 0.8 % to every period).
+    # Emergency frames only add when something happens: a burst of all five (the standby
+    # master's too) at 5 ms still fits (28.2 %: the MACs of TORQUE_CMD and WHEEL_STATUS_L/R
+    # add 0.8 % to every period).
     burst = {emcy_name(n): 5 for n in NODE_IDS}
-    assert bus_load_percent(db, 1_000_000, periods_override=burst) < 27.0
+    assert bus_load_percent(db, 1_000_000, periods_override=burst) < 29.0
 
 
 # --- command-line tools --------------------------------------------------------------------

@@ -37,7 +37,9 @@ def test_contract_periods_come_from_the_dbc(vehicle: Codec) -> None:
     assert b.node == "HMI"
     assert b.nmt is NmtState.BOOT
     assert b.tasks() == {"HMI_STATUS": vehicle.cycle_ms("HMI_STATUS") / 1000.0}
-    assert b.heartbeats() == pytest.approx({"MASTER": 0.3, "WHEEL_L": 0.3, "WHEEL_R": 0.3})
+    assert b.heartbeats() == pytest.approx(
+        {"MASTER": 0.3, "WHEEL_L": 0.3, "WHEEL_R": 0.3, "MASTER_B": 0.3}
+    )
     assert set(b.watches()) == {"MASTER_STATUS", "WHEEL_STATUS_L", "WHEEL_STATUS_R"}
     assert all(t >= 0.1 for t in b.watches().values())
     b.start(0.0)

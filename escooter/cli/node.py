@@ -36,7 +36,11 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
         ),
         epilog=bus_epilog(),
     )
-    p.add_argument("kind", choices=("master", "wheel", "hmi", "plant"), help="which node")
+    p.add_argument(
+        "kind",
+        choices=("master", "wheel", "hmi", "plant", "master_standby"),
+        help="which node (master_standby: the hot-standby master, real time only)",
+    )
     p.add_argument("--side", choices=SIDES, help="the wheel's side (wheel only)")
     add_bus_args(p)
     add_scenario_args(p)

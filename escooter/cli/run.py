@@ -55,7 +55,10 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--nodes",
         metavar="LIST",
-        help="boards to launch, comma-separated: master,wheel_left,wheel_right,hmi (default all)",
+        help=(
+            "boards to launch, comma-separated: master,wheel_left,wheel_right,hmi (the "
+            "default), and master_standby, a hot-standby master (real time only)"
+        ),
     )
     p.add_argument(
         "--log-dir",
@@ -119,7 +122,7 @@ def run(args: argparse.Namespace) -> int:
     check_specs(args)  # a SPEC's syntax too: bad input, before anything starts
     writable_dir(args.log_dir, "--log-dir")
     try:
-        nodes = parse_nodes(args.nodes)
+        nodes = parse_nodes(args.nodes, args.mode)
     except LaunchError as e:
         raise CliError(f"run: {e}") from e  # bad input: exit 2
     security = security_of(args)  # the key read (or made) once, before any node starts

@@ -19,7 +19,10 @@ strings, in node order then DBC order:
   status frame says INVALID (two senders, a frozen counter, corrupt frames): its values
   are not shown until it is VALID again;
 - ``MASTER:DUPLICATE`` …: a second node with that id (two producers of its heartbeat, or
-  a frame of the HMI's own id from another sender: ``HMI:DUPLICATE``); latched.
+  a frame of the HMI's own id from another sender: ``HMI:DUPLICATE``); latched;
+- ``MASTER_B:TAKEOVER``: the hot-standby master's EMCY TAKEOVER came (the primary's commands
+  stopped, `firmware.boards.standby`): it commands the wheels, its heartbeat stands for the
+  master's (state and FAULT_MASTER_LOST follow it), and nothing backs it up any more; latched.
 
 A node is watched (heartbeat and status) once it has been heard, as a CANopen heartbeat
 consumer starts monitoring a node with its first heartbeat: at power-up nothing is a
@@ -49,6 +52,7 @@ from dataclasses import dataclass, field
 import can_db
 from can_db.codec import Codec
 from firmware.boards.base import IO, VEHICLE, Board, Frame, Mode, NmtState, Received
+from firmware.boards.redundancy import PRIMARY, STANDBY, takeover_code
 from firmware.design_model import PendulumParams
 
 log = logging.getLogger(__name__)
@@ -59,6 +63,9 @@ TICK_FRAME = "PLANT_TICK"
 MASTER_STATUS = "MASTER_STATUS"
 WHEEL_STATUS = {"WHEEL_L": "WHEEL_STATUS_L", "WHEEL_R": "WHEEL_STATUS_R"}
 WATCHED_NODES = ("MASTER", "WHEEL_L", "WHEEL_R")  # every vehicle-bus node but the HMI
+# ... and the optional hot-standby master (firmware/boards/standby.py), shown once heard:
+# after its EMCY TAKEOVER its heartbeat stands for the master's, and MASTER_B:TAKEOVER shows.
+HEARD_NODES = (*WATCHED_NODES, STANDBY)
 FAULT_PREFIX = "FAULT_"
 
 # CANopen practice: a consumer waits a few producer periods before calling a node lost,
@@ -164,8 +171,7 @@ class HmiBoard(Board):
 
         self._status_period = _cycle_s(v, STATUS)
         self._heartbeat_timeout = {
-            n: HEARTBEAT_TIMEOUT_CYCLES * _cycle_s(v, can_db.heartbeat_name(n))
-            for n in WATCHED_NODES
+            n: HEARTBEAT_TIMEOUT_CYCLES * _cycle_s(v, can_db.heartbeat_name(n)) for n in HEARD_NODES
         }
         min_timeout = MIN_STATUS_TIMEOUT_CYCLES_OF_HMI * self._status_period
         self._watch_timeout = {
@@ -183,14 +189,12 @@ class HmiBoard(Board):
         unshown = set(self._state_names.values()) - set(self._display_states)
         if unshown:
             log.warning("HMI_STATUS.DISPLAY_STATE cannot show master state(s) %s", unshown)
-        self._emcy_names = {
-            n: _choices(v, can_db.emcy_name(n), "ERROR_CODE") for n in WATCHED_NODES
-        }
+        self._emcy_names = {n: _choices(v, can_db.emcy_name(n), "ERROR_CODE") for n in HEARD_NODES}
         self._nmt_names = {
-            n: _choices(v, can_db.heartbeat_name(n), "NMT_STATE") for n in WATCHED_NODES
+            n: _choices(v, can_db.heartbeat_name(n), "NMT_STATE") for n in HEARD_NODES
         }
-        self._emcy_by_frame = {can_db.emcy_name(n): n for n in WATCHED_NODES}
-        self._heartbeat_by_frame = {can_db.heartbeat_name(n): n for n in WATCHED_NODES}
+        self._emcy_by_frame = {can_db.emcy_name(n): n for n in HEARD_NODES}
+        self._heartbeat_by_frame = {can_db.heartbeat_name(n): n for n in HEARD_NODES}
         self._wheel_by_frame = {m: n for n, m in WHEEL_STATUS.items()}
         self._pressed_raw = _choice_value(io, BUTTON_FRAME, "BUTTON", "PRESSED")
         self._button_on = {
@@ -202,13 +206,13 @@ class HmiBoard(Board):
         self._wheels = {n: _StatusFeed() for n in WHEEL_STATUS}
         # Not alive until a heartbeat is seen: at power-up the screen knows nothing yet.
         self._alive = dict.fromkeys(WATCHED_NODES, False)
-        self._lost = dict.fromkeys(WATCHED_NODES, False)
+        self._lost = dict.fromkeys(HEARD_NODES, False)
+        self._took_over = False  # MASTER_B's EMCY TAKEOVER came: it is the master now
         self._nmt: dict[str, str] = {}
         self._last_emcy: dict[str, str] = {}
         self._emcy_counts: dict[str, int] = {}
         self._no_error = {
-            n: _choice_value(v, can_db.emcy_name(n), "ERROR_CODE", "NO_ERROR")
-            for n in WATCHED_NODES
+            n: _choice_value(v, can_db.emcy_name(n), "ERROR_CODE", "NO_ERROR") for n in HEARD_NODES
         }
         self._stopped_name = self._nmt_names["MASTER"].get(int(NmtState.STOPPED), "STOPPED")
         self._ticks: int | None = None  # PLANT_TICKs heard; None: no plant on this bus
@@ -305,6 +309,8 @@ class HmiBoard(Board):
             self._last_emcy[node] = self._emcy_names[node].get(code, f"0x{code:04X}")
             if code != self._no_error[node]:
                 self._emcy_counts[node] = self._emcy_counts.get(node, 0) + 1
+            if node == STANDBY and code == takeover_code():
+                self._took_over = True
         return []
 
     def _heard(self, feed: _StatusFeed, signals: Mapping[str, float]) -> None:
@@ -360,20 +366,26 @@ class HmiBoard(Board):
         status = self._master.fresh()
         return None if status is None else math.degrees(float(status["PITCH"]))
 
+    def _active_master(self) -> str:
+        """The node whose heartbeat stands for the master's (the module docstring)."""
+        return STANDBY if self._took_over else PRIMARY
+
     def _master_state(self) -> str | None:
-        if self._stopped("MASTER"):
+        active = self._active_master()
+        if self._stopped(active):
             return self._stopped_name
         status = self._master.fresh()
-        if status is None or self._lost["MASTER"]:
+        if status is None or self._lost[active]:
             return None  # missing: what it was last heard in is no longer its state
         state = int(status["STATE"])
         return self._state_names.get(state, str(state))
 
     def _master_lost(self) -> bool:
         # The DBC: "The master's heartbeat or status is missing"; not after an orderly stop.
-        if self._stopped("MASTER"):
+        active = self._active_master()
+        if self._stopped(active):
             return False
-        return self._lost["MASTER"] or self._master.stale
+        return self._lost[active] or self._master.stale
 
     def _faults(self) -> list[str]:
         faults: list[str] = []
@@ -396,6 +408,12 @@ class HmiBoard(Board):
                     for bit in bits[node]
                     if int(signals.get(bit, 0))
                 )
+        if self._lost[STANDBY]:
+            faults.append(f"{STANDBY}:LOST")
+        if STANDBY in self._duplicates:
+            faults.append(f"{STANDBY}:DUPLICATE")
+        if self._took_over:
+            faults.append(f"{STANDBY}:TAKEOVER")  # the primary is gone: no redundancy left
         if self.node in self._duplicates:
             faults.append(f"{self.node}:DUPLICATE")
         return faults

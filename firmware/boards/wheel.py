@@ -29,7 +29,9 @@ sent: the emergency frames, and their count by code in `fault_history`. A reject
 TORQUE_CMD (CRC, range, counter) is counted, ignored, and FAULT_CMD_BAD is set in the next
 status frame only ("since the last status frame"). The master's heartbeat, once heard,
 lapsing for 300 ms (unless its last one said STOPPED) → FAULT_MASTER_LOST active and an
-emergency HEARTBEAT_LOST about the master, cleared when its heartbeat is back.
+emergency HEARTBEAT_LOST about the master, cleared when its heartbeat is back. The master
+is MASTER, or the hot-standby MASTER_B once its EMCY TAKEOVER came (`firmware.boards.standby`:
+its TORQUE_CMD continue the primary's sequence, so only the watched heartbeat changes).
 
 A bus lost (`on_bus_lost`) → zero torque at once, not ramped (a dead bus brings no newer
 command, and the old one is stale), FAULT_BUS_ERROR set (it stays set: the DBC's "error
@@ -49,6 +51,7 @@ from dataclasses import dataclass
 from can_db import NODE_IDS, emcy_name, heartbeat_name
 from can_db.codec import tick_low
 from firmware.boards.base import IO, VEHICLE, Board, Frame, Mode, NmtState, Received
+from firmware.boards.redundancy import STANDBY, takeover_code
 from firmware.wheel_driver import Fault, WheelDriver, WheelDriverConfig
 
 COUNTER_MODULO = 16
@@ -73,6 +76,9 @@ RAMP_NM_PER_S = 800.0  # zero from the full 80 N·m in 0.1 s
 MODE_OFF, MODE_BALANCE = 0, 1
 MASTER = "MASTER"
 MASTER_HEARTBEAT = heartbeat_name(MASTER)
+# The hot-standby master's frames (firmware/boards/standby.py): its EMCY TAKEOVER makes its
+# heartbeat the one that stands for the master's.
+STANDBY_FRAMES = frozenset({heartbeat_name(STANDBY), emcy_name(STANDBY)})
 # Active faults, by the WHEEL_STATUS bit that shows them (without FAULT_).
 CMD_TIMEOUT, CMD_BAD, MASTER_LOST, BUS_ERROR = "CMD_TIMEOUT", "CMD_BAD", "MASTER_LOST", "BUS_ERROR"
 
@@ -104,6 +110,10 @@ class WheelBoard(Board):
         # OPERATIONAL (see the module docstring); a lapse while disarmed is no fault.
         self._armed = False
         self._master_nmt: int | None = None  # the master's last heartbeat; None: never heard
+        # Whose heartbeat is the master's: MASTER, or the hot-standby MASTER_B once its
+        # EMCY TAKEOVER said it commands (then MASTER's silence is no fault: it was replaced).
+        self._master_node = MASTER
+        self._standby_nmt: int | None = None  # MASTER_B's last heartbeat
         self._master_lost = False  # active: its heartbeat, once heard, lapsed
         self._last_sample_at: float | None = None  # time of the last encoder sample
         self.buses_lost: set[str] = set()
@@ -128,7 +138,8 @@ class WheelBoard(Board):
         return frozenset({"TORQUE_CMD"})
 
     def heartbeats(self) -> Mapping[str, float]:
-        return {"MASTER": MASTER_HEARTBEAT_TIMEOUT_S}
+        # MASTER_B's lapse matters only once it took over (`on_node_lost`).
+        return {MASTER: MASTER_HEARTBEAT_TIMEOUT_S, STANDBY: MASTER_HEARTBEAT_TIMEOUT_S}
 
     def background_buses(self) -> frozenset[str]:
         # Lock-step: a command is read when the next encoder sample wakes the board, which
@@ -173,7 +184,9 @@ class WheelBoard(Board):
             return self._check_command_age(now) + self._on_encoder(rx.frame.signals)
         if name == "TORQUE_CMD":
             return self._on_command(rx, now)
-        if name == MASTER_HEARTBEAT and rx.fault is None:
+        if name in STANDBY_FRAMES:
+            self._from_standby(rx)
+        if name == heartbeat_name(self._master_node) and rx.fault is None:
             self._master_nmt = int(rx.frame.signals["NMT_STATE"])
             if self._master_nmt != NmtState.OPERATIONAL:
                 self._armed = False  # stopped (or not yet running): its silence is no fault
@@ -370,13 +383,31 @@ class WheelBoard(Board):
         step = RAMP_NM_PER_S * dt
         self._command -= max(-step, min(step, self._command))
 
+    def _from_standby(self, rx: Received) -> None:
+        """The hot-standby master's heartbeat, or its EMCY: TAKEOVER makes it the master
+        whose heartbeat this board watches (its commands are TORQUE_CMD as the primary's,
+        authenticated and in sequence; a board already safe stays safe, latched)."""
+        if rx.fault is not None:
+            return
+        signals = rx.frame.signals
+        if "NMT_STATE" in signals:
+            self._standby_nmt = int(signals["NMT_STATE"])
+        elif (
+            int(signals["ERROR_CODE"]) == takeover_code()
+            and self._master_node == MASTER
+            and not self.safe
+        ):
+            self._master_node = STANDBY
+            self._master_nmt = self._standby_nmt
+
     def on_node_lost(self, node: str, now: float) -> list[Frame]:
         """The master's heartbeat lapsed: a fault only if it was heard and not STOPPED (a
-        consumer monitors a node once it has heard it, CiA 301)."""
-        if node != MASTER or self._master_nmt in (None, NmtState.STOPPED):
+        consumer monitors a node once it has heard it, CiA 301). The master is MASTER, or
+        MASTER_B after its takeover (`_from_standby`): the other one's lapse is no fault."""
+        if node != self._master_node or self._master_nmt in (None, NmtState.STOPPED):
             return []
         self._master_lost = True
-        return self._go_safe() + [self._emergency("HEARTBEAT_LOST", about=MASTER)]
+        return self._go_safe() + [self._emergency("HEARTBEAT_LOST", about=node)]
 
     def on_node_back(self, node: str, now: float) -> list[Frame]:
         """The master's heartbeat is back: the fault stays latched (module docstring)."""

@@ -1,0 +1,269 @@
+"""The hot-standby master (issue 12 §6), as Segway's redundant balance boards.
+
+A second master board, node MASTER_B (id 5: HEARTBEAT_MASTER_B 0x705, EMCY_MASTER_B
+0x085), wrapping a `MasterBoard` of its own: it reads the same IMU and potentiometer
+samples and the same wheel status frames as the primary, and runs the same estimators and
+controller on them, warm, every period, so that at a takeover its state is the primary's
+(same inputs, same deterministic code). Its outputs are held back: before a takeover
+nothing of MASTER's (TORQUE_CMD, MASTER_STATUS, MASTER_ADAPT, MASTER_YAW, EMCY_MASTER)
+leaves it; only its own heartbeat does, so the wheels and the HMI know it is there.
+
+Takeover: the standby listens to the primary's TORQUE_CMD (authenticated: a forged or
+replayed one fails its MAC and is no sign of life) and heartbeat. At each of its own
+control periods it counts one period of silence if no good TORQUE_CMD came since its
+previous period; a command resets the count. On the `TAKEOVER_SILENT_PERIODS`-th (3) it
+takes over: that period's TORQUE_CMD goes out, then EMCY_MASTER_B TAKEOVER with
+FAULT_NODE MASTER (who took over from whom), and from then on everything the wrapped
+master sends goes out (its emergencies as EMCY_MASTER_B). So the primary's last command
+answered tick j and the standby's first answers tick j + 4: the wheels, which never apply a
+command older than two periods, drive the primary's last one for three periods, well
+inside their 50 ms watchdog. The TORQUE_CMD counter is the tick mod 16 in either master,
+so the standby's continues the primary's sequence: the wheels' E2E supervision sees a
+short gap (a sender that skipped periods), not a second stream; MASTER_STATUS's counter is
+continued from the primary's last one. SecOC freshness is time based (both masters share
+the key and the host's clock): the standby's first FV is later than the primary's last.
+
+It takes over only while the primary was commanding BALANCE (not before its first command,
+not after it switched the wheels OFF or to FAULT_STOP, not once its heartbeat said it
+stopped: the end of a ride is no master loss), only if its own master has no fault (else a
+takeover would only command zero torque, as the wheels' watchdog does anyway), and counts
+only periods whose samples it read in time (age below one period): a standby that stalled
+reads its io backlog before the vehicle frames queued with it, and the primary's commands
+among those are not read yet; counting such periods would be a takeover by its own stall.
+
+After a takeover it ignores TORQUE_CMD (on the loopback fallback it hears its own). If the
+primary comes back after a stall it sees its own frames from another sender and goes safe
+(duplicate id, `MasterBoard.on_duplicate`): its zero-torque command then meets the
+standby's stream at the wheels, which go safe too. A standby is for a primary that dies.
+
+Real time only: in lock-step time is the plant's tick, and the plant waits for the drives,
+which wait for the master's command: a master that stops stops the clock, so there is no
+silence to count (`escooter run` refuses master_standby in lock-step).
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+from collections.abc import Mapping
+
+import can_db
+from can_db import NODE_IDS, emcy_name, heartbeat_name
+from firmware.boards.base import VEHICLE, Board, Frame, Mode, NmtState, Received
+from firmware.boards.master import SAMPLES, MasterBoard
+from firmware.boards.redundancy import PRIMARY, STANDBY, TAKEOVER
+
+log = logging.getLogger(__name__)
+
+TAKEOVER_SILENT_PERIODS = 3
+# A period counts toward the silence only if its sample was read within this many periods
+# of being sent (see the module docstring).
+IN_TIME_PERIODS = 1.0
+COMMAND = "TORQUE_CMD"
+COMMAND_COUNTER = "TORQUE_CMD_COUNTER"
+STATUS = "MASTER_STATUS"
+STATUS_COUNTER = "MASTER_STATUS_COUNTER"
+COUNTER_MODULO = 16
+MODE_BALANCE = 1
+PRIMARY_EMCY, STANDBY_EMCY = emcy_name(PRIMARY), emcy_name(STANDBY)
+PRIMARY_HEARTBEAT = heartbeat_name(PRIMARY)
+
+
+class StandbyError(ValueError):
+    """A standby that cannot work as asked; one line."""
+
+
+@functools.cache
+def primary_inputs() -> frozenset[str]:
+    """Every message the primary receives, by the DBCs (its samples, the wheels' frames)."""
+    names = set()
+    for db in (can_db.load_vehicle(), can_db.load_io()):
+        for message in db.messages:
+            if PRIMARY in message.receivers or any(PRIMARY in s.receivers for s in message.signals):
+                names.add(message.name)
+    return frozenset(names)
+
+
+class StandbyMasterBoard(Board):
+    """MASTER_B: a `MasterBoard` run warm, its outputs held back until it takes over."""
+
+    node = STANDBY
+
+    def __init__(self, master: MasterBoard) -> None:
+        if master.config.mode is not Mode.REALTIME:
+            raise StandbyError(
+                "the hot-standby master runs in real time only: in lock-step a master that "
+                "stops stops the plant's clock, so there is no silence to take over from"
+            )
+        super().__init__()
+        self.master = master
+        self._period_s = 1.0 / master.config.controller.rate_hz
+        self.silent_periods = 0  # own periods in a row without a primary command
+        self.took_over_at: float | None = None
+        self._armed = False  # the primary commands BALANCE: its silence drops the rider
+        self._heard = False  # a primary command since the last counted period
+        self._sample_age = 0.0  # of the latest IMU sample handed to the master
+        self._status_counter: int | None = None  # the primary's last MASTER_STATUS counter
+        self._refused = False  # a takeover was due but its own master had a fault
+
+    @property
+    def took_over(self) -> bool:
+        return self.took_over_at is not None
+
+    # -- what the wrapped master needs, and the primary's frames -------------------------
+
+    def tasks(self) -> Mapping[str, float]:
+        return self.master.tasks()
+
+    def watches(self) -> Mapping[str, float]:
+        return self.master.watches()
+
+    def heartbeats(self) -> Mapping[str, float]:
+        return self.master.heartbeats()
+
+    def supervised(self) -> frozenset[str]:
+        return self.master.supervised()
+
+    def listens(self) -> frozenset[str]:
+        return primary_inputs() | {COMMAND, STATUS, PRIMARY_HEARTBEAT}
+
+    def background_buses(self) -> frozenset[str]:
+        return self.master.background_buses()
+
+    def wake_on_background(self) -> bool:
+        return self.master.wake_on_background()
+
+    # -- the Board contract ---------------------------------------------------------------
+
+    def start(self, now: float) -> list[Frame]:
+        out = self.master.start(now)
+        self.nmt = NmtState.OPERATIONAL
+        return self._pass(out)
+
+    def on_frame(self, rx: Received, now: float) -> list[Frame]:
+        name = rx.frame.name
+        if name == COMMAND:
+            self._primary_command(rx)
+            return []
+        if name == STATUS:
+            if rx.fault is None and not self.took_over:
+                self._status_counter = int(rx.frame.signals[STATUS_COUNTER])
+            return []
+        if name == PRIMARY_HEARTBEAT:
+            if rx.fault is None and int(rx.frame.signals["NMT_STATE"]) != NmtState.OPERATIONAL:
+                self._armed = False  # stopped in order (or not running): no takeover
+            return []
+        if name == SAMPLES[0]:
+            self._sample_age = rx.age
+        return self._after(self.master.on_frame(rx, now), now)
+
+    def on_task(self, task: str, now: float) -> list[Frame]:
+        return self._pass(self.master.on_task(task, now))
+
+    def on_timeout(self, watched: str, now: float) -> list[Frame]:
+        return self._pass(self.master.on_timeout(watched, now))
+
+    def on_node_lost(self, node: str, now: float) -> list[Frame]:
+        return self._pass(self.master.on_node_lost(node, now))
+
+    def on_node_back(self, node: str, now: float) -> list[Frame]:
+        return self._pass(self.master.on_node_back(node, now))
+
+    def on_e2e_invalid(self, name: str, cause: str, now: float) -> list[Frame]:
+        return self._pass(self.master.on_e2e_invalid(name, cause, now))
+
+    def on_e2e_valid(self, name: str, now: float) -> list[Frame]:
+        return self._pass(self.master.on_e2e_valid(name, now))
+
+    def on_duplicate(self, name: str, node: str, now: float) -> list[Frame]:
+        """Its own id used by another sender: not operational, never to take over (its
+        master goes to FAULT, which rules a takeover out)."""
+        if node == self.node:
+            self.nmt = NmtState.PRE_OPERATIONAL
+            self._armed = False
+        return self._pass(self.master.on_duplicate(name, node, now))
+
+    def on_bus_lost(self, bus: str, now: float) -> list[Frame]:
+        return self._pass(self.master.on_bus_lost(bus, now))
+
+    def on_bus_back(self, bus: str, now: float) -> list[Frame]:
+        return self._pass(self.master.on_bus_back(bus, now))
+
+    def stop(self, now: float) -> list[Frame]:
+        """Zero torque, MODE OFF, only if it commands the wheels; a standby just stops."""
+        out = self.master.stop(now)
+        self.nmt = NmtState.STOPPED
+        return self._pass(out)
+
+    # -- the takeover ---------------------------------------------------------------------
+
+    def _primary_command(self, rx: Received) -> None:
+        if self.took_over or rx.fault is not None:
+            return  # its own echo, a repeat, or a frame that failed its MAC: no sign of life
+        self._heard = True
+        self._armed = int(rx.frame.signals["MODE"]) == MODE_BALANCE
+
+    def _after(self, out: list[Frame], now: float) -> list[Frame]:
+        """The master's frames of one input; a control period among them is one period of
+        the takeover count."""
+        period = any(f.name == COMMAND and COMMAND_COUNTER in f.signals for f in out)
+        takeover = self._count(now) if period and not self.took_over else []
+        return self._pass(out) + takeover
+
+    def _count(self, now: float) -> list[Frame]:
+        if self._sample_age > IN_TIME_PERIODS * self._period_s:
+            return []  # read late: the vehicle frames sent meanwhile are not read yet
+        if self._heard:
+            self._heard, self.silent_periods = False, 0
+            return []
+        if not self._armed:
+            self.silent_periods = 0
+            return []
+        self.silent_periods += 1
+        if self.silent_periods < TAKEOVER_SILENT_PERIODS:
+            return []
+        if self.master.faults:
+            if not self._refused:
+                self._refused = True
+                log.error(
+                    "%s: the primary's commands stopped, but this board has faults (%s): "
+                    "no takeover",
+                    self.node,
+                    ", ".join(sorted(self.master.faults)),
+                )
+            return []
+        self.took_over_at = now
+        log.warning(
+            "%s: no TORQUE_CMD from %s for %d control periods: taking over",
+            self.node,
+            PRIMARY,
+            self.silent_periods,
+        )
+        return [
+            Frame(
+                VEHICLE,
+                STANDBY_EMCY,
+                {
+                    "ERROR_CODE": TAKEOVER,
+                    "ERROR_REGISTER": 1,
+                    "FAULT_NODE": NODE_IDS[PRIMARY],
+                    "FAULT_DETAIL": "NONE",
+                },
+            )
+        ]
+
+    def _pass(self, out: list[Frame]) -> list[Frame]:
+        """Held back before the takeover; after it, MASTER's frames as they are, its
+        emergencies under this node's id, MASTER_STATUS's counter continued once."""
+        if not self.took_over:
+            return []
+        passed = []
+        for frame in out:
+            if frame.name == PRIMARY_EMCY:
+                frame = Frame(frame.bus, STANDBY_EMCY, frame.signals)
+            elif frame.name == STATUS and self._status_counter is not None:
+                counter = (self._status_counter + 1) % COUNTER_MODULO
+                frame = Frame(frame.bus, STATUS, {**frame.signals, STATUS_COUNTER: counter})
+                self._status_counter = None  # the runtime's counter follows it from here
+            passed.append(frame)
+        return passed

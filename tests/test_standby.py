@@ -1,0 +1,303 @@
+"""The hot-standby master (issue 12 §6) as board logic: held back while the primary
+commands, a takeover after exactly three periods of silence with the primary's counter
+continued and an EMCY naming who took over, accepted by the wheels and shown by the HMI."""
+
+from __future__ import annotations
+
+import pytest
+
+from can_db import NODE_IDS
+from can_db.codec import Codec
+from escooter.launch import LaunchError, parse_nodes
+from firmware.boards.base import IO, VEHICLE, Frame, Mode, NmtState, Received
+from firmware.boards.hmi import HmiBoard
+from firmware.boards.master import MasterBoard, MasterBoardConfig
+from firmware.boards.redundancy import takeover_code
+from firmware.boards.standby import TAKEOVER_SILENT_PERIODS, StandbyError, StandbyMasterBoard
+from firmware.boards.wheel import WheelBoard, WheelBoardConfig
+from firmware.master import MasterConfig
+from firmware.runtime.e2e_supervision import E2EConfig, E2EState, E2EStatus, E2ESupervisor
+from firmware.wheel_driver import WheelDriverConfig
+
+T = 0.005
+TAKEOVER = 65287  # EMCY ERROR_CODE TAKEOVER, as a received frame carries it
+
+
+def rx(bus: str, name: str, age: float = 0.0, **signals: float) -> Received:
+    return Received(Frame(bus, name, signals), age=age)
+
+
+def new_master() -> MasterBoard:
+    return MasterBoard(MasterBoardConfig(MasterConfig(calibration_s=0.02), Mode.REALTIME))
+
+
+def standby() -> StandbyMasterBoard:
+    s = StandbyMasterBoard(new_master())
+    assert s.start(0.0) == []
+    assert s.node == "MASTER_B" and s.nmt is NmtState.OPERATIONAL
+    return s
+
+
+def inputs(k: int, age: float = 0.0) -> list[Received]:
+    """Tick k's samples (a slow tilt, so that the controller commands torque) and both
+    wheels' status of tick k − 1."""
+    tilt = 400 * (k % 40)
+    frames = [
+        rx(IO, "IMU_ACCEL", age, ACCEL_X=tilt, ACCEL_Y=0, ACCEL_Z=8192, TICK_LOW=k),
+        rx(IO, "IMU_GYRO", age, GYRO_X=0, GYRO_Y=50, GYRO_Z=0, TICK_LOW=k),
+        rx(IO, "POT_SAMPLE", age, POT_COUNTS=2048, TICK_LOW=k),
+    ]
+    for side in "LR":
+        frames.append(
+            rx(
+                VEHICLE,
+                f"WHEEL_STATUS_{side}",
+                WHEEL_SPEED=0.01 * k,
+                WHEEL_TORQUE=0.0,
+                WHEEL_STATUS_COUNTER=(k - 1) % 16,
+            )
+        )
+        frames.append(
+            rx(VEHICLE, f"WHEEL_POS_{side}", WHEEL_ANGLE=0.001 * k, WHEEL_POS_COUNTER=(k - 1) % 16)
+        )
+    return frames
+
+
+def feed(board, k: int, age: float = 0.0) -> list[Frame]:
+    out: list[Frame] = []
+    for frame in inputs(k, age):
+        out += board.on_frame(frame, k * T)
+    return out
+
+
+def command_of(frames: list[Frame]) -> Frame | None:
+    return next((f for f in frames if f.name == "TORQUE_CMD"), None)
+
+
+def primary_command(frame: Frame) -> Received:
+    return Received(frame)
+
+
+class Pair:
+    """A primary MasterBoard and a standby fed the same inputs; the primary's commands
+    reach the standby (as the bus would) until `kill`."""
+
+    def __init__(self) -> None:
+        self.primary = new_master()
+        self.primary.start(0.0)
+        self.standby = standby()
+        self.alive = True
+        self.commands: dict[int, Frame] = {}  # tick → the primary's TORQUE_CMD
+
+    def tick(self, k: int) -> list[Frame]:
+        out = feed(self.standby, k)
+        sent = feed(self.primary, k)
+        command = command_of(sent)
+        if command is not None:
+            self.commands[k] = command
+            if self.alive:
+                assert self.standby.on_frame(primary_command(command), k * T + 0.001) == []
+        if k % 4 == 0 and self.alive:  # its 20 ms status task, the runtime's counter
+            status = self.primary.on_task("MASTER_STATUS", k * T)[0]
+            counter = {"MASTER_STATUS_COUNTER": (k // 4) % 16}
+            self.standby.on_frame(rx(VEHICLE, "MASTER_STATUS", **status.signals, **counter), 0)
+        return out
+
+
+def test_held_back_while_the_primary_commands_and_warm_with_its_state() -> None:
+    pair = Pair()
+    for k in range(60):
+        assert pair.tick(k) == []
+        assert pair.standby.on_task("MASTER_STATUS", k * T) == []
+        assert pair.standby.on_task("MASTER_ADAPT", k * T) == []
+    assert not pair.standby.took_over and pair.standby.silent_periods == 0
+    # Warm: the same estimates and the same command, float for float.
+    warm, primary = pair.standby.master.output, pair.primary.output
+    assert warm is not None and primary is not None
+    assert warm == primary
+    assert abs(primary.torque_left_nm) > 0.1  # there was something to command
+
+
+def test_takes_over_after_exactly_three_silent_periods_continuing_the_counter() -> None:
+    pair = Pair()
+    for k in range(40):
+        pair.tick(k)
+    pair.alive = False  # kill -9: the primary's last command answered tick 39
+    silent = [pair.tick(k) for k in (40, 41, 42)]
+    assert silent == [[], [], []]  # 40 still follows the command of 39, then 1 and 2 silent
+    assert pair.standby.silent_periods == TAKEOVER_SILENT_PERIODS - 1
+    out = pair.tick(43)
+    assert [f.name for f in out] == ["TORQUE_CMD", "EMCY_MASTER_B"]
+    command, emcy = out
+    # The tick's command, as the primary would have sent it, its counter in sequence.
+    assert command.signals == pair.commands[43].signals
+    assert command.signals["TORQUE_CMD_COUNTER"] == 43 % 16 and command.signals["MODE"] == 1
+    assert emcy.signals == {
+        "ERROR_CODE": "TAKEOVER",
+        "ERROR_REGISTER": 1,
+        "FAULT_NODE": NODE_IDS["MASTER"],
+        "FAULT_DETAIL": "NONE",
+    }
+    assert pair.standby.took_over_at == pytest.approx(43 * T)
+    # From now on it is the master: every period, the status tasks, its counter continued.
+    assert command_of(pair.tick(44)).signals == pair.commands[44].signals
+    status = pair.standby.on_task("MASTER_STATUS", 44 * T)
+    assert [f.name for f in status] == ["MASTER_STATUS", "MASTER_YAW"]
+    assert status[0].signals["MASTER_STATUS_COUNTER"] == ((39 // 4) + 1) % 16
+    assert "MASTER_STATUS_COUNTER" not in pair.standby.on_task("MASTER_STATUS", 45 * T)[0].signals
+    # Its own echo (the loopback fallback) is no primary back.
+    assert pair.standby.on_frame(primary_command(pair.commands[44]), 44 * T) == []
+    assert pair.standby.stop(50 * T)[0].signals["MODE"] == 0  # it switches the wheels off
+
+
+def test_the_takeover_frames_encode_and_decode_with_the_dbc(vehicle: Codec) -> None:
+    pair = Pair()
+    for k in range(20):
+        pair.tick(k)
+    pair.alive = False
+    out = [f for k in range(20, 24) for f in pair.tick(k)]
+    emcy = next(f for f in out if f.name == "EMCY_MASTER_B")
+    message = vehicle.encode(emcy.name, emcy.signals)
+    assert message.arbitration_id == 0x085
+    decoded = vehicle.db.decode_message(message.arbitration_id, message.data)
+    assert str(decoded["ERROR_CODE"]) == "TAKEOVER" and str(decoded["FAULT_NODE"]) == "MASTER"
+    assert takeover_code() == TAKEOVER
+
+
+@pytest.mark.parametrize(
+    "how",
+    ["primary switched off", "primary heartbeat stopped", "never heard", "late samples", "fault"],
+)
+def test_no_takeover_when_the_silence_is_no_master_loss(how: str) -> None:
+    pair = Pair()
+    if how == "never heard":
+        pair.alive = False
+    for k in range(30):
+        pair.tick(k)
+    s = pair.standby
+    if how == "primary switched off":  # the end of a ride: MODE OFF, then silence
+        off = Frame(VEHICLE, "TORQUE_CMD", {**pair.commands[29].signals, "MODE": 0})
+        s.on_frame(primary_command(off), 29 * T + 0.002)
+    elif how == "primary heartbeat stopped":
+        s.on_frame(rx(VEHICLE, "HEARTBEAT_MASTER", NMT_STATE=int(NmtState.STOPPED)), 29 * T)
+    elif how == "fault":
+        s.on_node_lost("WHEEL_L", 29 * T)  # its own master is in FAULT: nothing to save
+    pair.alive = False
+    age = 2 * T if how == "late samples" else 0.0  # a stalled standby reading a backlog
+    out = [f for k in range(30, 40) for f in feed(s, k, age)]
+    assert out == [] and not s.took_over
+
+
+def test_a_late_period_neither_counts_nor_resets_the_silence() -> None:
+    pair = Pair()
+    for k in range(30):
+        pair.tick(k)
+    pair.alive = False
+    s = pair.standby
+    feed(s, 30)
+    feed(s, 31)  # silent 1
+    feed(s, 32, age=1.5 * T)  # read late: no evidence either way
+    assert s.silent_periods == 1
+    feed(s, 33)
+    assert not s.took_over
+    assert [f.name for f in feed(s, 34)] == ["TORQUE_CMD", "EMCY_MASTER_B"]
+
+
+def test_lockstep_is_refused() -> None:
+    lockstep = MasterBoard(MasterBoardConfig(MasterConfig(), Mode.LOCKSTEP))
+    with pytest.raises(StandbyError, match="real time only"):
+        StandbyMasterBoard(lockstep)
+    with pytest.raises(LaunchError, match="--mode realtime"):
+        parse_nodes("master,wheel_left,wheel_right,hmi,master_standby", "lockstep")
+    assert parse_nodes("master,master_b", "realtime") == ("master", "master_standby")
+    assert "master_standby" not in parse_nodes(None)
+
+
+def test_the_e2e_supervision_sees_a_short_gap_not_a_second_stream() -> None:
+    """The wheels' TORQUE_CMD check: the primary's 0..39, then the standby's from 43."""
+    supervisor = E2ESupervisor(E2EConfig(period_s=T))
+    checks = [supervisor.frame(k % 16, None, k * T + 0.001) for k in range(40)]
+    checks += [supervisor.frame(k % 16, None, k * T + 0.0015) for k in range(43, 60)]
+    assert {c.status for c in checks} == {E2EStatus.OK}
+    assert {c.state for c in checks[2:]} == {E2EState.VALID} and all(c.usable for c in checks)
+
+
+# -- the wheels and the HMI accept and show it ------------------------------------------
+
+
+def wheel() -> WheelBoard:
+    w = WheelBoard(WheelBoardConfig(WheelDriverConfig(side="left"), Mode.REALTIME, 0))
+    w.start(0.0)
+    w.on_frame(rx(VEHICLE, "HEARTBEAT_MASTER", NMT_STATE=5), 0.0)
+    w.on_frame(rx(VEHICLE, "HEARTBEAT_MASTER_B", NMT_STATE=5), 0.0)
+    return w
+
+
+def drive(w: WheelBoard, k: int, torque: float) -> list[float]:
+    w.on_frame(rx(IO, "ENCODER_L", ENCODER_COUNT=0, TICK_LOW=k), k * T)
+    command = rx(
+        VEHICLE, "TORQUE_CMD", TORQUE_L=torque, TORQUE_R=torque, MODE=1, TORQUE_CMD_COUNTER=k % 16
+    )
+    return [
+        f.signals["DRIVE_TORQUE"] for f in w.on_frame(command, k * T) if f.name == "MOTOR_DRIVE_L"
+    ]
+
+
+def takeover_emcy() -> Received:
+    return rx(
+        VEHICLE,
+        "EMCY_MASTER_B",
+        ERROR_CODE=TAKEOVER,
+        ERROR_REGISTER=1,
+        FAULT_NODE=1,
+        FAULT_DETAIL=0,
+    )
+
+
+def test_wheel_follows_the_standby_after_its_takeover() -> None:
+    w = wheel()
+    assert drive(w, 1, 5.0) == [5.0]
+    assert w.on_node_lost("MASTER_B", 0.3) == []  # a standby's lapse is no fault
+    w.on_frame(takeover_emcy(), 0.4)
+    assert w.on_node_lost("MASTER", 0.6) == []  # replaced, not lost
+    assert not w.safe and drive(w, 2, 6.0) == [6.0]
+    out = w.on_node_lost("MASTER_B", 0.9)  # now the master: its loss is the master's
+    assert [f.signals["FAULT_NODE"] for f in out if f.name == "EMCY_WHEEL_L"] == [5]
+    assert w.safe and drive(w, 3, 7.0) == []
+
+
+def test_wheel_without_a_takeover_still_goes_safe_on_master_loss() -> None:
+    w = wheel()
+    drive(w, 1, 5.0)
+    out = w.on_node_lost("MASTER", 0.4)
+    assert [f.signals["ERROR_CODE"] for f in out if f.name == "EMCY_WHEEL_L"] == ["HEARTBEAT_LOST"]
+    w.on_frame(takeover_emcy(), 0.5)  # too late: latched safe
+    assert w.safe and drive(w, 2, 6.0) == []
+
+
+def test_hmi_shows_the_takeover_and_balances_on() -> None:
+    h = HmiBoard()
+    h.start(0.0)
+    for name in ("HEARTBEAT_MASTER", "HEARTBEAT_MASTER_B"):
+        h.on_frame(rx(VEHICLE, name, NMT_STATE=5), 0.0)
+    status = {
+        "PITCH": 0.01,
+        "PITCH_RATE": 0.0,
+        "YAW": 0.0,
+        "STATE": 2,
+        "MASTER_STATUS_COUNTER": 0,
+        **{bit: 0 for bit in h._master_fault_bits},
+        "TORQUE_SATURATED": 0,
+    }
+    h.on_frame(rx(VEHICLE, "MASTER_STATUS", **status), 0.01)
+    assert h.view().faults == [] and h.view().alive["MASTER_B"]
+    h.on_frame(takeover_emcy(), 0.02)
+    h.on_node_lost("MASTER", 0.3)
+    h.on_frame(rx(VEHICLE, "MASTER_STATUS", **status), 0.3)
+    view = h.view()
+    assert view.master_state == "BALANCING" and not view.master_lost
+    assert view.faults == ["MASTER:LOST", "MASTER_B:TAKEOVER"]
+    assert view.last_emcy["MASTER_B"] == "TAKEOVER"
+    assert h.status_frame().signals["FAULT_MASTER_LOST"] == 0
+    h.on_node_lost("MASTER_B", 0.6)  # and then the standby too
+    assert h.view().master_state is None and h.view().master_lost
