@@ -384,3 +384,13 @@ def test_a_full_disk_mid_run_stops_the_ride_and_says_so(
     for role in (VEHICLE, IO):
         frames = list(can.CanutilsLogReader(tmp_path / f"{role}.log"))
         assert frames, role
+
+
+def test_a_node_that_cannot_write_its_results_says_so_in_one_line(tmp_path: Path) -> None:
+    from escooter.runner import NodeError, write_json
+
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a directory")
+    with pytest.raises(NodeError, match=r"cannot write .*plant\.json: .*--log-dir") as caught:
+        write_json(blocker / "plant.json", {"node": "plant"})
+    assert "\n" not in str(caught.value)
