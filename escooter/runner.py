@@ -31,6 +31,7 @@ On exit a node writes ``<log_dir>/<name>.json``; the plant also writes
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import json
 import logging
@@ -186,7 +187,8 @@ def write_json(path: Path, data: Mapping[str, Any]) -> None:
         tmp.write_text(json.dumps(data, indent=2, allow_nan=False, default=_jsonable) + "\n")
         os.replace(tmp, path)  # a launcher never reads half a file
     except OSError as error:
-        tmp.unlink(missing_ok=True)
+        with contextlib.suppress(OSError):  # no stray .tmp file, where it can go
+            tmp.unlink()
         raise results_error(path, error) from error
 
 
