@@ -625,7 +625,7 @@ class Codec:
             return None
         data = bytes(msg.data)
         if spec.secured is not None and self._session is not None:
-            return self._decode_secured(spec, data, self._session)
+            return self._decode_secured(spec, data, self._session, msg.timestamp)
         # One frame on a bus reaches several receivers, which often share this codec: the
         # latest payload of each message is decoded once for all of them.
         last = self._last_checked.get(spec.frame_id)
@@ -648,7 +648,7 @@ class Codec:
         return spec.name, values, fault
 
     def _decode_secured(
-        self, spec: _Spec, data: bytes, session: SecOCSession
+        self, spec: _Spec, data: bytes, session: SecOCSession, stamp: float
     ) -> tuple[str, SignalValues, str | None]:
         """decode_checked of a secured message for a node with a session: no cache (the
         verdict depends on the node's freshness)."""
@@ -668,7 +668,7 @@ class Codec:
         # The MAC before the values' checks, as SecOC verifies before anything reads the
         # frame: a forged frame is "auth" whatever it holds.
         values = self._values(spec, data)
-        if not session.verify(layout, data, int(values[layout.counter])):
+        if not session.verify(layout, data, int(values[layout.counter]), stamp):
             return spec.name, {}, REASON_AUTH
         fault = self._value_fault(spec, data, values)
         return spec.name, ({} if fault is not None else values), fault

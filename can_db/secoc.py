@@ -14,12 +14,14 @@ with a 128-bit key shared by the boards of one scooter (`escooter.keys`).
   the frame's E2E rolling counter (``*_COUNTER``, tick mod 16 today), and never below the FV
   of its previous frame. Only those low bits travel (SecOC's truncated freshness value):
   the counter, unchanged, so the lock-step logic that reads it as tick mod 16 is untouched.
-- The receiver rebuilds the full FV from the counter, its own clock and the last FV it
-  accepted of that message: the candidates with those low bits from (its clock + `SKEW_MS`,
-  or the last FV + 2**bits if the sender's counter runs ahead of the wall clock) down to
-  the last accepted FV (a repeat of that frame is the E2E check's "repeated", not a forgery)
-  and no further back than `MAX_AGE_MS`. Each candidate costs one CMAC; normally the first
-  one verifies.
+- The receiver rebuilds the full FV from the counter, the frame's bus time stamp (or its
+  own clock, where the stamp is on another clock) and the last FV it accepted of that
+  message: the candidates with those low bits up to that clock + `SKEW_MS` (or
+  `AHEAD_WRAPS` counter wraps past the last FV accepted, for a sender whose burst ran ahead
+  of its clock), down to the last accepted FV (a repeat of that frame is the E2E check's
+  "repeated", not a forgery) and no further back than `MAX_AGE_MS`, tried outward from the
+  likeliest (the clock, or just after the last FV). Each candidate costs one CMAC;
+  normally the first one verifies.
 
 So a frame is taken at most once per FV and never once a newer one was; a replayed old
 log carries FVs older than `MAX_AGE_MS` (another run: rejected) or than the last accepted
@@ -37,7 +39,7 @@ from __future__ import annotations
 import hmac
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
 from cryptography.hazmat.primitives import cmac
@@ -57,6 +59,15 @@ SKEW_MS = 24
 # Oldest FV a receiver accepts behind its clock: a frame that late is stale anyway, and a
 # run that ended that long ago cannot be replayed into this one.
 MAX_AGE_MS = 1000
+# How far past the last FV accepted a frame's may be, in counter wraps: a sender that sent a
+# burst (a backlog of ticks after a stall) runs ahead of its clock by one FV per frame, and
+# a receiver that lost frames of that burst must still find the next one.
+AHEAD_WRAPS = 4
+# A frame's bus time stamp at most this far behind the receiver's clock anchors its FV
+# window (a receiver reading a backlog late still finds the FV at once); one further back,
+# or ahead, is on another clock (an adapter's own, the in-process bus's counter): the
+# receiver's clock anchors then.
+MAX_BACKLOG_S = 5.0
 AUTH_LOG_EVERY_S = 1.0  # failures after the first are logged as counts, at most this often
 
 
@@ -133,16 +144,27 @@ class RxFreshness:
     def __post_init__(self) -> None:
         self.modulus = 1 << self.bits
 
-    def candidates(self, counter: int, now_ms: int) -> range:
-        """FVs with low bits `counter` the frame may carry, newest first (module doc)."""
+    def candidates(self, counter: int, now_ms: int) -> Iterator[int]:
+        """FVs with low bits `counter` the frame may carry, the likeliest first (module
+        doc): outward from the clock, or from just after the last FV accepted when that is
+        ahead of the clock."""
         m = self.modulus
         high = now_ms + SKEW_MS
         low = now_ms - MAX_AGE_MS
+        expected = now_ms
         if self.last is not None:
-            high = max(high, self.last + m)
+            high = max(high, self.last + AHEAD_WRAPS * m)
             low = max(low, self.last)
-        top = high - (high - counter) % m
-        return range(top, low - 1, -m)
+            expected = max(expected, self.last + 1)
+        nearest = expected + (counter - expected + m // 2) % m - m // 2
+        above, below = nearest, nearest - m
+        while above <= high or below >= low:
+            if low <= above <= high:
+                yield above
+            if low <= below <= high:
+                yield below
+            above += m
+            below -= m
 
     def accept(self, fv: int) -> None:
         if self.last is None or fv > self.last:
@@ -214,9 +236,12 @@ class SecOCSession:
         tag = self._auth.tag(layout.frame_id, layout.authentic(data), fv, layout.mac_bytes)
         data[layout.mac_byte : layout.mac_byte + layout.mac_bytes] = tag
 
-    def verify(self, layout: SecuredLayout, data: bytes, counter: int) -> bool:
+    def verify(
+        self, layout: SecuredLayout, data: bytes, counter: int, stamp: float | None = None
+    ) -> bool:
         """True when `data`'s MAC verifies with a fresh FV (which is then the last one
-        accepted); False, logged, otherwise."""
+        accepted); False, logged, otherwise. `stamp`: the frame's bus time stamp [s], which
+        anchors the FV window when it is plausible (`MAX_BACKLOG_S`)."""
         auth = self._auth
         assert auth is not None, "verify() needs a key; without one the codec checks the CRC"
         rx = self._rx.get(layout.frame_id)
@@ -224,13 +249,22 @@ class SecOCSession:
             rx = self._rx[layout.frame_id] = RxFreshness(layout.counter_bits)
         field = bytes(data[layout.mac_byte : layout.mac_byte + layout.mac_bytes])
         authentic = layout.authentic(data)
-        for fv in rx.candidates(counter, self._now_ms()):
+        wall = now = self._clock()
+        if stamp is not None and 0.0 <= wall - stamp <= MAX_BACKLOG_S:
+            now = stamp
+        for fv in rx.candidates(counter, int(now / FV_UNIT_S)):
             tag = auth.tag(layout.frame_id, authentic, fv, layout.mac_bytes)
             if hmac.compare_digest(tag, field):
                 rx.accept(fv)
                 return True
         self.rejected[layout.name] = self.rejected.get(layout.name, 0) + 1
-        if field == layout.unauthenticated_field(data):
+        late = wall - stamp if stamp is not None and stamp > 1e9 else 0.0  # a Unix time?
+        if late > MAX_BACKLOG_S:
+            text = (
+                f"{layout.name} from {layout.sender} was read {late:.1f} s after it was sent: "
+                "too late to verify, rejected (this node falls behind its bus)"
+            )
+        elif field == layout.unauthenticated_field(data):
             text = (
                 f"{layout.name} from {layout.sender} carries no MAC, only the CRC of "
                 "authentication off: start its sender without --no-auth, or this node with "

@@ -10,8 +10,14 @@ a rogue process and python -m can.player) are at the end, `slow`.
 
 from __future__ import annotations
 
+import json
 import logging
+import math
+import os
 import stat
+import subprocess
+import sys
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -86,6 +92,43 @@ def test_a_sender_faster_than_its_clock_still_verifies(plain: Codec) -> None:
     for tick in range(3000):  # 15 s of commands in 30 ms of the clock
         assert wheel.decode_checked(command(master, tick % 16))[2] is None, tick
         clock.t += 0.00001
+
+
+def test_frames_lost_from_a_burst_ahead_of_the_clock_do_not_break_the_stream(
+    plain: Codec,
+) -> None:
+    """A wheel that stalled sends a backlog of 40 ticks' status within a millisecond: its
+    FV runs 40 ahead of its clock. A receiver that loses 12 of them still verifies the next."""
+    clock = FakeClock()
+    wheel = plain.with_session(SecOCSession(KEY, "WHEEL_L", clock))
+    master = plain.with_session(SecOCSession(KEY, "MASTER", clock))
+    values = {**plain.defaults("WHEEL_STATUS_L")}
+    for tick in range(60):
+        values["WHEEL_STATUS_COUNTER"] = tick % 16
+        frame = wheel.encode("WHEEL_STATUS_L", values)
+        clock.t += 0.00002
+        if 20 <= tick < 32:
+            continue  # lost on the way
+        assert master.decode_checked(frame)[2] is None, tick
+
+
+def test_a_backlog_read_late_verifies_by_its_bus_time_stamps(plain: Codec) -> None:
+    """A receiver that stalls reads 3 s of frames at once: each frame's bus time stamp,
+    not the late clock, anchors its freshness (without it, they are stale)."""
+    clock = FakeClock()
+    master, wheel = pair(plain, clock)
+    late = plain.with_session(SecOCSession(KEY, "HMI", clock))
+    backlog = []
+    for tick in range(600):
+        frame = command(master, tick % 16)
+        frame.timestamp = clock.t
+        backlog.append(frame)
+        clock.t += PERIOD_S
+    clock.t += 0.1
+    assert all(wheel.decode_checked(f)[2] is None for f in backlog)
+    for frame in backlog[:100]:
+        frame.timestamp = 0.0  # a stamp on another clock: the receiver's own anchors
+    assert [late.decode_checked(f)[2] for f in backlog[:100]] == ["auth"] * 100
 
 
 def test_forged_replayed_and_stale_frames_are_rejected(plain: Codec) -> None:
@@ -426,3 +469,204 @@ def test_authentication_off_rides_as_the_sim_and_warns(
     ride = Ride({})  # every node off
     ride.finish()
     assert same_ride(ride.boards.plant.trajectory, reference)
+
+
+# -- the real-time probes on the loopback fallback ------------------------------------------
+
+# Long enough for the attack after the ride balances: the replay's 3 s are recorded first,
+# then python -m can.player takes seconds to start on a loaded machine.
+REALTIME_RIDE_S = {"rogue": 8.0, "replay": 16.0}
+ROGUE_FRAMES = 500
+
+
+@dataclass
+class RealtimeAttack:
+    log_dir: Path
+    rogue_sent: int = 0
+    old: list[tuple[int, bytes]] = field(default_factory=list)  # what can.player played
+    status: int = 0
+
+    def frames(self) -> list[can.Message]:
+        return list(can.CanutilsLogReader(self.log_dir / "vehicle.log"))
+
+    def stats(self, node: str) -> dict:
+        return json.loads((self.log_dir / f"{node}.json").read_text())["stats"]
+
+
+def _sniff_until(bus: can.BusABC, until: float) -> list[can.Message]:
+    out = []
+    while time.time() < until:
+        msg = bus.recv(0.05)
+        if msg is not None:
+            out.append(msg)
+    return out
+
+
+def _attacked_ride(base: Path, attack: str) -> RealtimeAttack:
+    """`escooter run --mode realtime` of `ride` with its default, per-user key (a fresh
+    one, made by the run), attacked 0.5 s after it balances: "rogue", 500 well-formed
+    TORQUE_CMD for 60 N·m at 1 kHz from a bus object of the test's, each with the counter
+    of the master's next command and the CRC of authentication off; or "replay", 3 s of the
+    ride's own vehicle bus, recorded from then on, played back with ``python -m can.player``.
+    One attack a ride: while the E2E supervision makes a ride fall of either, the other
+    would find it over."""
+    from escooter.recorder import candump_line
+    from firmware.runtime.loopback import LoopbackMulticastBus, free_ports
+
+    log_dir = base / "run"
+    vehicle_port, io_port = free_ports(2)
+    group = "239.74.67.91"
+    env = {**os.environ, "XDG_CONFIG_HOME": str(base / "config")}
+    run = subprocess.Popen(
+        [sys.executable, "-m", "escooter", "run", "--mode", "realtime", "--scenario", "ride",
+         "--duration", str(REALTIME_RIDE_S[attack]), "--log-dir", str(log_dir),
+         "--vehicle", f"loopback:{group},port={vehicle_port}",
+         "--io", f"loopback:239.74.67.92,port={io_port}"],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env,
+    )  # fmt: skip
+    result = RealtimeAttack(log_dir)
+    bus = LoopbackMulticastBus(channel=group, port=vehicle_port)
+    try:
+        end = time.monotonic() + 240  # five processes start slowly on a loaded machine
+        hmi = log_dir / "hmi.out"
+        while "BALANCING" not in (hmi.read_text() if hmi.exists() else ""):
+            assert run.poll() is None, run.communicate()
+            assert time.monotonic() < end, "the ride never got to BALANCING"
+            bus.recv(0.05)
+        if attack == "replay":
+            old = _sniff_until(bus, time.time() + 3.0)
+            replay = base / "old.log"
+            replay.write_text("".join(candump_line(m, "vcan0") + "\n" for m in old))
+            result.old = [(m.arbitration_id, bytes(m.data)) for m in old]
+            player = subprocess.run(
+                [sys.executable, "-m", "can.player", "-i", "loopback", "-c", group,
+                 "--bus-kwargs", f"port={vehicle_port}", "--", str(replay)],
+                cwd=ROOT, capture_output=True, timeout=60,
+            )  # fmt: skip
+            assert player.returncode == 0, player.stderr.decode()
+        else:
+            _sniff_until(bus, time.time() + 0.5)
+            rogue = Codec(can_db.load_vehicle())
+            counter = 0
+            next_at = time.monotonic()
+            while result.rogue_sent < ROGUE_FRAMES:
+                while (msg := bus.recv(0)) is not None:
+                    if msg.arbitration_id == 0x110:
+                        counter = (msg.data[4] >> 4) & 0xF
+                bus.send(command(rogue, (counter + 1) % 16, torque=60.0))
+                result.rogue_sent += 1
+                next_at += 0.001
+                time.sleep(max(0.0, next_at - time.monotonic()))
+        _, err = run.communicate(timeout=120)
+        result.status = run.returncode
+        (base / "run.err").write_bytes(err)
+    finally:
+        bus.shutdown()
+        if run.poll() is None:
+            run.kill()
+            run.wait()
+    return result
+
+
+@pytest.fixture(scope="module")
+def realtime_rogue(tmp_path_factory: pytest.TempPathFactory) -> RealtimeAttack:
+    return _attacked_ride(tmp_path_factory.mktemp("realtime_rogue"), "rogue")
+
+
+@pytest.fixture(scope="module")
+def realtime_replay(tmp_path_factory: pytest.TempPathFactory) -> RealtimeAttack:
+    return _attacked_ride(tmp_path_factory.mktemp("realtime_replay"), "replay")
+
+
+@pytest.mark.slow
+def test_realtime_rogue_is_never_applied_and_reported_within_20_ms(
+    realtime_rogue: RealtimeAttack,
+) -> None:
+    plain = Codec(can_db.load_vehicle())
+    frames = realtime_rogue.frames()
+    # What the recorder heard of the rogue: 60 N·m under the CRC of authentication off
+    # (a genuine frame's MAC passes that CRC once in 256, but never asks for 60 N·m).
+    rogue = [
+        m
+        for m in frames
+        if m.arbitration_id == 0x110
+        and plain.check("TORQUE_CMD", m.data) is None
+        and plain.decode(m)[1]["TORQUE_L"] == 60.0
+    ]
+    assert len(rogue) >= 0.9 * ROGUE_FRAMES
+    first = rogue[0].timestamp
+    io_codec = Codec(can_db.load_io())
+    io = [m for m in can.CanutilsLogReader(realtime_rogue.log_dir / "io.log")]
+    for side, asked in (("L", 60.0), ("R", -60.0)):
+        # Never applied: no motor drive of the rogue's torque (the genuine commands of a
+        # ride, or of a fall, turn both wheels the same way).
+        drives = [
+            io_codec.decode(m)[1]["DRIVE_TORQUE"]
+            for m in io
+            if io_codec.name_of(m) == f"MOTOR_DRIVE_{side}" and m.timestamp >= first
+        ]
+        assert drives and asked not in drives
+        # Reported: the next status frames say FAULT_CMD_BAD, within 20 ms of the first.
+        flagged = [
+            m.timestamp
+            for m in frames
+            if plain.name_of(m) == f"WHEEL_STATUS_{side}"
+            and m.timestamp >= first
+            and m.data[4] & 0x02
+        ]
+        assert flagged and flagged[0] - first <= 0.020, (side, flagged[:1], first)
+        wheel = "wheel_left" if side == "L" else "wheel_right"
+        # Every rogue frame the recorder heard, rejected (the loopback fallback may lose a
+        # few of a 1 kHz burst on the way to a wheel).
+        bad = realtime_rogue.stats(wheel)["bad"]
+        assert bad["TORQUE_CMD"]["auth"] >= 0.9 * len(rogue), bad
+
+
+@pytest.mark.slow
+def test_realtime_replay_is_rejected(realtime_replay: RealtimeAttack) -> None:
+    frames = realtime_replay.frames()
+    # When each node stopped (its STOPPED heartbeat): what came later, none of them heard.
+    stopped = {
+        node: min(
+            (m.timestamp for m in frames if m.arbitration_id == 0x700 + node_id and m.data[0] == 4),
+            default=math.inf,
+        )
+        for node, node_id in can_db.NODE_IDS.items()
+    }
+    # The replayed frames the recorder heard: second copies of the old log's frames.
+    old = set(realtime_replay.old)
+    seen: dict[tuple[int, bytes], int] = {}
+    replayed: list[can.Message] = []
+    for m in frames:
+        key = (m.arbitration_id, bytes(m.data))
+        if key in old:
+            seen[key] = seen.get(key, 0) + 1
+            if seen[key] > 1:
+                replayed.append(m)
+    for node, name, frame_id in (
+        ("WHEEL_L", "TORQUE_CMD", 0x110),
+        ("WHEEL_R", "TORQUE_CMD", 0x110),
+        ("MASTER", "WHEEL_STATUS_L", 0x120),
+        ("MASTER", "WHEEL_STATUS_R", 0x121),
+    ):
+        heard = [
+            m for m in replayed if m.arbitration_id == frame_id and m.timestamp < stopped[node]
+        ]
+        assert len(heard) > 20, (node, name, "the replay never reached the ride")
+        bad = realtime_replay.stats(RUNNER_NAMES[node])["bad"]
+        # Every one rejected (the loopback fallback may lose a few on the way to a node).
+        assert bad[name]["auth"] >= 0.9 * len(heard), (node, bad, len(heard))
+
+
+RUNNER_NAMES = {"MASTER": "master", "WHEEL_L": "wheel_left", "WHEEL_R": "wheel_right"}
+
+
+@pytest.mark.slow
+@FALLS_ON_AUTH_ERRORS
+@pytest.mark.parametrize("attack", ["realtime_rogue", "realtime_replay"])
+def test_realtime_attacks_do_not_make_the_ride_fall(
+    attack: str, request: pytest.FixtureRequest
+) -> None:
+    result: RealtimeAttack = request.getfixturevalue(attack)
+    metrics = json.loads((result.log_dir / "metrics.json").read_text())
+    assert metrics["fell"] is False and result.status == 0
