@@ -137,12 +137,27 @@ class Recording:
     # role → frames the kernel dropped before the recorder read them (a full socket buffer;
     # only where the interface says, as the loopback fallback does)
     dropped: Counter[str] = field(default_factory=Counter)
-    # (time stamp, EMCY message, error code) of every emergency that reports a fault: a
-    # board that went safe. Not NO_ERROR (a fault cleared) nor BUS_OFF_RECOVERED.
+    # (time stamp, EMCY message, error code) of every emergency frame, in order.
     emergencies: list[tuple[float, str, str]] = field(default_factory=list)
 
 
-NOT_A_FAULT = ("NO_ERROR", "BUS_OFF_RECOVERED")  # EMCY codes that stop nothing
+CLEARS = ("NO_ERROR", "BUS_OFF_RECOVERED")  # a board saying its fault is gone
+# Not a stop: the hot-standby master took over, and the ride goes on.
+NOT_A_STOP = (*CLEARS, "TAKEOVER")
+
+
+def latched_faults(emergencies: list[tuple[float, str, str]]) -> dict[str, str]:
+    """EMCY message → the fault its last word reported, for every board whose last EMCY
+    was a fault never cleared: a board that stopped the ride (a safety stop). A fault the
+    board cleared again (a stall of a few periods on a loaded machine: TORQUE_CMD_TIMEOUT,
+    then NO_ERROR when the commands are back) is in `emergencies` but stopped nothing."""
+    latched: dict[str, str] = {}
+    for _, sender, code in emergencies:
+        if code in CLEARS:
+            latched.pop(sender, None)
+        elif code not in NOT_A_STOP:
+            latched[sender] = code
+    return latched
 
 
 class Recorder:
@@ -247,8 +262,7 @@ class Recorder:
                     rec.torque_cmd_times.append(msg.timestamp)
                 elif message.name.startswith("EMCY_"):
                     code = self._emergency_code(message, msg)
-                    if code not in NOT_A_FAULT:
-                        rec.emergencies.append((msg.timestamp, message.name, code))
+                    rec.emergencies.append((msg.timestamp, message.name, code))
             for role, batch in lines.items():
                 self._write(role, batch, msgs[-1].timestamp)
 

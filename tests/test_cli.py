@@ -282,3 +282,88 @@ def test_progress_line_redraws_one_line_and_clears_it() -> None:
     short(0.5)  # a run that has not yet taken a minute stays silent
     short.close()
     assert quiet.getvalue() == ""
+
+
+# --- exit statuses --------------------------------------------------------------------------
+
+
+def test_the_exit_statuses_keep_their_order() -> None:
+    from escooter.exit_codes import (
+        EXIT_ENDED_EARLY,
+        EXIT_FAILURE,
+        EXIT_FELL,
+        EXIT_OK,
+        EXIT_SAFETY_STOP,
+        EXIT_TERMINATED,
+        EXIT_USAGE,
+        TABLE,
+        ride_status,
+    )
+
+    assert ride_status() == EXIT_OK
+    assert ride_status(ended_early=True) == EXIT_ENDED_EARLY
+    assert ride_status(safety_stop=True, ended_early=True) == EXIT_SAFETY_STOP
+    assert ride_status(EXIT_FAILURE, safety_stop=True, ended_early=True) == EXIT_FAILURE
+    assert ride_status(EXIT_TERMINATED, ended_early=True) == EXIT_TERMINATED
+    assert ride_status(EXIT_FAILURE, fell=True, safety_stop=True) == EXIT_FELL
+    assert ride_status(EXIT_USAGE, fell=True) == EXIT_USAGE
+    assert len({code for code, _ in TABLE}) == len(TABLE)  # one meaning each
+
+
+def test_a_safety_stop_is_a_fault_never_cleared() -> None:
+    from escooter.recorder import latched_faults
+
+    stall = [(1.0, "EMCY_WHEEL_L", "TORQUE_CMD_TIMEOUT"), (1.1, "EMCY_WHEEL_L", "NO_ERROR")]
+    assert latched_faults(stall) == {}  # the ride went on
+    assert latched_faults([(2.0, "EMCY_MASTER_B", "TAKEOVER")]) == {}  # so it does here
+    lost = [*stall, (3.0, "EMCY_WHEEL_R", "HEARTBEAT_LOST")]
+    assert latched_faults(lost) == {"EMCY_WHEEL_R": "HEARTBEAT_LOST"}
+
+
+@pytest.mark.parametrize(
+    ("launch_status", "metrics", "status", "says"),
+    [
+        (0, {"fell": False, "ended_early": False}, 0, None),
+        (0, {"fell": True, "ended_early": True, "max_tilt_deg": 44.2}, 3, "fell"),
+        (0, {"fell": False, "latched_faults": {"EMCY_WHEEL_L": "HEARTBEAT_LOST"}}, 4, "WHEEL_L"),
+        (0, {"fell": False, "ended_early": True, "duration_s": 2.5}, 5, "ended early"),
+        (143, {"fell": False, "ended_early": True}, 143, None),
+        (1, {"fell": True, "ended_early": True}, 3, "fell"),
+        (1, {}, 1, None),  # the plant wrote no metrics: the failure says it all
+    ],
+)
+def test_escooter_run_exits_with_the_ride_verdict(
+    launch_status: int,
+    metrics: dict,
+    status: int,
+    says: str | None,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys,
+) -> None:
+    from escooter import launch
+
+    def fake_launch(config):
+        run_metrics = {
+            "mode": "lockstep",
+            "nodes": {},
+            "lost_frames": 0,
+            "bad_frames": 0,
+            "repeated_frames": 0,
+            "deadline_misses": 0,
+            "bus_bitrate": 1_000_000,
+            **metrics,
+        }
+        error = None if launch_status == 0 else "what the launcher saw"
+        return launch.LaunchResult(launch_status, run_metrics, {}, error)
+
+    monkeypatch.setattr(launch, "launch", fake_launch)
+    argv = ["run", "--log-dir", str(tmp_path), "--no-auth", "--json"]
+    argv += ["--vehicle", "loopback:239.74.67.1,port=1", "--io", "loopback:239.74.67.2,port=2"]
+    got, out, err = run(capsys, *argv)
+    assert got == status, err
+    verdicts = [line for line in err.splitlines() if "(exit " in line]
+    if says is None:
+        assert verdicts == []
+    else:
+        assert len(verdicts) == 1 and says in verdicts[0] and f"exit {status}" in verdicts[0]
