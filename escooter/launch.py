@@ -35,7 +35,7 @@ from typing import Any, TextIO
 
 from escooter.bus_check import check_bus_is_free
 from escooter.exit_codes import EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_TERMINATED
-from escooter.recorder import Recorder, Recording
+from escooter.recorder import Recorder, Recording, latched_faults
 from firmware.boards.base import IO, VEHICLE
 from firmware.runtime.bus import (
     LOOPBACK_INTERFACE,
@@ -344,8 +344,10 @@ def run_metrics(
         mode=config.mode,
         frames=dict(sorted(recording.frames.items())),
         unknown_frames=sum(recording.unknown.values()),
-        # A board that went safe: [time stamp, EMCY message, error code] (a safety stop).
+        # Every EMCY frame: [time stamp, EMCY message, error code]; and the boards whose
+        # last EMCY is a fault never cleared (a safety stop): {EMCY message: code}.
         emergencies=[list(e) for e in recording.emergencies],
+        latched_faults=latched_faults(recording.emergencies),
         recorder_dropped=sum(recording.dropped.values()),
         lost_frames=lost,
         bad_frames=bad,

@@ -47,7 +47,8 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
             "publication of a tick to both drives in), period_jitter_ms (real time: p99 of "
             "|TORQUE_CMD interval - control period|), bus_load_percent (vehicle bus, worst-case "
             "bit stuffing, at the SPEC's bitrate or 1 Mbit/s), realtime_factor, nodes, and "
-            "emergencies (the EMCYs of boards that went safe). " + epilog()
+            "emergencies (every EMCY frame), latched_faults (the boards whose last EMCY is a fault "
+            "never cleared: a safety stop). " + epilog()
         ),
     )
     add_bus_args(p)
@@ -161,7 +162,7 @@ def run(args: argparse.Namespace) -> int:
     status = ride_status(
         result.status,
         fell=bool(m.get("fell")),
-        safety_stop=bool(m.get("emergencies")),
+        safety_stop=bool(m.get("latched_faults")),
         ended_early=bool(m.get("ended_early", not m.get("plant_finished"))),
     )
     if status != result.status:
@@ -172,8 +173,8 @@ def run(args: argparse.Namespace) -> int:
 def _verdict(m: Mapping[str, Any]) -> str:
     if m.get("fell"):
         return f"the rider fell (max tilt {fmt(m.get('max_tilt_deg'), '.1f', ' deg')})"
-    emergencies = m.get("emergencies") or []
-    if emergencies:
-        _, sender, code = emergencies[0]
-        return f"safety stop: {len(emergencies)} EMCY, the first {sender} {code}"
+    latched = m.get("latched_faults") or {}
+    if latched:
+        faults = ", ".join(f"{sender} {code}" for sender, code in latched.items())
+        return f"safety stop: {faults} (never cleared)"
     return f"the run ended early, at {fmt(m.get('duration_s'), '.3f', ' s')}"
