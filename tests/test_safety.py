@@ -27,6 +27,7 @@ from firmware.runtime.scheduler import virtual_buses
 from firmware.wheel_driver import WheelDriverConfig
 
 PERIOD_S = 0.005
+RIG_E2E = {"tolerance_periods": 20.0}
 
 
 class Rig:
@@ -35,14 +36,23 @@ class Rig:
     def __init__(self, plant_delay_s: float = 0.0) -> None:
         self.plant_delay_s = plant_delay_s  # the plant starts late, as the launcher's does
         self.buses = virtual_buses()
+        # Threads of one process hold no 15 ms deadline (the GIL hands the core round in
+        # slices of 5 ms and more): the timeouts on statuses and the E2E arrival
+        # tolerance are widened here, and this rig checks what happens, not when (the
+        # multi-process bus times them: tests/test_faults_active.py, scripts/safety_times.py).
         self.master = MasterBoard(
-            MasterBoardConfig(MasterConfig(calibration_s=0.05), Mode.REALTIME)
+            MasterBoardConfig(
+                MasterConfig(calibration_s=0.05), Mode.REALTIME, status_timeout_periods=8
+            )
         )
         self.wheels = [
             WheelBoard(WheelBoardConfig(WheelDriverConfig(side=side), Mode.REALTIME, 0))
             for side in ("left", "right")
         ]
-        self.nodes = [Node(b, self.buses(), Mode.REALTIME) for b in (self.master, *self.wheels)]
+        self.nodes = [
+            Node(b, self.buses(), Mode.REALTIME, e2e_overrides=RIG_E2E)
+            for b in (self.master, *self.wheels)
+        ]
         self.stops = {node.board.node: threading.Event() for node in self.nodes}
         self.io = Codec(can_db.load_io())
         self.vehicle = Codec(can_db.load_vehicle())

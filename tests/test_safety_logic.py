@@ -164,8 +164,24 @@ def test_master_times_out_the_imu_while_the_wheels_answer_the_plant() -> None:
     assert codes(out) == []
     for k in range(10, 13):  # ... but no: the wheels still answer encoder samples
         out += status(m, "L", k) + status(m, "R", k)
+    out += m.on_task("MASTER_STATUS", 12 * T)  # judged again at the next status task
     assert codes(out) == ["IMU_TIMEOUT"]
     assert m._status_frames()[0].signals["FAULT_IMU_TIMEOUT"] == 1
+
+
+def test_a_watchdog_lapse_with_the_other_stream_behind_is_no_fault() -> None:
+    """The wheels' statuses behind the IMU's tick (a backlog not placed) or ahead of it (a
+    status read before its tick's sample) never count as the other stream running on."""
+    m = master()
+    ride(m, range(0, 10))
+    status(m, "L", 10)
+    status(m, "R", 10)  # a tick ahead of the IMU (9)
+    m._last_frame_at = 0.06
+    out = m.on_timeout("WHEEL_STATUS_L", 0.06) + m.on_timeout("IMU_ACCEL", 0.06)
+    samples(m, 11, age=0.2)  # the IMU runs on in a backlog, the statuses not placed
+    out += m.on_timeout("IMU_ACCEL", 0.065)
+    assert codes(out) == []
+    assert not {"IMU_TIMEOUT", "WHEEL_L", "WHEEL_R"} & m.faults
 
 
 def test_the_end_of_the_plant_is_no_timeout() -> None:

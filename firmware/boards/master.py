@@ -60,9 +60,12 @@ IMU_WATCHED = "IMU_ACCEL"  # one of the IMU's two frames stands for the sample's
 # lapse is a fault only while the other half of the hardware shows the plant running:
 # the wheels' statuses (answers to encoder samples) for the IMU, the IMU for a wheel.
 STATUS_TIMEOUT_PERIODS = 3
-# The ticks the IMU (or the wheels) must have gone on past the silent one, at the lapse
-# (2: the tick after it may still be in flight) or at a later frame (3).
-RUNNING_AT_LAPSE_TICKS, RUNNING_LATER_TICKS = 2, 3
+# The ticks the IMU (or the wheels) must have gone on past the silent one (the tick after
+# it may still be in flight). Judged when the watchdog lapses, after the node has read
+# all its buses, and again at each status task while it stays lapsed; never while this
+# board itself has heard nothing for LIVE_PERIODS (it stalled: its buses hold a backlog).
+RUNNING_TICKS = 2
+LIVE_PERIODS = 1.5
 # A real-time sample older than this many periods is stale: a period skipped, not run late.
 FRESHNESS_PERIODS = 2
 IMU_TIMEOUT, BAD_FRAME, STALL, DUPLICATE = "IMU_TIMEOUT", "BAD_FRAME", "STALL", "DUPLICATE"
@@ -80,6 +83,9 @@ TICK_MODULO = 1 << 16  # TICK_LOW
 class MasterBoardConfig:
     controller: MasterConfig
     mode: Mode = Mode.LOCKSTEP
+    # The timeout on the wheels' statuses and the IMU (issue 12 §3); a bench whose threads
+    # cannot hold 15 ms (one process, one GIL) may widen it to test the logic.
+    status_timeout_periods: float = STATUS_TIMEOUT_PERIODS
 
 
 class MasterBoard(Board):
@@ -116,6 +122,7 @@ class MasterBoard(Board):
         self._imu_tick: int | None = None
         self._status_tick: dict[str, int | None] = dict.fromkeys(SIDES)
         self._lapsed: set[str] = set()
+        self._last_frame_at: float | None = None  # when this board last heard anything
         self.duplicates: set[str] = set()
 
     def heartbeats(self) -> Mapping[str, float]:
@@ -126,7 +133,7 @@ class MasterBoard(Board):
         return 1.0 / self.config.controller.rate_hz
 
     def watches(self) -> Mapping[str, float]:
-        timeout = STATUS_TIMEOUT_PERIODS * self._period_s
+        timeout = self.config.status_timeout_periods * self._period_s
         return {IMU_WATCHED: timeout, **{f"WHEEL_STATUS_{side}": timeout for side in SIDES}}
 
     def supervised(self) -> frozenset[str]:
@@ -155,13 +162,14 @@ class MasterBoard(Board):
     def on_frame(self, rx: Received, now: float) -> list[Frame]:
         frame = rx.frame
         name = frame.name
+        self._last_frame_at = now
         if rx.fault not in (None, "repeated") or not rx.usable:
             return []
         if name in SAMPLES:
-            # Late or not, the IMU is alive.
-            out = self._imu_heard(int(frame.signals["TICK_LOW"])) if name == IMU_WATCHED else []
+            if name == IMU_WATCHED:
+                self._imu_heard(int(frame.signals["TICK_LOW"]))  # late or not, it is alive
             if self.config.mode is Mode.REALTIME and rx.age > FRESHNESS_PERIODS * self._period_s:
-                return out + self._stale(name, rx.age)
+                return self._stale(name, rx.age)
             if self._stale_run[0] and name == SAMPLES[0]:
                 count, oldest = self._stale_run
                 self._stale_run = (0, 0.0)
@@ -171,11 +179,10 @@ class MasterBoard(Board):
                     count,
                     1e3 * oldest,
                 )
-            return out + self._on_sample(name, frame.signals)
-        out = []
+            return self._on_sample(name, frame.signals)
         if name.startswith("WHEEL_STATUS_"):
             s = frame.signals
-            out = self._status_heard(name[-1], int(s["WHEEL_STATUS_COUNTER"]))
+            self._status_heard(name[-1], int(s["WHEEL_STATUS_COUNTER"]), rx.age)
             self._hear(
                 name[-1],
                 int(s["WHEEL_STATUS_COUNTER"]),
@@ -185,7 +192,7 @@ class MasterBoard(Board):
         elif name.startswith("WHEEL_POS_"):
             s = frame.signals
             self._hear(name[-1], int(s["WHEEL_POS_COUNTER"]), angle=s["WHEEL_ANGLE"])
-        return out + self._maybe_control()
+        return self._maybe_control()
 
     # -- the timeouts on what the controller uses (issue 12 §3) ---------------------------
 
@@ -193,47 +200,43 @@ class MasterBoard(Board):
         """Armed: once the first control period ran, until the master stops."""
         return self.output is not None and self.nmt is NmtState.OPERATIONAL
 
-    def _imu_heard(self, tick: int) -> list[Frame]:
+    def _imu_heard(self, tick: int) -> None:
         self._imu_tick = tick
         self._lapsed.discard(IMU_WATCHED)
-        out = []
-        for side in SIDES:
-            if f"WHEEL_STATUS_{side}" in self._lapsed:
-                out += self._check_status(side, RUNNING_LATER_TICKS)
-        return out
 
-    def _status_heard(self, side: str, counter: int) -> list[Frame]:
+    def _status_heard(self, side: str, counter: int, age: float) -> None:
+        self._lapsed.discard(f"WHEEL_STATUS_{side}")
+        if age > FRESHNESS_PERIODS * self._period_s:
+            return  # a backlog's: its 4-bit counter cannot be placed against the IMU's tick
         if self._imu_tick is None:
             self._status_tick[side] = counter
-            return []
+            return
         # The 4-bit counter is the tick mod 16: the tick nearest the IMU's.
         ahead = (counter - self._imu_tick) % COUNTER_MODULO
         if ahead >= COUNTER_MODULO // 2:
             ahead -= COUNTER_MODULO
         self._status_tick[side] = self._imu_tick + ahead
-        self._lapsed.discard(f"WHEEL_STATUS_{side}")
-        if IMU_WATCHED in self._lapsed:
-            return self._check_imu(RUNNING_LATER_TICKS)
-        return []
 
     def _ticks_past(self, tick: int | None, since: int | None) -> int:
+        """How many ticks `tick` is after `since` (TICK_LOW wraps); 0 when it is not."""
         if tick is None or since is None:
             return 0
-        return (tick - since) % TICK_MODULO
+        ahead = (tick - since) % TICK_MODULO
+        return ahead if ahead < TICK_MODULO // 2 else 0
 
-    def _check_status(self, side: str, ticks: int) -> list[Frame]:
+    def _check_status(self, side: str) -> list[Frame]:
         wheel = WHEELS[side]
         if not self._watching() or wheel in self.faults:
             return []
-        if self._ticks_past(self._imu_tick, self._status_tick[side]) < ticks:
+        if self._ticks_past(self._imu_tick, self._status_tick[side]) < RUNNING_TICKS:
             return []
         return self._fault(wheel) + [self._emergency("WHEEL_STATUS_TIMEOUT", about=wheel)]
 
-    def _check_imu(self, ticks: int) -> list[Frame]:
+    def _check_imu(self) -> list[Frame]:
         if not self._watching() or IMU_TIMEOUT in self.faults:
             return []
         newest = max((t for t in self._status_tick.values() if t is not None), default=None)
-        if self._ticks_past(newest, self._imu_tick) < ticks:
+        if self._ticks_past(newest, self._imu_tick) < RUNNING_TICKS:
             return []
         return self._fault(IMU_TIMEOUT) + [self._emergency("IMU_TIMEOUT")]
 
@@ -241,9 +244,18 @@ class MasterBoard(Board):
         """A wheel's status or the IMU silent for 3 periods: FAULT, zero torque to both,
         if the plant is shown running by the other (the module docstring)."""
         self._lapsed.add(watched)
-        if watched == IMU_WATCHED:
-            return self._check_imu(RUNNING_AT_LAPSE_TICKS)
-        return self._check_status(watched[-1], RUNNING_AT_LAPSE_TICKS)
+        return self._check_lapsed(now)
+
+    def _check_lapsed(self, now: float) -> list[Frame]:
+        live = self._last_frame_at is not None and (
+            now - self._last_frame_at <= LIVE_PERIODS * self._period_s
+        )
+        if not live and self.config.mode is Mode.REALTIME:
+            return []  # this board heard nothing at all: it stalled, or the plant stopped
+        out = []
+        for watched in sorted(self._lapsed):
+            out += self._check_imu() if watched == IMU_WATCHED else self._check_status(watched[-1])
+        return out
 
     # -- E2E, stalls, duplicates (issue 12 §1, §4, §5) ------------------------------------
 
@@ -411,7 +423,7 @@ class MasterBoard(Board):
     def on_task(self, task: str, now: float) -> list[Frame]:
         if task == "MASTER_ADAPT":
             return self._adapt_frames()
-        return self._status_frames() + self._yaw_frames()
+        return self._check_lapsed(now) + self._status_frames() + self._yaw_frames()
 
     def _status_frames(self) -> list[Frame]:
         out = self.output

@@ -105,10 +105,16 @@ MAX_FRAMES_PER_POLL = 1000  # per bus: a flooded bus must not starve the timers
 IO_COUNTER_SIGNAL = "TICK_LOW"
 
 
-def supervise(board: Board, codecs: Mapping[str, Codec], receiver: Receiver) -> None:
+def supervise(
+    board: Board,
+    codecs: Mapping[str, Codec],
+    receiver: Receiver,
+    overrides: Mapping[str, Any] | None = None,
+) -> None:
     """Give `receiver` an E2E state machine for each of `board.supervised()` (its period
     from the DBC's GenMsgCycleTime, its counter the ``*_COUNTER`` or, on the io bus,
-    TICK_LOW) and a spacing check for each heartbeat it consumes."""
+    TICK_LOW; `overrides`: E2EConfig fields to change) and a spacing check for each
+    heartbeat it consumes."""
     for name in sorted(board.supervised()):
         role = next((r for r in ROLE_ORDER if r in codecs and name in codecs[r].names), None)
         if role is None:
@@ -128,7 +134,7 @@ def supervise(board: Board, codecs: Mapping[str, Codec], receiver: Receiver) -> 
         if counter is None and IO_COUNTER_SIGNAL in signals:
             counter = IO_COUNTER_SIGNAL
         bits = signals[counter].length if counter is not None else 4
-        config = E2EConfig(period_s=cycle_ms / 1000.0, counter_bits=bits)
+        config = E2EConfig(period_s=cycle_ms / 1000.0, counter_bits=bits, **(overrides or {}))
         receiver.supervise(role, name, E2ESupervisor(config), counter)
     if VEHICLE in codecs:
         for other in board.heartbeats():
@@ -156,6 +162,8 @@ class Node:
         once.
     :param bus_grace_s: how long (wall time) a lost bus may take to come back before the
         node gives up and stops.
+    :param e2e_overrides: `firmware.runtime.e2e_supervision.E2EConfig` fields for every
+        supervised message (a bench of threads in one process may widen the tolerances).
     """
 
     def __init__(
@@ -168,6 +176,7 @@ class Node:
         clock: Callable[[], float] = time.monotonic,
         reopen: Callable[[str], can.BusABC] | None = None,
         bus_grace_s: float = BUS_GRACE_S,
+        e2e_overrides: Mapping[str, Any] | None = None,
     ) -> None:
         if not board.node:
             raise ValueError(
@@ -226,7 +235,7 @@ class Node:
         self._routing = Routing(
             board, buses, codecs, self.mode, self._timers, self._receiver.checks
         )
-        supervise(board, codecs, self._receiver)
+        supervise(board, codecs, self._receiver, e2e_overrides)
         self._supervisor = BusSupervisor(
             board.node,
             board,
