@@ -4,11 +4,23 @@ continued and an EMCY naming who took over, accepted by the wheels and shown by 
 
 from __future__ import annotations
 
+import csv
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
 import pytest
 
-from can_db import NODE_IDS
+from can_db import NODE_IDS, load_io, load_vehicle
 from can_db.codec import Codec
+from escooter.exit_codes import EXIT_OK, EXIT_SAFETY_STOP
 from escooter.launch import LaunchError, parse_nodes
+from escooter.recorder import read_log
 from firmware.boards.base import IO, VEHICLE, Frame, Mode, NmtState, Received
 from firmware.boards.hmi import HmiBoard
 from firmware.boards.master import MasterBoard, MasterBoardConfig
@@ -17,6 +29,7 @@ from firmware.boards.standby import TAKEOVER_SILENT_PERIODS, StandbyError, Stand
 from firmware.boards.wheel import WheelBoard, WheelBoardConfig
 from firmware.master import MasterConfig
 from firmware.runtime.e2e_supervision import E2EConfig, E2EState, E2EStatus, E2ESupervisor
+from firmware.runtime.loopback import free_ports
 from firmware.wheel_driver import WheelDriverConfig
 
 T = 0.005
@@ -301,3 +314,113 @@ def test_hmi_shows_the_takeover_and_balances_on() -> None:
     assert h.status_frame().signals["FAULT_MASTER_LOST"] == 0
     h.on_node_lost("MASTER_B", 0.6)  # and then the standby too
     assert h.view().master_state is None and h.view().master_lost
+
+
+# -- a real-time ride: kill -9 of the primary at t = 8 s ---------------------------------
+
+ROOT = Path(__file__).resolve().parents[1]
+KILL_AT_S = 8.0  # of the ride's plant time
+RIDE_S = 12.0
+PERIOD_S = 0.005  # the ride's 200 Hz
+
+
+def _node_pids(launcher: int) -> dict[str, int]:
+    """The launcher's `escooter node` children by kind (a wheel with its side)."""
+    found = {}
+    try:
+        children = Path(f"/proc/{launcher}/task/{launcher}/children").read_text().split()
+    except OSError:
+        return found
+    for pid in map(int, children):
+        try:
+            argv = Path(f"/proc/{pid}/cmdline").read_bytes().decode().split("\0")
+        except OSError:
+            continue
+        if "node" in argv:
+            rest = argv[argv.index("node") + 1 :]
+            found[rest[0] + (f"_{rest[2]}" if rest[0] == "wheel" else "")] = pid
+    return found
+
+
+def _plant_time(io_log: list, wall: float) -> float:
+    """The plant time of the first IMU sample sent at or after `wall`."""
+    tick = next(s["TICK_LOW"] for t, name, s in io_log if name == "IMU_ACCEL" and t >= wall)
+    return int(tick) * PERIOD_S
+
+
+def _tilt_rise_deg(log_dir: Path, at_s: float, window_s: float = 2.0) -> tuple[float, float]:
+    """max |θ| over `window_s` after `at_s` and over `window_s` before it [deg]."""
+    with (log_dir / "trajectory.csv").open() as f:
+        rows = list(csv.reader(f))
+    t_col, theta_col = rows[0].index("t[s]"), rows[0].index("theta[rad]")
+    samples = [(float(r[t_col]), abs(math.degrees(float(r[theta_col])))) for r in rows[1:]]
+    after = max(th for t, th in samples if at_s <= t <= at_s + window_s)
+    before = max(th for t, th in samples if at_s - window_s <= t < at_s)
+    return after, before
+
+
+@pytest.mark.slow
+def test_kill_9_of_the_primary_mid_ride_the_standby_takes_over(tmp_path: Path) -> None:
+    vehicle_port, io_port = free_ports(2)
+    run = subprocess.Popen(
+        [sys.executable, "-m", "escooter", "run", "--mode", "realtime", "--scenario", "ride",
+         "--duration", str(RIDE_S), "--log-dir", str(tmp_path), "--json",
+         "--vehicle", f"loopback:239.74.67.93,port={vehicle_port}",
+         "--io", f"loopback:239.74.67.94,port={io_port}",
+         "--nodes", "master,wheel_left,wheel_right,hmi,master_standby"],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+    )  # fmt: skip
+    try:
+        hmi, end = tmp_path / "hmi.out", time.monotonic() + 180  # a loaded machine is slow
+        while not (hmi.exists() and "state=BALANCING" in hmi.read_text()):
+            assert run.poll() is None, run.communicate()
+            assert time.monotonic() < end, "the ride never got to BALANCING"
+            time.sleep(0.05)
+        # BALANCING shows after the master's 1 s calibration: t = 8 s is 7 s later.
+        time.sleep(KILL_AT_S - 1.0)
+        primary = _node_pids(run.pid)["master"]
+        killed_at = time.time()
+        os.kill(primary, signal.SIGKILL)
+        out, err = run.communicate(timeout=120)
+    finally:
+        if run.poll() is None:
+            run.kill()
+            run.wait()
+    metrics = json.loads(out)
+    # The takeover EMCY reports a fault (the primary is gone): a safety stop's status, no
+    # fall, and the ride went on to its end without the primary.
+    assert run.returncode in (EXIT_OK, EXIT_SAFETY_STOP), err.decode()
+    assert metrics["fell"] is False and metrics["plant_finished"]
+    assert metrics["nodes"]["master"]["exit_code"] == -signal.SIGKILL
+    assert ["EMCY_MASTER_B", "TAKEOVER"] in [e[1:] for e in metrics["emergencies"]]
+
+    vehicle = read_log(tmp_path / "vehicle.log", Codec(load_vehicle()))
+    io = read_log(tmp_path / "io.log", Codec(load_io()))
+    emcys = [(t, n, s) for t, n, s in vehicle if n.startswith("EMCY_") and t >= killed_at]
+    takeovers = [(t, s) for t, n, s in emcys if n == "EMCY_MASTER_B"]
+    assert len(takeovers) == 1, emcys
+    taken_at, emcy = takeovers[0]
+    assert emcy["ERROR_CODE"] == TAKEOVER and emcy["FAULT_NODE"] == NODE_IDS["MASTER"]
+    # No wheel lost its master, saw two streams or timed out its commands.
+    assert [(n, s["ERROR_CODE"]) for t, n, s in emcys if n.startswith("EMCY_WHEEL")] == []
+    # The primary's last command and the standby's first (it precedes its EMCY).
+    commands = [(t, s) for t, n, s in vehicle if n == "TORQUE_CMD"]
+    first = max(i for i, (t, _) in enumerate(commands) if t <= taken_at)
+    (last_t, last), (first_t, first_cmd) = commands[first - 1], commands[first]
+    gap_s = first_t - last_t
+    assert (first_cmd["TORQUE_CMD_COUNTER"] - last["TORQUE_CMD_COUNTER"]) % 16 >= 4
+    assert last_t <= killed_at + PERIOD_S < first_t
+    assert gap_s < 0.05, f"takeover took {1e3 * gap_s:.1f} ms: past the wheels' watchdog"
+    assert commands[-1][0] > taken_at + 2.0  # it went on commanding to the end
+    after, before = _tilt_rise_deg(tmp_path, _plant_time(io, killed_at))
+    assert after - before < 1.0, (after, before)
+    screen = hmi.read_text()
+    shown = screen[screen.index("MASTER_B:TAKEOVER") :]
+    assert "state=BALANCING" in shown.splitlines()[0]
+    print(
+        f"takeover: primary's last TORQUE_CMD {1e3 * (last_t - killed_at):+.1f} ms after the "
+        f"kill, the standby's first {1e3 * gap_s:.1f} ms later (counter "
+        f"{int(last['TORQUE_CMD_COUNTER'])} -> {int(first_cmd['TORQUE_CMD_COUNTER'])}); "
+        f"max tilt {before:.2f} deg in the 2 s before, {after:.2f} deg in the 2 s after; "
+        f"ride max {metrics['max_tilt_deg']:.2f} deg"
+    )

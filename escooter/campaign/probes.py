@@ -31,6 +31,7 @@ RIDE_S = 14.0  # each probe's ride; the fault comes at about 6-8 s of it
 ROOT = Path(__file__).resolve().parents[2]
 STOP_WITHIN_S = 2.0  # issue 12: a SIGTERM of launch_bus.sh stops every node within this
 DISK_BYTES = 2 << 20  # the small disk of the disk-full probe: full a few seconds in
+WITH_STANDBY = "master,wheel_left,wheel_right,hmi,master_standby"
 
 
 @dataclass
@@ -106,6 +107,9 @@ def _fuzz(ride: Ride, _: Path) -> Injection:
 PROBES: tuple[Probe, ...] = (
     Probe("baseline (no fault)", lambda ride, _: Injection(time.time())),
     Probe("kill -9 master", _kill("master")),
+    # The hot-standby master (firmware/boards/standby.py) takes over: detection is its EMCY
+    # TAKEOVER, and no wheel goes to zero torque (no reaction time).
+    Probe("kill -9 master with a standby", _kill("master"), ("--nodes", WITH_STANDBY)),
     Probe("kill -9 wheel_left", _kill("wheel_left")),
     Probe("kill -9 wheel_right", _kill("wheel_right")),
     Probe("kill -9 hmi", _kill("hmi")),
