@@ -16,8 +16,8 @@ injection's `time.time()`):
   wheels' non-zero MOTOR_DRIVE after the SIGCONT (stale commands applied: must be none);
   whether FAULT_MASTER_LOST stays set (latched) to the end.
 - ``rogue``: a second TORQUE_CMD sender, 60 N·m at 200 Hz, CRC right, its own counter.
-  Detection: each wheel's EMCY BAD_FRAME − the first rogue frame; frames driven at
-  ≥ 50 N·m (the rogue's torque applied).
+  Detection: each wheel's EMCY BAD_FRAME − the first rogue frame; drives at the rogue's
+  60 N·m while it sends (its torque applied).
 - ``dup-master``: a second MASTER heartbeat (saying STOPPED, 100 ms). Detection: each
   wheel's EMCY DUPLICATE_NODE_ID − the first forged heartbeat.
 
@@ -145,6 +145,7 @@ def run(log_dir: Path, fault: str, duration_s: float) -> dict[str, float]:
         time.sleep(1.0)
         if sender is not None:
             marks["first_forged"] = sender.first or 0.0
+            marks["last_forged"] = time.time()
             sender.close()
             sender = None
         proc.communicate(timeout=300)
@@ -243,13 +244,15 @@ def report(log_dir: Path, fault: str, marks: dict[str, float]) -> None:
                 applied = sum(
                     1
                     for t, n, s in io
-                    if n == f"MOTOR_DRIVE_{side}" and t >= start and abs(s["DRIVE_TORQUE"]) >= 50
+                    if n == f"MOTOR_DRIVE_{side}"
+                    and start <= t <= marks["last_forged"] + 0.01
+                    and abs(s["DRIVE_TORQUE"] - 60.0) < 0.5
                 )
                 zero = first(
                     io, f"MOTOR_DRIVE_{side}", at or start, lambda s: s["DRIVE_TORQUE"] == 0
                 )
                 line += f"; zero torque − first forged {ms(zero and zero - start)}"
-                line += f"; drives ≥ 50 N·m: {applied}"
+                line += f"; drives at the rogue's 60 N·m: {applied}"
             print(line)
 
 

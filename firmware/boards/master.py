@@ -26,6 +26,15 @@ wheels of a scooter left to fall. Before its first sample nothing has been comma
 wheel that boots more than 300 ms after the master is taken back when its heartbeat comes,
 with no emergency (a board not up yet is no fault: boards power up in any order); a wheel
 still missing when the first control period runs is announced then (HEARTBEAT_LOST).
+
+Issue 12: WHEEL_STATUS_L/R and the IMU sample are E2E supervised (INVALID → FAULT,
+FAULT_BAD_FRAME, an emergency BAD_FRAME) and timed out at 3 periods while the rest of the
+plant runs (WHEEL_STATUS_TIMEOUT naming the wheel, IMU_TIMEOUT): a heartbeat alone never
+keeps a wheel alive. In real time a sample older than two periods is skipped and counted
+(`stale_periods`), not run late: a master back from a stall sends no burst of old
+commands, and one stalled past the wheels' 300 ms timeout of its heartbeat goes to FAULT
+(CONTROL_STALL). Another sender of its own id, or a wheel heartbeating twice, is a duplicate
+node id (DUPLICATE_NODE_ID; its own id taken: PRE_OPERATIONAL).
 """
 
 from __future__ import annotations

@@ -28,10 +28,20 @@ drives it: a master that stalled for a moment is followed again. The history is 
 sent: the emergency frames, and their count by code in `fault_history`. A rejected
 TORQUE_CMD (CRC, range, counter) is counted, ignored, and FAULT_CMD_BAD is set in the next
 status frame only ("since the last status frame"). The master's heartbeat, once heard,
-lapsing for 300 ms (unless its last one said STOPPED) → FAULT_MASTER_LOST active and an
-emergency HEARTBEAT_LOST about the master, cleared when its heartbeat is back. The master
-is MASTER, or the hot-standby MASTER_B once its EMCY TAKEOVER came (`firmware.boards.standby`:
-its TORQUE_CMD continue the primary's sequence, so only the watched heartbeat changes).
+lapsing for 300 ms (unless its last one said STOPPED) → FAULT_MASTER_LOST active, zero
+torque at once and an emergency HEARTBEAT_LOST about the master; latched (issue 12 §5): a
+master back from a stall is not followed again silently, the wheel stays safe until it is
+restarted. The master is MASTER, or the hot-standby MASTER_B once its EMCY TAKEOVER came
+(`firmware.boards.standby`: its TORQUE_CMD continue the primary's sequence, so only the
+watched heartbeat changes).
+
+E2E (issue 12 §1, `firmware.runtime.e2e_supervision`): TORQUE_CMD is supervised; while its
+stream is INVALID the wheel drives zero, FAULT_CMD_BAD stays set, and an emergency
+BAD_FRAME names the cause (FAULT_DETAIL); VALID again clears it. In real time a command
+that answers samples more than two encoder periods old (or waited on the bus longer than
+the watchdog) is never applied. A frame of this board's id from another sender, or a second
+MASTER heartbeating, is a duplicate node id: latched safe, an emergency DUPLICATE_NODE_ID,
+and with its own id taken the board leaves OPERATIONAL.
 
 A bus lost (`on_bus_lost`) → zero torque at once, not ramped (a dead bus brings no newer
 command, and the old one is stale), FAULT_BUS_ERROR set (it stays set: the DBC's "error
