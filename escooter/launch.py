@@ -123,6 +123,9 @@ class LaunchConfig:
     # per-user one. no_auth: every node runs with authentication off.
     secoc_key: Path | None = None
     no_auth: bool = False
+    # A board that dies lets the ride go on to the scenario's end (the fault campaign: what
+    # the rider lives through); the run still fails, naming it.
+    keep_going: bool = False
 
 
 @dataclass
@@ -259,12 +262,16 @@ def _wait_ready(plant: Child, ready: Path, timeout_s: float) -> None:
         time.sleep(POLL_S)
 
 
-def _supervise(plant: Child, boards: Sequence[Child], done: Path) -> None:
+def _supervise(
+    plant: Child, boards: Sequence[Child], done: Path, keep_going: bool = False
+) -> list[str]:
     """Until the plant exits or says the scenario is done; a board exiting first is an
-    error, but for one of two masters while the other runs (`REDUNDANT`)."""
+    error, but for one of two masters while the other runs (`REDUNDANT`); with
+    `keep_going`, the ride goes on and the early exits are returned."""
     assert plant.process is not None
     redundant = [b for b in boards if b.name in REDUNDANT]
     gone: set[str] = set()
+    early: list[str] = []
     while plant.process.poll() is None and not done.exists():
         for board in boards:
             code = board.exit_code
@@ -281,18 +288,24 @@ def _supervise(plant: Child, boards: Sequence[Child], done: Path) -> None:
                     code,
                 )
                 continue
-            raise LaunchError(
+            died = (
                 f"node {board.name} (pid {board.pid}) exited early with status {code}: "
                 f"see its output in {board.output.name if board.output else board.name}"
             )
+            if not keep_going:
+                raise LaunchError(died)
+            gone.add(board.name)
+            early.append(died)
+            log.warning("%s; the ride goes on (--keep-going)", died)
         time.sleep(POLL_S)
     if plant.process.poll() is None:
-        return
+        return early
     if plant.process.returncode != 0:
         raise LaunchError(
             f"the plant exited with status {plant.process.returncode}: see its output in "
             f"{plant.output.name if plant.output else 'plant.out'}"
         )
+    return early
 
 
 # --- results --------------------------------------------------------------------------------
@@ -469,9 +482,11 @@ def launch(config: LaunchConfig) -> LaunchResult:
         _wait_ready(plant, ready, READY_TIMEOUT_S)
         for board in boards:
             _spawn(config, board, stdout_terminal=config.hmi_on_terminal and board.name == "hmi")
-        _supervise(plant, boards, done)
+        early = _supervise(plant, boards, done, config.keep_going)
         if done.exists():
             _stop_in_order(plant, boards)
+        if early:
+            raise LaunchError(early[0])
     except LaunchError as e:
         status, error = EXIT_FAILURE, str(e)
     except _InterruptedError as e:

@@ -452,3 +452,40 @@ def test_a_realtime_run_stops_its_boards_in_order_while_the_plant_still_ticks(
     assert report["finished"] and report["metrics"]["rows"] == pytest.approx(
         duration_s * rate_hz, abs=2
     )
+
+
+def test_with_keep_going_a_dead_board_does_not_end_the_ride(tmp_path: Path, specs) -> None:
+    """The fault campaign's rides: the HMI killed, the plant and the other boards ride on to
+    the scenario's end; the run still fails and names the board."""
+    vehicle, io = specs
+    run = subprocess.Popen(
+        [sys.executable, "-m", "escooter", "run", "--mode", "realtime", "--scenario", "push",
+         "--duration", "4", "--keep-going", "--vehicle", vehicle, "--io", io,
+         "--log-dir", str(tmp_path)],
+        cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    hmi, end = tmp_path / "hmi.out", time.monotonic() + 90
+    while not (hmi.exists() and "state=BALANCING" in hmi.read_text()):
+        assert run.poll() is None and time.monotonic() < end, run.communicate()
+        time.sleep(0.05)
+    hmi_pid = 0  # found among the launcher's children, by its command line
+    for pid in children_of(run.pid):
+        if b"hmi" in Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0"):
+            hmi_pid = pid
+    assert hmi_pid, "no hmi process"
+    os.kill(hmi_pid, signal.SIGKILL)
+    _, err = run.communicate(timeout=120)
+    assert run.returncode == 1, err
+    assert "node hmi" in err and "exited early with status -9" in err
+    report = json.loads((tmp_path / "plant.json").read_text())
+    assert report["finished"], report  # the plant rode on to the scenario's end
+
+
+def test_keep_going_is_refused_in_lockstep(tmp_path: Path, specs) -> None:
+    vehicle, io = specs
+    result = subprocess.run(
+        [sys.executable, "-m", "escooter", "run", "--keep-going", "--vehicle", vehicle,
+         "--io", io, "--log-dir", str(tmp_path)],
+        cwd=ROOT, capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert result.returncode == 2 and "--keep-going needs --mode realtime" in result.stderr

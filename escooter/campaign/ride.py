@@ -56,7 +56,8 @@ def _node_name(pid: int) -> str | None:
 
 @dataclass
 class Ride:
-    """`escooter run` realtime `ride` for `duration_s`, on buses of its own."""
+    """`escooter run` realtime `ride` for `duration_s`, on buses of its own; a board that
+    dies does not end it (`--keep-going`): the plant rides on, so a fall shows."""
 
     log_dir: Path
     duration_s: float = 12.0
@@ -78,7 +79,7 @@ class Ride:
         self.process = subprocess.Popen(
             [sys.executable, "-m", "escooter", "run", "--mode", "realtime", "--scenario",
              "ride", "--duration", repr(self.duration_s), "--log-dir", str(self.log_dir),
-             "--vehicle", self.vehicle, "--io", self.io, *self.extra_args],
+             "--vehicle", self.vehicle, "--io", self.io, "--keep-going", *self.extra_args],
             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
         )  # fmt: skip
 

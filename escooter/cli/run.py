@@ -73,6 +73,12 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
         action="store_true",
         help="let the HMI draw its LCD on this terminal (else into DIR/hmi.out)",
     )
+    p.add_argument(
+        "--keep-going",
+        action="store_true",
+        help="when a board dies, let the ride go on to the scenario's end (what the rider lives "
+        "through: the fault campaign); the run still exits non-zero, naming the board",
+    )
     p.add_argument("--json", action="store_true", help="print only the metrics, as JSON, on stdout")
     add_auth_args(p)
     p.set_defaults(func=run)
@@ -120,6 +126,9 @@ def run(args: argparse.Namespace) -> int:
     from firmware.runtime.bus import sniff_hint
 
     scenario = load_scenario(args)  # fails here, once, rather than in every node
+    if args.keep_going and args.mode != "realtime":
+        # In lock-step the plant waits for every board's answer: without one, time stops.
+        raise CliError("run: --keep-going needs --mode realtime (lock-step stops with a board)")
     check_specs(args)  # a SPEC's syntax too: bad input, before anything starts
     writable_dir(args.log_dir, "--log-dir")
     try:
@@ -146,6 +155,7 @@ def run(args: argparse.Namespace) -> int:
             announce=_announce_buses,
             secoc_key=None if security.key is None else Path(security.source),
             no_auth=security.key is None,
+            keep_going=args.keep_going,
         )
         result = launch(config)
     except LaunchError as e:
