@@ -33,11 +33,17 @@ class RideError(Exception):
 
 
 def _children(pid: int) -> list[int]:
-    try:
-        text = Path(f"/proc/{pid}/task/{pid}/children").read_text()
-    except OSError:
-        return []
-    return [int(p) for p in text.split()]
+    """The processes whose parent is `pid` (any of its threads may have started them)."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                stat = (entry / "stat").read_text()
+            except OSError:
+                continue
+            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+                found.append(int(entry.name))
+    return found
 
 
 def _node_name(pid: int) -> str | None:
@@ -93,7 +99,12 @@ class Ride:
             if time.monotonic() > end:
                 raise RideError(f"the ride did not balance within {START_TIMEOUT_S:g} s")
             time.sleep(0.05)
-        self.nodes = {name: pid for pid in _children(self.process.pid) if (name := _node_name(pid))}
+        while True:  # the HMI may balance on its screen before /proc shows every node
+            found = {pid: _node_name(pid) for pid in _children(self.process.pid)}
+            self.nodes = {name: pid for pid, name in found.items() if name is not None}
+            if self.nodes.keys() >= NODE_ARGS.keys() or time.monotonic() > end:
+                return
+            time.sleep(0.05)
 
     def signal(self, node: str, signum: int) -> float:
         """Send `signum` to `node`'s process; the moment it was sent (wall clock)."""
