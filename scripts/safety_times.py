@@ -124,6 +124,11 @@ def run(log_dir: Path, fault: str, duration_s: float) -> dict[str, float]:
             time.sleep(0.05)
         time.sleep(0.5)
         nodes = children(proc.pid)
+        if "master" not in nodes:
+            raise SystemExit(
+                "the ride was over before the fault could be injected (a loaded machine "
+                "starts the boards slowly): try a longer --duration"
+            )
         if fault in ("kill-wheel", "spoof"):
             victim = "wheel_left" if fault == "kill-wheel" else "wheel_right"
             marks["kill"] = time.time()
@@ -262,7 +267,7 @@ def main() -> None:
         "faults", nargs="+", choices=["kill-wheel", "spoof", "stall", "rogue", "dup-master"]
     )
     parser.add_argument("--runs", type=int, default=1)
-    parser.add_argument("--duration", type=float, default=4.0, help="ride length [s]")
+    parser.add_argument("--duration", type=float, default=8.0, help="ride length [s]")
     parser.add_argument("--keep", type=Path, help="keep each run's logs under this directory")
     args = parser.parse_args()
     for fault in args.faults:

@@ -149,7 +149,7 @@ def test_master_times_out_a_silent_wheel_at_three_periods_not_its_heartbeat() ->
     m = master()
     assert codes(ride(m, range(0, 10))) == []
     assert m.output is not None
-    out = ride(m, range(10, 12), sides=("L",))  # WHEEL_R quiet from tick 10
+    out = ride(m, range(10, 13), sides=("L",))  # WHEEL_R quiet from tick 10
     out += m.on_timeout("WHEEL_STATUS_R", 9 * T + 3 * T)  # its watchdog, 3 periods on
     assert codes(out) == ["WHEEL_STATUS_TIMEOUT"]
     assert "WHEEL_R" in m.faults

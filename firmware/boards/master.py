@@ -69,11 +69,13 @@ IMU_WATCHED = "IMU_ACCEL"  # one of the IMU's two frames stands for the sample's
 # lapse is a fault only while the other half of the hardware shows the plant running:
 # the wheels' statuses (answers to encoder samples) for the IMU, the IMU for a wheel.
 STATUS_TIMEOUT_PERIODS = 3
-# The ticks the IMU (or the wheels) must have gone on past the silent one (the tick after
-# it may still be in flight). Judged when the watchdog lapses, after the node has read
-# all its buses, and again at each status task while it stays lapsed; never while this
+# The ticks the IMU (or the wheels) must have gone on past the silent one: the watchdog's
+# 3 periods. Judged when the watchdog lapses, after the node has read all its buses (the
+# io bus before the vehicle bus: a status may be read ticks ahead of an IMU sample that
+# came in between, so fewer would take a master descheduled for two periods mid-read for
+# a silent IMU), and again at each status task while it stays lapsed; never while this
 # board itself has heard nothing for LIVE_PERIODS (it stalled: its buses hold a backlog).
-RUNNING_TICKS = 2
+RUNNING_TICKS = 3
 LIVE_PERIODS = 1.5
 # A real-time sample older than this many periods is stale: a period skipped, not run late.
 FRESHNESS_PERIODS = 2
