@@ -373,7 +373,11 @@ def _write_plant_results(
 ) -> None:
     from plant.metrics import compute_metrics
 
-    metrics = compute_metrics(board.trajectory, scenario) if len(board.trajectory) else None
+    metrics = (
+        compute_metrics(board.trajectory, scenario, plant_fell=board.plant.fell)
+        if len(board.trajectory)
+        else None
+    )
     report: dict[str, Any] = {
         "node": "plant",
         "pid": os.getpid(),

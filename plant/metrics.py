@@ -101,8 +101,15 @@ def body_fell(traj: Trajectory, dt: float, ended_early: bool) -> bool:
     return bool(not np.isfinite(ahead) or abs(ahead) > FALL_TILT_DEG - FALL_EXTRAPOLATION_SLACK_DEG)
 
 
-def compute_metrics(traj: Trajectory, scenario: Scenario) -> dict[str, Any]:
-    """Fall, tilt, settling, torque, tracking and adaptation figures of one run."""
+def compute_metrics(
+    traj: Trajectory, scenario: Scenario, plant_fell: bool | None = None
+) -> dict[str, Any]:
+    """Fall, tilt, settling, torque, tracking and adaptation figures of one run.
+
+    :param plant_fell: the plant's own verdict (plant.hardware's `fell`), where the caller
+        has it: exact, where `body_fell` infers it from the record (which misses a body
+        thrown over within one period from rest, by absurd but in-range parameters).
+    """
     n = len(traj)
     t = traj["t"]
     theta_deg = np.degrees(traj["theta"])
@@ -114,7 +121,7 @@ def compute_metrics(traj: Trajectory, scenario: Scenario) -> dict[str, Any]:
     ended_early = simulated_s is None or simulated_s < scenario.duration_s - 0.75 * dt
     finite_tilt = bool(np.all(np.isfinite(theta_deg)))
     max_tilt = float(np.max(np.abs(theta_deg))) if n and finite_tilt else None
-    fell = body_fell(traj, dt, ended_early)
+    fell = body_fell(traj, dt, ended_early) if plant_fell is None else bool(plant_fell)
 
     last_push = None
     if n:

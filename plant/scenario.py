@@ -140,15 +140,14 @@ RANGES: dict[str, Range] = {
         "deg/s of gyro noise, no IMU's",
     ),
     "vehicle.rider_mass_kg": Range(
-        0.0,
+        10.0,
         300.0,
         "kg",
         "the paper's rated load is 85 kg (a warning above it); "
-        "scripts/margins.py searches up to 250 kg",
-        low_open=True,
+        "scripts/margins.py searches 10-250 kg",
     ),
     "vehicle.platform_mass_kg": Range(
-        0.0, 200.0, "kg", "the paper's platform is 20 kg", low_open=True
+        1.0, 200.0, "kg", "the paper's platform is 20 kg; a body needs one to stand on"
     ),
     "vehicle.body_cog_height_m": Range(
         0.1,
@@ -157,7 +156,9 @@ RANGES: dict[str, Range] = {
         "L, axle to the body's centre of gravity: the Monte Carlo draws "
         "0.65-1.05 m, scripts/margins.py searches 0.4-1.8 m",
     ),
-    "vehicle.wheel_mass_kg": Range(0.0, 100.0, "kg", "Table 1's M_W is 7 kg", low_open=True),
+    "vehicle.wheel_mass_kg": Range(
+        0.5, 100.0, "kg", "Table 1's M_W is 7 kg: a hub motor weighs kilograms"
+    ),
     "vehicle.wheel_radius_m": Range(
         0.05, 1.0, "m", "Table 1's R is 0.2 m; the encoder and motors are of that scale"
     ),

@@ -298,3 +298,14 @@ def test_adaptation_is_judged_against_the_true_g() -> None:
     )
     assert compute_metrics(right, s)["ghat_error_ratio"] is None
     assert_plain_json(compute_metrics(right, s))
+
+
+def test_the_plants_own_verdict_decides_where_it_is_given() -> None:
+    """The plant knows whether it fell (a body thrown over within one period from rest
+    leaves no trace in the record); the multi-process plant passes that on."""
+    s = push_scenario(5.0)
+    at_rest = make_traj(0.5, lambda t: 0.0 * t)
+    assert compute_metrics(at_rest, s)["fell"] is False
+    m = compute_metrics(at_rest, s, plant_fell=True)
+    assert m["fell"] is True and m["ended_early"] is True and m["settled"] is False
+    assert compute_metrics(at_rest, s, plant_fell=False)["fell"] is False

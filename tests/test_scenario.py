@@ -323,7 +323,7 @@ def test_extra_vehicle_fields_and_top_level_keys() -> None:
         ({"steer": [{"at_s": 0, "rate": 1}]}, r"unknown key 'rate' in \[\[steer\]\] #1"),
         (
             {"vehicle": {"rider_mass_kg": -5.0}},
-            r"\[vehicle\] rider_mass_kg must be > 0 and <= 300 kg",
+            r"\[vehicle\] rider_mass_kg must be >= 10 and <= 300 kg",
         ),
         ({"vehicle": {"rider_mass_kg": "heavy"}}, r"\[vehicle\] rider_mass_kg must be a number"),
         ({"vehicle": {"imu_height_m": -0.1}}, r"\[vehicle\] imu_height_m must be >= 0 and <= 2 m"),
