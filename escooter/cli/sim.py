@@ -70,7 +70,7 @@ def _summary(m: dict[str, Any], files: list[Path], out_dir: Path) -> str:
     if m["fell"]:
         verdict = "FELL"
     elif m["ended_early"]:
-        verdict = "ENDED EARLY (the rider upright)"
+        verdict = "ENDED EARLY (no fall in the record)"
     elif m["settle_time_s"] is not None:
         verdict = f"balanced; settled {m['settle_time_s']:.2f} s after the push"
     elif m["settled"]:
