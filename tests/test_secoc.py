@@ -477,6 +477,7 @@ def test_authentication_off_rides_as_the_sim_and_warns(
 # then python -m can.player takes seconds to start on a loaded machine.
 REALTIME_RIDE_S = {"rogue": 8.0, "replay": 16.0}
 ROGUE_FRAMES = 500
+RUNNER_NAMES = {"MASTER": "master", "WHEEL_L": "wheel_left", "WHEEL_R": "wheel_right"}
 
 
 @dataclass
@@ -491,6 +492,17 @@ class RealtimeAttack:
 
     def stats(self, node: str) -> dict:
         return json.loads((self.log_dir / f"{node}.json").read_text())["stats"]
+
+
+def _stopped_at(frames: list[can.Message]) -> dict[str, float]:
+    """When each board stopped (its STOPPED heartbeat): what came later, it never heard."""
+    return {
+        node: min(
+            (m.timestamp for m in frames if m.arbitration_id == 0x700 + node_id and m.data[0] == 4),
+            default=math.inf,
+        )
+        for node, node_id in can_db.NODE_IDS.items()
+    }
 
 
 def _sniff_until(bus: can.BusABC, until: float) -> list[can.Message]:
@@ -528,11 +540,14 @@ def _attacked_ride(base: Path, attack: str) -> RealtimeAttack:
     bus = LoopbackMulticastBus(channel=group, port=vehicle_port)
     try:
         end = time.monotonic() + 240  # five processes start slowly on a loaded machine
-        hmi = log_dir / "hmi.out"
-        while "BALANCING" not in (hmi.read_text() if hmi.exists() else ""):
+        plain = Codec(can_db.load_vehicle())
+        balancing = 0  # MASTER_STATUS frames saying so, from the bus itself (the HMI, at a
+        while balancing < 10:  # lower priority, may draw it seconds late on a loaded machine)
             assert run.poll() is None, run.communicate()
             assert time.monotonic() < end, "the ride never got to BALANCING"
-            bus.recv(0.05)
+            msg = bus.recv(0.05)
+            if msg is not None and plain.name_of(msg) == "MASTER_STATUS":
+                balancing += plain.decode(msg)[1]["STATE"] == 2
         if attack == "replay":
             old = _sniff_until(bus, time.time() + 3.0)
             replay = base / "old.log"
@@ -595,6 +610,7 @@ def test_realtime_rogue_is_never_applied_and_reported_within_20_ms(
     ]
     assert len(rogue) >= 0.9 * ROGUE_FRAMES
     first = rogue[0].timestamp
+    stopped = _stopped_at(frames)
     io_codec = Codec(can_db.load_io())
     io = [m for m in can.CanutilsLogReader(realtime_rogue.log_dir / "io.log")]
     for side, asked in (("L", 60.0), ("R", -60.0)):
@@ -615,24 +631,17 @@ def test_realtime_rogue_is_never_applied_and_reported_within_20_ms(
             and m.data[4] & 0x02
         ]
         assert flagged and flagged[0] - first <= 0.020, (side, flagged[:1], first)
-        wheel = "wheel_left" if side == "L" else "wheel_right"
-        # Every rogue frame the recorder heard, rejected (the loopback fallback may lose a
-        # few of a 1 kHz burst on the way to a wheel).
-        bad = realtime_rogue.stats(wheel)["bad"]
-        assert bad["TORQUE_CMD"]["auth"] >= 0.9 * len(rogue), bad
+        # Every rogue frame the recorder heard while the wheel ran, rejected (the loopback
+        # fallback may lose a few of a 1 kHz burst on the way to a wheel).
+        heard = [m for m in rogue if m.timestamp < stopped[f"WHEEL_{side}"]]
+        bad = realtime_rogue.stats(RUNNER_NAMES[f"WHEEL_{side}"])["bad"]
+        assert bad["TORQUE_CMD"]["auth"] >= 0.9 * len(heard), (bad, len(heard))
 
 
 @pytest.mark.slow
 def test_realtime_replay_is_rejected(realtime_replay: RealtimeAttack) -> None:
     frames = realtime_replay.frames()
-    # When each node stopped (its STOPPED heartbeat): what came later, none of them heard.
-    stopped = {
-        node: min(
-            (m.timestamp for m in frames if m.arbitration_id == 0x700 + node_id and m.data[0] == 4),
-            default=math.inf,
-        )
-        for node, node_id in can_db.NODE_IDS.items()
-    }
+    stopped = _stopped_at(frames)
     # The replayed frames the recorder heard: second copies of the old log's frames.
     old = set(realtime_replay.old)
     seen: dict[tuple[int, bytes], int] = {}
@@ -656,9 +665,6 @@ def test_realtime_replay_is_rejected(realtime_replay: RealtimeAttack) -> None:
         bad = realtime_replay.stats(RUNNER_NAMES[node])["bad"]
         # Every one rejected (the loopback fallback may lose a few on the way to a node).
         assert bad[name]["auth"] >= 0.9 * len(heard), (node, bad, len(heard))
-
-
-RUNNER_NAMES = {"MASTER": "master", "WHEEL_L": "wheel_left", "WHEEL_R": "wheel_right"}
 
 
 @pytest.mark.slow
