@@ -263,6 +263,8 @@ class MasterBoard(Board):
         )
         if not live and self.config.mode is Mode.REALTIME:
             return []  # this board heard nothing at all: it stalled, or the plant stopped
+        if self._stale_run[0]:
+            return []  # this board is behind its own samples: what it read proves nothing
         out = []
         for watched in sorted(self._lapsed):
             out += self._check_imu() if watched == IMU_WATCHED else self._check_status(watched[-1])
