@@ -177,6 +177,15 @@ def _node_argv(config: LaunchConfig, specs: Mapping[str, BusSpec]) -> list[str]:
     return argv
 
 
+def _board_args(name: str, nodes: Sequence[str]) -> tuple[str, ...]:
+    """`escooter node` arguments of board `name`: the primary master beside a standby
+    yields to its takeover (`firmware.boards.standby.PrimaryMasterBoard`)."""
+    args = BOARDS[name][0]
+    if name == "master" and "master_standby" in nodes:
+        return (*args, "--with-standby")
+    return args
+
+
 def die_with_launcher() -> None:
     """In a node this launcher started: be sent SIGTERM (a clean stop: zero torque, a last
     heartbeat) when the launcher dies, even of a SIGKILL, which it cannot pass on (Linux
@@ -466,7 +475,9 @@ def launch(config: LaunchConfig) -> LaunchResult:
             str(done),
         ],
     )
-    boards = [Child(name, [*base, *BOARDS[name][0], *common]) for name in config.nodes]
+    boards = [
+        Child(name, [*base, *_board_args(name, config.nodes), *common]) for name in config.nodes
+    ]
     children = [plant, *boards]
 
     def on_signal(signum: int, frame: FrameType | None) -> None:

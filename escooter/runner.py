@@ -53,6 +53,7 @@ from escooter.exit_codes import EXIT_FAILURE, EXIT_OK, EXIT_USAGE
 from escooter.keys import KeyFileError, Security
 from firmware.boards.base import IO, VEHICLE, Board, Mode
 from firmware.boards.hmi import HmiBoard
+from firmware.boards.standby import PrimaryMasterBoard
 from firmware.runtime.bus import BusOpenError, BusSpec, SpecError, open_bus, resolve_spec
 from firmware.runtime.node import BUS_ERRORS, BUS_GRACE_S, Node
 from firmware.runtime.stats import percentiles_ms
@@ -459,8 +460,10 @@ def run_board(
 # priorities, so that the recorder and the display keep up. Both need root; without it the
 # nodes run as they are.
 # The hot-standby master one step below the chain: its commands are needed only after a
-# takeover, and its warm periods must not delay the chain's (it still reads its samples well
-# within the period that it needs them in, to count the primary's silence).
+# takeover, and its warm periods must not delay the chain's; it must still read its samples
+# within the period to count the primary's silence (firmware/boards/standby.py), which at
+# nice -10 on a loaded 2-core host it did not (it fell 5 s behind its bus). A real standby
+# has a processor of its own; here it shares the kernel's RT budget (95 % of each second).
 REALTIME_FIFO_PRIORITY = {
     "plant": 10,
     "master": 11,
@@ -517,6 +520,7 @@ def run_node(
     done_file: Path | None = None,
     bus_grace_s: float = BUS_GRACE_S,
     security: Security | None = None,
+    with_standby: bool = False,
 ) -> int:
     """Run one node in this process; returns the exit status.
 
@@ -527,6 +531,8 @@ def run_node(
     :param bus_grace_s: how long a lost bus is reopened before the node stops.
     :param security: the node's SecOC key or authentication off (`escooter.keys`); None:
         the per-user key, made on first use.
+    :param with_standby: the master only: a hot-standby master runs beside it, so it
+        yields to its takeover (`firmware.boards.standby.PrimaryMasterBoard`).
     :raises NodeError: a bus that cannot be opened, bad arguments, a board that never came,
         a bus lost and not back within `bus_grace_s`.
     """
@@ -539,6 +545,14 @@ def run_node(
             "that stops stops the plant's clock, so there is no silence to take over from",
             EXIT_USAGE,
         )
+    if with_standby:
+        if choice.kind != "master" or mode is not Mode.REALTIME:
+            raise NodeError(
+                "--with-standby is for the master in real time (--mode realtime): the "
+                "standby runs in real time only",
+                EXIT_USAGE,
+            )
+        board = PrimaryMasterBoard(board)
     buses, specs = open_buses(vehicle_spec, io_spec)
     log.info("%s: vehicle bus %s, io bus %s", choice.attr, specs[VEHICLE], specs[IO])
     try:

@@ -46,6 +46,12 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     add_scenario_args(p)
     p.add_argument("--log-dir", type=Path, metavar="DIR", help="where to write <node>.json")
     p.add_argument(
+        "--with-standby",
+        action="store_true",
+        help="master only: a hot-standby master (master_standby) runs beside it; yield to "
+        "its takeover instead of going to FAULT on its frames (real time only)",
+    )
+    p.add_argument(
         "--expect",
         metavar="NODES",
         help="plant only: the boards to wait for, comma-separated DBC names "
@@ -104,6 +110,8 @@ def run(args: argparse.Namespace) -> int:
         raise CliError("escooter node wheel needs --side left|right")
     if args.kind != "wheel" and args.side is not None:
         raise CliError(f"--side is for wheel nodes, not {args.kind}")
+    if args.with_standby and args.kind != "master":
+        raise CliError(f"--with-standby is for the master node, not {args.kind}")
     if args.bus_grace is not None and not 0 < args.bus_grace < float("inf"):
         raise CliError(f"--bus-grace {args.bus_grace}: give a positive number of seconds")
     scenario = load_scenario(args)
@@ -124,6 +132,7 @@ def run(args: argparse.Namespace) -> int:
             ready_file=args.ready_file,
             done_file=args.done_file,
             security=security,
+            with_standby=args.with_standby,
             **({} if args.bus_grace is None else {"bus_grace_s": args.bus_grace}),
         )
     except NodeError as e:

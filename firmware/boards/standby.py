@@ -31,10 +31,16 @@ only periods whose samples it read in time (age below one period): a standby tha
 reads its io backlog before the vehicle frames queued with it, and the primary's commands
 among those are not read yet; counting such periods would be a takeover by its own stall.
 
-After a takeover it ignores TORQUE_CMD (on the loopback fallback it hears its own). If the
-primary comes back after a stall it sees its own frames from another sender and goes safe
-(duplicate id, `MasterBoard.on_duplicate`): its zero-torque command then meets the
-standby's stream at the wheels, which go safe too. A standby is for a primary that dies.
+After a takeover it ignores TORQUE_CMD (on the loopback fallback it hears its own). A
+primary that only stalled (a loaded host stops a process for tens of ms) comes back to a
+standby in command: run with a standby beside it, the primary is a `PrimaryMasterBoard`,
+which yields at the standby's EMCY TAKEOVER or at the first frame of its own id from
+another sender (the standby's TORQUE_CMD), whichever it reads first: it sends nothing of
+MASTER's any more and its heartbeat says PRE_OPERATIONAL. Between its return and that
+moment it may send a command or two (it reads its io samples before the vehicle frames
+queued with them); the wheels' E2E supervision takes them as one repeated or out-of-order
+frame in a VALID stream. A plain MasterBoard (no standby configured) would instead go to
+FAULT on the duplicate and command zero torque, against the standby's stream.
 
 Real time only: in lock-step time is the plant's tick, and the plant waits for the drives,
 which wait for the master's command: a master that stops stops the clock, so there is no
@@ -51,7 +57,7 @@ import can_db
 from can_db import NODE_IDS, emcy_name, heartbeat_name
 from firmware.boards.base import VEHICLE, Board, Frame, Mode, NmtState, Received
 from firmware.boards.master import SAMPLES, MasterBoard
-from firmware.boards.redundancy import PRIMARY, STANDBY, TAKEOVER
+from firmware.boards.redundancy import PRIMARY, STANDBY, TAKEOVER, takeover_code
 
 log = logging.getLogger(__name__)
 
@@ -60,6 +66,8 @@ TAKEOVER_SILENT_PERIODS = 3
 # of being sent (see the module docstring).
 IN_TIME_PERIODS = 1.0
 COMMAND = "TORQUE_CMD"
+# What only the master that commands sends (the standby's after its takeover).
+MASTER_FRAMES = frozenset({COMMAND, "MASTER_STATUS", "MASTER_ADAPT", "MASTER_YAW"})
 COMMAND_COUNTER = "TORQUE_CMD_COUNTER"
 STATUS = "MASTER_STATUS"
 STATUS_COUNTER = "MASTER_STATUS_COUNTER"
@@ -267,3 +275,104 @@ class StandbyMasterBoard(Board):
                 self._status_counter = None  # the runtime's counter follows it from here
             passed.append(frame)
         return passed
+
+
+class PrimaryMasterBoard(Board):
+    """MASTER with a hot standby beside it: a `MasterBoard` that yields to MASTER_B's
+    takeover (the module docstring) instead of fighting it."""
+
+    node = PRIMARY
+
+    def __init__(self, master: MasterBoard) -> None:
+        super().__init__()
+        self.master = master
+        self.yielded_at: float | None = None
+
+    @property
+    def yielded(self) -> bool:
+        return self.yielded_at is not None
+
+    def tasks(self) -> Mapping[str, float]:
+        return self.master.tasks()
+
+    def watches(self) -> Mapping[str, float]:
+        return self.master.watches()
+
+    def heartbeats(self) -> Mapping[str, float]:
+        return self.master.heartbeats()
+
+    def supervised(self) -> frozenset[str]:
+        return self.master.supervised()
+
+    def listens(self) -> frozenset[str]:
+        return self.master.listens() | {STANDBY_EMCY}
+
+    def background_buses(self) -> frozenset[str]:
+        return self.master.background_buses()
+
+    def wake_on_background(self) -> bool:
+        return self.master.wake_on_background()
+
+    def start(self, now: float) -> list[Frame]:
+        out = self.master.start(now)
+        self.nmt = self.master.nmt
+        return self._pass(out)
+
+    def on_frame(self, rx: Received, now: float) -> list[Frame]:
+        if rx.frame.name == STANDBY_EMCY:
+            code = rx.frame.signals.get("ERROR_CODE") if rx.fault is None else None
+            if code is not None and int(code) == takeover_code():
+                self._yield(now, "its EMCY TAKEOVER")
+            return []
+        return self._pass(self.master.on_frame(rx, now))
+
+    def on_duplicate(self, name: str, node: str, now: float) -> list[Frame]:
+        if node == self.node and name in MASTER_FRAMES:
+            self._yield(now, f"its {name}")  # the standby commands: MASTER's frames are its
+            return []
+        return self._pass(self.master.on_duplicate(name, node, now))
+
+    def _yield(self, now: float, seen: str) -> None:
+        if self.yielded:
+            return
+        self.yielded_at = now
+        self.nmt = NmtState.PRE_OPERATIONAL
+        log.warning(
+            "%s: %s has taken over (%s seen): this board no longer commands", PRIMARY, STANDBY, seen
+        )
+
+    def _pass(self, out: list[Frame]) -> list[Frame]:
+        if self.yielded:
+            return []
+        self.nmt = self.master.nmt
+        return out
+
+    def on_task(self, task: str, now: float) -> list[Frame]:
+        return self._pass(self.master.on_task(task, now))
+
+    def on_timeout(self, watched: str, now: float) -> list[Frame]:
+        return self._pass(self.master.on_timeout(watched, now))
+
+    def on_node_lost(self, node: str, now: float) -> list[Frame]:
+        return self._pass(self.master.on_node_lost(node, now))
+
+    def on_node_back(self, node: str, now: float) -> list[Frame]:
+        return self._pass(self.master.on_node_back(node, now))
+
+    def on_e2e_invalid(self, name: str, cause: str, now: float) -> list[Frame]:
+        return self._pass(self.master.on_e2e_invalid(name, cause, now))
+
+    def on_e2e_valid(self, name: str, now: float) -> list[Frame]:
+        return self._pass(self.master.on_e2e_valid(name, now))
+
+    def on_bus_lost(self, bus: str, now: float) -> list[Frame]:
+        return self._pass(self.master.on_bus_lost(bus, now))
+
+    def on_bus_back(self, bus: str, now: float) -> list[Frame]:
+        return self._pass(self.master.on_bus_back(bus, now))
+
+    def stop(self, now: float) -> list[Frame]:
+        """Zero torque, MODE OFF, unless the standby commands (it switches them off)."""
+        out = self._pass(self.master.stop(now))
+        self.nmt = NmtState.STOPPED
+        return out
