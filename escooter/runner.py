@@ -459,17 +459,18 @@ def run_board(
 # plant → wheels → plant, the master runs beside it and the display reads in batches: plain
 # priorities, so that the recorder and the display keep up. Both need root; without it the
 # nodes run as they are.
-# The hot-standby master one step below the chain: its commands are needed only after a
-# takeover, and its warm periods must not delay the chain's; it must still read its samples
-# within the period to count the primary's silence (firmware/boards/standby.py), which at
-# nice -10 on a loaded 2-core host it did not (it fell 5 s behind its bus). A real standby
-# has a processor of its own; here it shares the kernel's RT budget (95 % of each second).
+# The hot-standby master is a master: at the master's priority it computes its period on
+# the other core while the primary computes (the wheels wait for the command meanwhile),
+# and it must read its samples within the period to count the primary's silence
+# (firmware/boards/standby.py). Below the chain (FIFO 9) or at nice -10 it did not on a
+# loaded 2-core host (300 ms stalls; 5 s behind its bus). A real standby has a processor of
+# its own; here it shares the kernel's RT budget (95 % of each second) with the chain.
 REALTIME_FIFO_PRIORITY = {
     "plant": 10,
     "master": 11,
     "wheel_left": 10,
     "wheel_right": 10,
-    "master_standby": 9,
+    "master_standby": 11,
 }
 NICENESS = {
     Mode.REALTIME: {"hmi": 5},

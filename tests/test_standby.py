@@ -377,18 +377,25 @@ def _node_pids(launcher: int) -> dict[str, int]:
 
 
 def _wait_for_plant_time(io_spec: str, at_s: float, run: subprocess.Popen) -> None:
-    """Until the plant's IMU samples on the io bus say `at_s` (read off the bus itself: the
-    HMI's screen and the recorder's logs lag behind on a loaded machine)."""
+    """Until the plant's time is `at_s`, by its IMU samples on the io bus (the HMI's screen
+    and the recorder's logs lag behind on a loaded machine, and so may this process: each
+    look drains what is queued and goes by the newest sample's tick)."""
     io_codec = Codec(load_io())
+    imu_id = load_io().get_message_by_name("IMU_ACCEL").frame_id
     bus = open_bus(io_spec, IO)
     end = time.monotonic() + 240  # a loaded machine starts six processes slowly
     try:
         while True:
             assert run.poll() is None, run.communicate()
             assert time.monotonic() < end, f"the ride never got to t = {at_s} s"
-            msg = bus.recv(0.1)
-            decoded = None if msg is None else io_codec.decode(msg)
-            if decoded and decoded[0] == "IMU_ACCEL" and decoded[1]["TICK_LOW"] >= at_s / PERIOD_S:
+            tick, msg = None, bus.recv(0.1)
+            while msg is not None:
+                if msg.arbitration_id == imu_id:
+                    decoded = io_codec.decode(msg)
+                    tick = int(decoded[1]["TICK_LOW"]) if decoded else tick
+                msg = bus.recv(0)
+            if tick is not None and tick * PERIOD_S >= at_s - 0.3:
+                time.sleep(max(0.0, at_s - tick * PERIOD_S))
                 return
     finally:
         bus.shutdown()
@@ -431,9 +438,13 @@ def test_kill_9_of_the_primary_mid_ride_the_standby_takes_over(tmp_path: Path) -
         os.kill(primary, signal.SIGKILL)
         out, err = run.communicate(timeout=120)
     finally:
-        if run.poll() is None:
-            run.kill()
-            run.wait()
+        if run.poll() is None:  # the test failed: stop the ride in order (logs kept)
+            run.send_signal(signal.SIGINT)
+            try:
+                run.wait(30)
+            except subprocess.TimeoutExpired:
+                run.kill()
+                run.wait()
     metrics = json.loads(out)
     # The takeover EMCY reports a fault (the primary is gone): a safety stop's status, no
     # fall, and the ride went on to its end without the primary.
