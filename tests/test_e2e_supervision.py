@@ -171,3 +171,14 @@ def test_config_refuses_nonsense() -> None:
         E2EConfig(period_s=T, max_delta_counter=16)
     with pytest.raises(ValueError, match="min_ok_valid"):
         E2EConfig(period_s=T, min_ok_valid=9)
+
+
+def test_lockstep_repeats_are_re_sent_ticks_not_stale_data() -> None:
+    """Without arrival times (lock-step) a repeated counter is the plant's re-sent tick:
+    the stream stays VALID however often it comes."""
+    sup = E2ESupervisor(CONFIG)
+    for counter in range(8):
+        sup.frame(counter, None, None)
+    for _ in range(10):
+        assert sup.frame(7, "repeated", None).status is E2EStatus.REPEATED
+    assert sup.state is E2EState.VALID

@@ -53,6 +53,9 @@ repeat) on nearly every frame, so a VALID stream goes INVALID within
 ``window − min_ok_valid + 1`` frames (3 with the defaults: 1.5 periods at two senders'
 rate); one lost frame, or a receiver that reads a backlog late, does not.
 
+In lock-step (no arrival times) a REPEATED frame leaves the window alone: it is a tick the
+plant re-sent after a lost frame, and the boards' answers to it.
+
 What a board may use: a frame whose status is OK (or REPEATED, which keeps its intact
 values) while the state is not INVALID; INIT counts as usable, so that the first command
 after power-up is driven as before (lock-step equals ``escooter sim``).
@@ -183,6 +186,11 @@ class E2ESupervisor:
             self._add(E2EStatus.NO_NEW_DATA)
         if arrival is not None:
             self._last_arrival = arrival  # a bad frame still came: it is no missing period
+        elif status is E2EStatus.REPEATED:
+            # Lock-step: the plant re-sends a tick whose frame was lost, and every answer to
+            # it comes again; that is its recovery, not a stale sender, and counting it
+            # would stop the loop (INVALID frames are not used, so nothing answers).
+            return E2ECheck(status, self.state, before)
         self._add(status)
         if self.state is E2EState.INVALID and before is not E2EState.INVALID:
             # The cause: this frame's own fault, else the gap before it.
