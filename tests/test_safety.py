@@ -42,11 +42,18 @@ class Rig:
         # multi-process bus times them: tests/test_faults_active.py, scripts/safety_times.py).
         self.master = MasterBoard(
             MasterBoardConfig(
-                MasterConfig(calibration_s=0.05), Mode.REALTIME, status_timeout_periods=8
+                MasterConfig(calibration_s=0.05),
+                Mode.REALTIME,
+                status_timeout_periods=8,
+                freshness_periods=8,
             )
         )
         self.wheels = [
-            WheelBoard(WheelBoardConfig(WheelDriverConfig(side=side), Mode.REALTIME, 0))
+            WheelBoard(
+                WheelBoardConfig(
+                    WheelDriverConfig(side=side), Mode.REALTIME, 0, freshness_periods=8
+                )
+            )
             for side in ("left", "right")
         ]
         self.nodes = [

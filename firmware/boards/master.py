@@ -97,6 +97,8 @@ class MasterBoardConfig:
     # The timeout on the wheels' statuses and the IMU (issue 12 §3); a bench whose threads
     # cannot hold 15 ms (one process, one GIL) may widen it to test the logic.
     status_timeout_periods: float = STATUS_TIMEOUT_PERIODS
+    # A real-time sample older than this is skipped (issue 12 §5); widened likewise.
+    freshness_periods: float = FRESHNESS_PERIODS
 
 
 class MasterBoard(Board):
@@ -179,7 +181,10 @@ class MasterBoard(Board):
         if name in SAMPLES:
             if name == IMU_WATCHED:
                 self._imu_heard(int(frame.signals["TICK_LOW"]))  # late or not, it is alive
-            if self.config.mode is Mode.REALTIME and rx.age > FRESHNESS_PERIODS * self._period_s:
+            if (
+                self.config.mode is Mode.REALTIME
+                and rx.age > self.config.freshness_periods * self._period_s
+            ):
                 return self._stale(name, rx.age)
             if self._stale_run[0] and name == SAMPLES[0]:
                 count, oldest = self._stale_run
@@ -217,7 +222,7 @@ class MasterBoard(Board):
 
     def _status_heard(self, side: str, counter: int, age: float) -> None:
         self._lapsed.discard(f"WHEEL_STATUS_{side}")
-        if age > FRESHNESS_PERIODS * self._period_s:
+        if age > self.config.freshness_periods * self._period_s:
             return  # a backlog's: its 4-bit counter cannot be placed against the IMU's tick
         if self._imu_tick is None:
             self._status_tick[side] = counter

@@ -98,6 +98,9 @@ class WheelBoardConfig:
     driver: WheelDriverConfig
     mode: Mode = Mode.LOCKSTEP
     delay_periods: int = 1  # lock-step only: ticks between a command and its drive
+    # Real time: a command answering samples older than this is never applied (issue 12
+    # §1); a bench whose threads cannot hold 10 ms (one process, one GIL) may widen it.
+    freshness_periods: int = FRESHNESS_PERIODS
 
 
 class WheelBoard(Board):
@@ -359,7 +362,7 @@ class WheelBoard(Board):
             return False
         behind = (self._tick - int(rx.frame.signals["TORQUE_CMD_COUNTER"])) % COUNTER_MODULO
         # Up to AHEAD_TICKS in front: its encoder samples are late or lost, not it.
-        return FRESHNESS_PERIODS < behind < COUNTER_MODULO - AHEAD_TICKS
+        return self.config.freshness_periods < behind < COUNTER_MODULO - AHEAD_TICKS
 
     def _check_command_age(self, now: float) -> list[Frame]:
         """Real time, in the drive loop: no command *applied* for the watchdog's time and two
