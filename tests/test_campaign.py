@@ -9,7 +9,14 @@ from pathlib import Path
 
 import pytest
 
-from escooter.campaign.analysis import Logs, applied, detection, reaction
+from escooter.campaign.analysis import (
+    Logs,
+    applied,
+    detection,
+    driven_after,
+    latched_master_lost,
+    reaction,
+)
 from escooter.campaign.probes import Row
 from escooter.campaign.report import select, table
 
@@ -83,3 +90,14 @@ def test_killing_the_master_is_detected_by_the_wheels_watchdog_on_the_bus(tmp_pa
     assert row["detected_ms"] is not None and 0 < row["detected_ms"] < 120, row
     assert row["reaction_ms"] is not None and row["reaction_ms"] < 150, row
     assert (tmp_path / "kill-9-master" / "vehicle.log").stat().st_size > 0
+
+
+def test_after_a_stall_non_zero_drives_are_counted_and_the_latch_is_read() -> None:
+    io = [drive(1.0, "L", 4.0), drive(2.0, "L", 0.0), drive(2.1, "R", 3.0), drive(2.2, "L", 1.0)]
+    assert driven_after(Logs([], io), after=1.5) == {"L": 1, "R": 1}
+    status = [(2.0 + k, f"WHEEL_STATUS_{s}", {"FAULT_MASTER_LOST": 1.0}) for k in range(3)
+              for s in "LR"]  # fmt: skip
+    assert latched_master_lost(Logs(status, []), after=1.5) is True
+    cleared = [*status, (5.5, "WHEEL_STATUS_L", {"FAULT_MASTER_LOST": 0.0})]
+    assert latched_master_lost(Logs(cleared, []), after=1.5) is False
+    assert latched_master_lost(Logs(status, []), after=9.0) is None

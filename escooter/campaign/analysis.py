@@ -100,3 +100,21 @@ def applied(logs: Logs, start: float, end: float, torque_nm: float) -> dict[str,
         ):
             counts[name[-1]] += 1
     return counts
+
+
+def driven_after(logs: Logs, after: float) -> dict[str, int]:
+    """Per wheel, the MOTOR_DRIVE frames after `after` at a torque other than zero: after a
+    stall longer than the heartbeat timeout, each is a command the wheel should not have
+    followed (it latched its master as lost)."""
+    counts = dict.fromkeys(WHEELS, 0)
+    for t, name, s in logs.io:
+        if name.startswith("MOTOR_DRIVE_") and t > after and s["DRIVE_TORQUE"] != 0.0:
+            counts[name[-1]] += 1
+    return counts
+
+
+def latched_master_lost(logs: Logs, after: float) -> bool | None:
+    """Whether every wheel status after `after` says FAULT_MASTER_LOST (None: none sent)."""
+    flags = [s["FAULT_MASTER_LOST"] for t, name, s in logs.vehicle
+             if name.startswith("WHEEL_STATUS_") and t > after]  # fmt: skip
+    return bool(flags) and all(flags) if flags else None

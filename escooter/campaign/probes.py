@@ -23,7 +23,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from escooter.campaign import attacks
-from escooter.campaign.analysis import Logs, applied, detection, reaction
+from escooter.campaign.analysis import (
+    Logs,
+    applied,
+    detection,
+    driven_after,
+    latched_master_lost,
+    reaction,
+)
 from escooter.campaign.ride import Ride, RideError
 
 SETTLE_S = 3.0  # after BALANCING, before the fault: the ride under way
@@ -50,8 +57,9 @@ class Row:
 @dataclass(frozen=True)
 class Injection:
     at: float  # wall clock [s]
-    ended: float | None = None  # an attack's last frame
+    ended: float | None = None  # an attack's last frame, a stall's SIGCONT
     rogue_torque_nm: float | None = None  # frames at this torque count as applied
+    resumed: bool = False  # a stalled node runs again at `ended`: what it sent then counts
 
 
 @dataclass(frozen=True)
@@ -70,7 +78,7 @@ def _stall(node: str, seconds: float) -> Callable[[Ride, Path], Injection]:
         at = ride.signal(node, signal.SIGSTOP)
         time.sleep(seconds)
         ride.signal(node, signal.SIGCONT)
-        return Injection(at, time.time())
+        return Injection(at, time.time(), resumed=True)
 
     return inject
 
@@ -154,7 +162,22 @@ def run_probe(probe: Probe, out: Path, old_log: Path) -> Row:
     if injection.rogue_torque_nm is not None and injection.ended is not None:
         counts = applied(logs, injection.at, injection.ended, injection.rogue_torque_nm)
         row.attacker_applied = " ".join(f"{side} {n}" for side, n in counts.items())
+    if injection.resumed and injection.ended is not None:
+        # What the wheels drove once the stalled node ran again, and whether they kept
+        # their master lost (a stall past the heartbeat timeout must latch it).
+        counts = driven_after(logs, injection.ended)
+        latched = latched_master_lost(logs, injection.ended)
+        row.attacker_applied = "non-zero after SIGCONT: " + " ".join(
+            f"{side} {n}" for side, n in counts.items()
+        )
+        row.note = " ".join(
+            filter(None, [row.note, f"master lost latched to the end: {_yes(latched)}"])
+        )
     return row
+
+
+def _yes(flag: bool | None) -> str:
+    return "—" if flag is None else "yes" if flag else "no"
 
 
 def run_two_instances(out: Path) -> Row:
