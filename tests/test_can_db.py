@@ -33,6 +33,11 @@ from can_db.e2e import (
 )
 
 BOTH = pytest.mark.parametrize("load", [load_vehicle, load_io], ids=["vehicle", "io"])
+# CiA 301's NMT node control: ID 0, the highest priority on any bus (a reset must win
+# arbitration over all traffic), event-driven (a command, never cyclic), and sent by
+# whichever node is NMT master (the HMI, the master, a host tool): the one message exempt
+# from "I/O IDs below vehicle IDs", "a cycle time" and "one sender".
+NMT_COMMAND = "NMT_NODE_CONTROL"
 
 
 def _mid_value(signal: Signal) -> float | int:
@@ -70,29 +75,83 @@ def test_loads_strictly(load) -> None:
     assert len(cantools.database.load_file(str(path), strict=True).messages) == len(db.messages)
 
 
+def _io_below_vehicle_violations(vehicle: Database, io: Database) -> list[str]:
+    """Vehicle messages at or below an I/O ID, but for the NMT command (ID 0 by CiA 301)."""
+    highest_io = max(m.frame_id for m in io.messages)
+    return [m.name for m in vehicle.messages if m.frame_id <= highest_io and m.name != NMT_COMMAND]
+
+
 def test_ids_disjoint_standard_and_io_below_vehicle() -> None:
     vehicle_ids = {m.frame_id for m in load_vehicle().messages}
     io_ids = {m.frame_id for m in load_io().messages}
     assert not vehicle_ids & io_ids
     assert all(not m.is_extended_frame for m in load_vehicle().messages + load_io().messages)
-    # The wiring wins arbitration on a shared bus: every I/O ID is below every vehicle ID.
-    assert max(io_ids) < min(vehicle_ids)
+    # The wiring wins arbitration on a shared bus: every I/O ID is below every vehicle ID,
+    # but for the NMT command, which CiA 301 puts at ID 0, above everything.
+    assert _io_below_vehicle_violations(load_vehicle(), load_io()) == []
+    assert load_vehicle().get_message_by_name(NMT_COMMAND).frame_id == 0
+
+
+def test_the_nmt_exemptions_still_catch_a_violation() -> None:
+    """The exemptions are the NMT command's only: another low ID or an acyclic message is
+    still caught."""
+    rogue = cantools.database.load_string(
+        'BU_: MASTER\nBO_ 1 LOW_STATUS: 1 MASTER\n SG_ S : 0|8@1+ (1,0) [0|255] "" MASTER\n',
+        database_format="dbc",
+    )
+    assert _io_below_vehicle_violations(rogue, load_io()) == ["LOW_STATUS"]
+    assert _cycle_violations(rogue) == ["LOW_STATUS has no GenMsgCycleTime"]
+    assert _cycle_violations(load_vehicle()) == []
+
+
+def _cycle_violations(db: Database) -> list[str]:
+    """EMCY frames are events; every other message but the NMT command has a cycle time."""
+    out = []
+    for message in db.messages:
+        if message.name.startswith("EMCY_") or message.name == NMT_COMMAND:
+            if message.cycle_time is not None or message.send_type != "Event":
+                out.append(f"{message.name} is not event-driven")
+        elif not message.cycle_time:
+            out.append(f"{message.name} has no GenMsgCycleTime")
+    return out
 
 
 @BOTH
 def test_every_message_declares_sender_receivers_and_cycle(load) -> None:
     for message in load().messages:
-        assert len(message.senders) == 1, message.name
+        if message.name == NMT_COMMAND:
+            assert set(message.senders) == {"HMI", "MASTER"}, message.senders
+        else:
+            assert len(message.senders) == 1, message.name
         assert message.receivers, message.name
         assert message.length <= 8, f"{message.name}: classic CAN only"
         for signal in message.signals:
             assert signal.receivers, f"{message.name}.{signal.name}"
             assert set(signal.receivers) <= set(message.receivers)
             assert signal.minimum is not None and signal.maximum is not None
-        if message.name.startswith("EMCY_"):
-            assert message.cycle_time is None and message.send_type == "Event"
-        else:
-            assert message.cycle_time, f"{message.name} has no GenMsgCycleTime"
+    assert _cycle_violations(load()) == []
+
+
+def test_nmt_command_is_cia_301s() -> None:
+    """ID 0, 2 bytes: the command specifier, then the node id (0 = all), as `cansend
+    vcan0 000#8100` (reset all nodes) writes it."""
+    message = load_vehicle().get_message_by_name(NMT_COMMAND)
+    assert (message.frame_id, message.length) == (0, 2)
+    command = message.get_signal_by_name("COMMAND")
+    assert {int(k): str(v) for k, v in command.choices.items()} == {
+        1: "START",
+        2: "STOP",
+        0x80: "ENTER_PRE_OPERATIONAL",
+        0x81: "RESET_NODE",
+        0x82: "RESET_COMMUNICATION",
+    }
+    node = message.get_signal_by_name("NODE_ID")
+    assert {int(k): str(v) for k, v in node.choices.items()} == {
+        0: "ALL",
+        **{i: n for n, i in NODE_IDS.items()},
+    }
+    assert message.encode({"COMMAND": "RESET_NODE", "NODE_ID": 0}) == bytes([0x81, 0])
+    assert {"WHEEL_L", "WHEEL_R"} <= set(message.receivers)
 
 
 def test_cycle_times_follow_the_spec() -> None:
@@ -515,6 +574,10 @@ def _payloads(message: Message, rng) -> list[bytes]:
         out.append(bytes(data))
     out += [rng.randbytes(message.length - 1), rng.randbytes(message.length + 1)]
     out += [bytes(message.length), b"\xff" * message.length]
+    if crc is None:
+        # One valid payload for sure: random bytes seldom hit the choices of a message that
+        # is all enumerations (the NMT command: 5 commands × 6 node ids of 65,536).
+        out.append(message.encode({s.name: _mid_value(s) for s in message.signals}))
     return out
 
 

@@ -167,9 +167,10 @@ def message_info(codec: Codec, name: str, node: str) -> MessageInfo:
     counter = codec.counter_signal(name)
     bits = message.get_signal_by_name(counter).length if counter else 0
     required = names - crc
-    return MessageInfo(
-        names, required, counter, bits, node in message.senders, required - {counter}
-    )
+    # A message several nodes send (the NMT command: whichever is NMT master) carries no
+    # node id of its sender, so another's frame is no duplicate of this board: not its own.
+    own = message.senders == [node]
+    return MessageInfo(names, required, counter, bits, own, required - {counter})
 
 
 class Routing:
