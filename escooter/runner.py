@@ -375,7 +375,13 @@ def _write_plant_results(
     from plant.metrics import compute_metrics
 
     metrics = (
-        compute_metrics(board.trajectory, scenario, plant_fell=board.plant.fell)
+        compute_metrics(
+            board.trajectory,
+            scenario,
+            # Once finished, the scenario's verdict: a plant ticking on while the boards
+            # stop in order (`_linger`) lets the body fall after it, unrecorded.
+            plant_fell=board.fell if board.finished else board.plant.fell,
+        )
         if len(board.trajectory)
         else None
     )

@@ -78,6 +78,7 @@ class PlantBoard(Board):
         # Real time, after the scenario's end: go on ticking, unrecorded, until stopped (see
         # `keep_ticking`).
         self.lingering = False
+        self.fell = False  # whether the body fell within the scenario (set once finished)
         # Real time: when each tick was published, and which drives answered it so far.
         self._now = 0.0
         self._published: dict[int, float] = {}
@@ -248,6 +249,7 @@ class PlantBoard(Board):
                 self._record(truth, self._master)
         if plant.fell or plant.tick >= self.total_ticks:
             self.finished = True
+            self.fell = plant.fell  # the scenario's verdict: not what lingering does after it
             return []
         return self._publish()
 
