@@ -465,18 +465,18 @@ def run_board(
 # plant → wheels → plant, the master runs beside it and the display reads in batches: plain
 # priorities, so that the recorder and the display keep up. Both need root; without it the
 # nodes run as they are.
-# The hot-standby master is a master: at the master's priority it computes its period on
-# the other core while the primary computes (the wheels wait for the command meanwhile),
-# and it must read its samples within the period to count the primary's silence
-# (firmware/boards/standby.py). Below the chain (FIFO 9) or at nice -10 it did not on a
-# loaded 2-core host (300 ms stalls; 5 s behind its bus). A real standby has a processor of
-# its own; here it shares the kernel's RT budget (95 % of each second) with the chain.
+# The hot-standby master one step below the chain: it must never delay the primary's
+# chain on a 2-core host (at the master's priority both masters took both cores while the
+# wheels waited, and the primary timed their statuses out); it must still read its samples
+# within the period to count the primary's silence (firmware/boards/standby.py), which at
+# nice -10 on a loaded host it did not (5 s behind its bus). A real standby has a processor
+# of its own; here it shares the kernel's RT budget (95 % of each second) with the chain.
 REALTIME_FIFO_PRIORITY = {
     "plant": 10,
     "master": 11,
     "wheel_left": 10,
     "wheel_right": 10,
-    "master_standby": 11,
+    "master_standby": 9,
 }
 NICENESS = {
     Mode.REALTIME: {"hmi": 5},

@@ -382,7 +382,9 @@ def _wait_for_plant_time(io_spec: str, at_s: float, run: subprocess.Popen) -> No
     look drains what is queued and goes by the newest sample's tick)."""
     io_codec = Codec(load_io())
     imu_id = load_io().get_message_by_name("IMU_ACCEL").frame_id
-    bus = open_bus(io_spec, IO)
+    # Only the IMU's frames, filtered below Python (the fallback's BPF program): a test
+    # process on a loaded host cannot keep up with the whole io bus.
+    bus = open_bus(io_spec, IO, can_filters=[{"can_id": imu_id, "can_mask": 0x7FF}])
     end = time.monotonic() + 240  # a loaded machine starts six processes slowly
     try:
         while True:
@@ -485,9 +487,6 @@ def test_kill_9_of_the_primary_mid_ride_the_standby_takes_over(tmp_path: Path) -
     assert commands[-1][0] > max(taken_at, killed_at) + 2.0  # it commanded to the end
     after, before = _tilt_rise_deg(tmp_path, _plant_time(io, cause_at))
     assert after - before < 1.0, (after, before)
-    screen = hmi.read_text()
-    shown = screen[screen.index("MASTER_B:TAKEOVER") :]
-    assert "state=BALANCING" in shown.splitlines()[0]
     print(
         f"takeover after {'the kill' if by_kill else 'a stall of the primary before the kill'}"
         f" (t = {_plant_time(io, cause_at):.2f} s): the primary's last TORQUE_CMD "
@@ -497,6 +496,9 @@ def test_kill_9_of_the_primary_mid_ride_the_standby_takes_over(tmp_path: Path) -
         f"before, {after:.2f} deg in the 2 s after; ride max {metrics['max_tilt_deg']:.2f} deg; "
         f"wheel EMCYs {wheel_emcys}"
     )
+    # The HMI shows it, balancing on.
+    shown = [line for line in hmi.read_text().splitlines() if "MASTER_B:TAKEOVER" in line]
+    assert shown and "state=BALANCING" in shown[0], shown[:1]
 
 
 @pytest.mark.parametrize(
