@@ -31,9 +31,18 @@ status frame only ("since the last status frame"). The master's heartbeat, once 
 lapsing for 300 ms (unless its last one said STOPPED) → FAULT_MASTER_LOST active, zero
 torque at once and an emergency HEARTBEAT_LOST about the master; latched (issue 12 §5): a
 master back from a stall is not followed again silently, the wheel stays safe until it is
-restarted. The master is MASTER, or the hot-standby MASTER_B once its EMCY TAKEOVER came
-(`firmware.boards.standby`: its TORQUE_CMD continue the primary's sequence, so only the
-watched heartbeat changes).
+restarted or reset. The reset is CiA 301's NMT command (NMT_NODE_CONTROL, ID 0: RESET_NODE
+or RESET_COMMUNICATION with this wheel's node id or 0 = all; the HMI sends it on a 2 s
+press of its button, a host tool as `cansend vcan0 000#8100`): only while the master
+heartbeats OPERATIONAL again does it clear the latched faults (the master lost, a duplicate
+id, the bus error of a bus that is back), restart the NMT state machine (a boot-up heartbeat,
+then OPERATIONAL), send NO_ERROR once nothing is active and leave the watchdog disarmed until
+the next valid command arms it; the held command is zero and, in lock-step, the first
+`delay_periods` drives are zero, as at power-up. With the master still missing it refuses:
+nothing changes, a warning is logged and the emergency HEARTBEAT_LOST is sent again. START,
+STOP and ENTER_PRE_OPERATIONAL are logged and ignored. The master is MASTER, or the
+hot-standby MASTER_B once its EMCY TAKEOVER came (`firmware.boards.standby`: its
+TORQUE_CMD continue the primary's sequence, so only the watched heartbeat changes).
 
 E2E (issue 12 §1, `firmware.runtime.e2e_supervision`): TORQUE_CMD is supervised; while its
 stream is INVALID the wheel drives zero, FAULT_CMD_BAD stays set, and an emergency
@@ -54,15 +63,18 @@ FAULT and commands zero).
 
 from __future__ import annotations
 
+import logging
 from collections import Counter
 from collections.abc import Mapping
 from dataclasses import dataclass
 
-from can_db import NODE_IDS, emcy_name, heartbeat_name
-from can_db.codec import tick_low
+from can_db import NODE_IDS, emcy_name, heartbeat_name, load_vehicle
+from can_db.codec import REASON_AUTH, tick_low
 from firmware.boards.base import IO, VEHICLE, Board, Frame, Mode, NmtState, Received
 from firmware.boards.redundancy import STANDBY, takeover_code
 from firmware.wheel_driver import Fault, WheelDriver, WheelDriverConfig
+
+log = logging.getLogger(__name__)
 
 COUNTER_MODULO = 16
 COMMAND_TIMEOUT_S = 0.05
@@ -89,6 +101,17 @@ MASTER_HEARTBEAT = heartbeat_name(MASTER)
 # The hot-standby master's frames (firmware/boards/standby.py): its EMCY TAKEOVER makes its
 # heartbeat the one that stands for the master's.
 STANDBY_FRAMES = frozenset({heartbeat_name(STANDBY), emcy_name(STANDBY)})
+# CiA 301's NMT node control (the DBC's): command specifiers by name, and the resets.
+NMT_COMMAND = "NMT_NODE_CONTROL"
+NMT_COMMANDS: Mapping[int, str] = {
+    int(k): str(v)
+    for k, v in load_vehicle()
+    .get_message_by_name(NMT_COMMAND)
+    .get_signal_by_name("COMMAND")
+    .choices.items()
+}
+NMT_RESETS = frozenset({"RESET_NODE", "RESET_COMMUNICATION"})
+NMT_ALL_NODES = 0
 # Active faults, by the WHEEL_STATUS bit that shows them (without FAULT_).
 CMD_TIMEOUT, CMD_BAD, MASTER_LOST, BUS_ERROR = "CMD_TIMEOUT", "CMD_BAD", "MASTER_LOST", "BUS_ERROR"
 
@@ -128,6 +151,9 @@ class WheelBoard(Board):
         self._master_node = MASTER
         self._standby_nmt: int | None = None  # MASTER_B's last heartbeat
         self._master_lost = False  # active: its heartbeat, once heard, lapsed
+        self._master_alive = False  # its heartbeat heard and not lapsed since
+        self.resets = 0  # NMT resets acted on
+        self.refused_resets = 0  # NMT resets refused: the master not back
         self._last_sample_at: float | None = None  # time of the last encoder sample
         self.buses_lost: set[str] = set()
         self._bus_fault = False  # latched: the DBC's "error passive or recovered from bus-off"
@@ -140,6 +166,11 @@ class WheelBoard(Board):
         self._applied_at: float | None = None  # real time: when a command was last applied
         self._cmd_invalid = False  # TORQUE_CMD's E2E stream is INVALID: safe, CMD_BAD active
         self._last_bad: str | None = None  # the reason of the last rejected TORQUE_CMD
+        # Frames failing their MAC (a rogue sender, a replay) never reach the E2E window:
+        # one emergency BAD_FRAME (AUTH) per burst of them, NO_ERROR after a status period
+        # without any.
+        self._auth_burst = False
+        self._auth_since_status = False
         # Nodes whose id another sender uses (this board's own, or a second MASTER):
         # latched, safe, not operational with its own id taken.
         self.duplicates: set[str] = set()
@@ -197,10 +228,13 @@ class WheelBoard(Board):
             return self._check_command_age(now) + self._on_encoder(rx.frame.signals)
         if name == "TORQUE_CMD":
             return self._on_command(rx, now)
+        if name == NMT_COMMAND:
+            return self._on_nmt(rx)
         if name in STANDBY_FRAMES:
             self._from_standby(rx)
         if name == heartbeat_name(self._master_node) and rx.fault is None:
             self._master_nmt = int(rx.frame.signals["NMT_STATE"])
+            self._master_alive = True
             if self._master_nmt != NmtState.OPERATIONAL:
                 self._armed = False  # stopped (or not yet running): its silence is no fault
         return []
@@ -246,6 +280,11 @@ class WheelBoard(Board):
         self.driver.fault &= ~Fault.BAD_COMMAND  # the DBC: "since the last status frame"
         self._drive = None
         out = list(self._status)
+        if self._auth_burst and not self._auth_since_status:
+            self._auth_burst = False  # a whole status period without a forged command
+            if not self.active_faults():
+                out.append(self._emergency("NO_ERROR", register=0))
+        self._auth_since_status = False
         if (
             (self.config.mode is Mode.REALTIME and self._timed_out)
             or VEHICLE in self.buses_lost
@@ -291,6 +330,11 @@ class WheelBoard(Board):
             self.bad_commands += 1
             self.driver.fault |= Fault.BAD_COMMAND
             self._last_bad = rx.fault
+            if rx.fault == REASON_AUTH:
+                self._auth_since_status = True
+                if not self._auth_burst:
+                    self._auth_burst = True
+                    return [self._emergency("BAD_FRAME", detail="AUTH")]
             return []
         if VEHICLE in self.buses_lost or self.safe:
             # A bus that cannot carry this board's status must not steer it; nor may a
@@ -417,14 +461,77 @@ class WheelBoard(Board):
         """The master's heartbeat lapsed: a fault only if it was heard and not STOPPED (a
         consumer monitors a node once it has heard it, CiA 301). The master is MASTER, or
         MASTER_B after its takeover (`_from_standby`): the other one's lapse is no fault."""
-        if node != self._master_node or self._master_nmt in (None, NmtState.STOPPED):
+        if node != self._master_node:
+            return []
+        self._master_alive = False
+        if self._master_nmt in (None, NmtState.STOPPED):
             return []
         self._master_lost = True
         return self._go_safe() + [self._emergency("HEARTBEAT_LOST", about=node)]
 
     def on_node_back(self, node: str, now: float) -> list[Frame]:
-        """The master's heartbeat is back: the fault stays latched (module docstring)."""
+        """The master's heartbeat is back: the fault stays latched until an NMT reset
+        (module docstring)."""
         return []
+
+    # -- NMT node control (CiA 301) -------------------------------------------------------
+
+    def _on_nmt(self, rx: Received) -> list[Frame]:
+        """An NMT command: a reset addressed to this wheel (its node id or 0) is acted on;
+        another node's, or a bad frame, is ignored."""
+        if rx.fault is not None:
+            log.warning("%s: NMT command ignored: bad frame (%s)", self.node, rx.fault)
+            return []
+        signals = rx.frame.signals
+        if int(signals["NODE_ID"]) not in (NMT_ALL_NODES, NODE_IDS[self.node]):
+            return []
+        command = NMT_COMMANDS.get(int(signals["COMMAND"]), str(signals["COMMAND"]))
+        if command not in NMT_RESETS:
+            log.info("%s: NMT %s ignored: a wheel acts on %s", self.node, command, NMT_RESETS)
+            return []
+        return self.reset(command)
+
+    @property
+    def master_back(self) -> bool:
+        """The master (or the standby that took over) heartbeats OPERATIONAL, unlapsed."""
+        return self._master_alive and self._master_nmt == NmtState.OPERATIONAL
+
+    def reset(self, command: str = "RESET_NODE") -> list[Frame]:
+        """NMT RESET_NODE / RESET_COMMUNICATION (the module docstring): with the master back,
+        clear the latched faults and restart; without it, refuse and say so."""
+        if not self.master_back:
+            self.refused_resets += 1
+            log.warning(
+                "%s: NMT %s refused: the master (%s) does not heartbeat OPERATIONAL; "
+                "the wheel stays at zero torque until it does and the reset is sent again",
+                self.node,
+                command,
+                self._master_node,
+            )
+            if self._master_lost:
+                return [self._emergency("HEARTBEAT_LOST", about=self._master_node)]
+            return []
+        self.resets += 1
+        faulty = bool(self.active_faults())
+        self._master_lost = False
+        self.duplicates.clear()  # a second node still there is reported again at its next frame
+        if not self.buses_lost:
+            self._bus_fault = False
+        self.driver.fault &= ~(Fault.COMMAND_TIMEOUT | Fault.BAD_COMMAND)
+        self._armed = False  # re-armed by the next valid command (docs/faults.md)
+        self._command = 0.0
+        self._commands.clear()
+        self._pending = False
+        self._timed_out = True  # no command yet: zero until the next valid one
+        self._ticks = 0  # lock-step: the first delay_periods drives are zero, as at power-up
+        self._applied_at = None
+        log.warning("%s: NMT %s: latched faults cleared, restarting", self.node, command)
+        # CiA 301: the boot-up message (a heartbeat saying BOOT), then autostart.
+        self.nmt = NmtState.OPERATIONAL
+        out = [Frame(VEHICLE, heartbeat_name(self.node), {"NMT_STATE": int(NmtState.BOOT)})]
+        if faulty and not self.active_faults():
+            out.append(self._emergency("NO_ERROR", register=0))
+        return out
 
     def _go_safe(self) -> list[Frame]:
         """Zero torque at once (not ramped: no command it holds can be trusted)."""

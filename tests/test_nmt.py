@@ -1,0 +1,179 @@
+"""Issue 12 §5: a wheel that declared its master lost stays safe until the master is back
+and an NMT reset (CiA 301's NMT_NODE_CONTROL, ID 0) clears the fault, never silently.
+
+Board level: the frames go in as the runtime decodes them; what comes out is checked by
+its DBC name (the NMT command's bytes by the DBC's own encoding)."""
+
+from __future__ import annotations
+
+import can
+import pytest
+
+from can_db import load_vehicle
+from can_db.codec import Codec
+from firmware.boards.base import IO, VEHICLE, Frame, Mode, NmtState, Received
+from firmware.boards.wheel import NMT_COMMAND, WheelBoard, WheelBoardConfig
+from firmware.wheel_driver import WheelDriverConfig
+
+T = 0.005  # the control period
+LOST_AT = 0.5  # the master's heartbeat lapses here
+
+
+def rx(bus: str, name: str, **signals) -> Received:
+    return Received(Frame(bus, name, signals))
+
+
+def heartbeat(state: NmtState = NmtState.OPERATIONAL) -> Received:
+    return rx(VEHICLE, "HEARTBEAT_MASTER", NMT_STATE=int(state))
+
+
+def nmt(command: str, node_id: int) -> Received:
+    """The NMT command as it comes off the bus: encoded and decoded with the DBC."""
+    codec = Codec(load_vehicle())
+    frame = codec.encode(NMT_COMMAND, {"COMMAND": command, "NODE_ID": node_id})
+    decoded = codec.decode_checked(frame)
+    assert decoded is not None and decoded[2] is None
+    return rx(VEHICLE, NMT_COMMAND, **decoded[1])
+
+
+def command(k: int, torque: float = 5.0) -> Received:
+    return rx(
+        VEHICLE,
+        "TORQUE_CMD",
+        TORQUE_L=torque,
+        TORQUE_R=torque,
+        MODE=1,
+        TORQUE_CMD_COUNTER=k % 16,
+    )
+
+
+def encoder(k: int) -> Received:
+    return rx(IO, "ENCODER_L", ENCODER_COUNT=0, TICK_LOW=k)
+
+
+def drives(frames: list[Frame]) -> list[float]:
+    return [f.signals["DRIVE_TORQUE"] for f in frames if f.name == "MOTOR_DRIVE_L"]
+
+
+def emcy(frames: list[Frame]) -> list[str]:
+    return [f.signals["ERROR_CODE"] for f in frames if f.name == "EMCY_WHEEL_L"]
+
+
+def tick(w: WheelBoard, k: int, torque: float = 5.0) -> list[Frame]:
+    """One real-time control period: the encoder sample, then the master's command."""
+    now = k * T
+    return w.on_frame(encoder(k), now) + w.on_frame(command(k, torque), now)
+
+
+def latched_wheel() -> WheelBoard:
+    """A real-time left wheel that rode 20 periods, then lost its master's heartbeat."""
+    w = WheelBoard(WheelBoardConfig(WheelDriverConfig(side="left"), Mode.REALTIME, 0))
+    w.start(0.0)
+    w.on_frame(heartbeat(), 0.0)
+    for k in range(20):
+        assert drives(tick(w, k)) == [pytest.approx(5.0)]
+    assert w.armed
+    out = w.on_node_lost("MASTER", LOST_AT)
+    assert emcy(out) == ["HEARTBEAT_LOST"] and drives(out) == [0.0]
+    assert "MASTER_LOST" in w.active_faults() and w.safe
+    return w
+
+
+def test_a_wheel_latched_after_master_loss_stays_at_zero_with_valid_commands_back() -> None:
+    w = latched_wheel()
+    w.on_frame(heartbeat(), LOST_AT + 0.1)  # the master back from its stall
+    w.on_node_back("MASTER", LOST_AT + 0.1)
+    for k in range(120, 160):  # 200 ms of valid commands: none reaches the motor
+        out = tick(w, k)
+        assert drives(out) == [0.0], k
+        status = next(f for f in out if f.name == "WHEEL_STATUS_L")
+        assert status.signals["FAULT_MASTER_LOST"] == 1
+    assert w.master_back and w.safe
+
+
+def test_an_nmt_reset_with_the_master_back_clears_the_fault_and_restarts() -> None:
+    w = latched_wheel()
+    w.on_frame(heartbeat(), LOST_AT + 0.1)
+    out = w.on_frame(nmt("RESET_NODE", 0), LOST_AT + 0.2)  # to all nodes: 000#8100
+    assert [(f.name, f.signals.get("NMT_STATE")) for f in out if "HEARTBEAT" in f.name] == [
+        ("HEARTBEAT_WHEEL_L", NmtState.BOOT)  # CiA 301's boot-up message ...
+    ]
+    assert w.nmt is NmtState.OPERATIONAL  # ... then autostart
+    assert emcy(out) == ["NO_ERROR"] and w.active_faults() == [] and not w.safe
+    assert not w.armed  # the watchdog waits for the next valid command
+    assert w.resets == 1 and w.refused_resets == 0
+    first = tick(w, 200, torque=7.0)
+    # Zero at the encoder sample (no command since the reset), then the command at once.
+    assert drives(first) == [0.0, pytest.approx(7.0)] and w.armed
+    # Armed again: a master that goes silent now is a command timeout, as before the loss.
+    late = 200 * T + 0.06  # the encoder still sampling, no command for 60 ms
+    out = w.on_frame(encoder(212), late) + w.on_timeout("TORQUE_CMD", late)
+    assert emcy(out) == ["TORQUE_CMD_TIMEOUT"]
+
+
+def test_an_nmt_reset_while_the_master_is_missing_is_refused_and_said() -> None:
+    w = latched_wheel()
+    for when, command_name in (
+        (LOST_AT + 0.1, "RESET_NODE"),
+        (LOST_AT + 0.2, "RESET_COMMUNICATION"),
+    ):
+        out = w.on_frame(nmt(command_name, 2), when)
+        assert emcy(out) == ["HEARTBEAT_LOST"]  # said again: the fault is still active
+        assert not [f for f in out if "HEARTBEAT_WHEEL" in f.name]  # no restart
+    assert w.refused_resets == 2 and w.resets == 0
+    assert "MASTER_LOST" in w.active_faults() and drives(tick(w, 300)) == [0.0]
+    # A master that heartbeats but not OPERATIONAL (pre-operational) is not back either.
+    w.on_frame(heartbeat(NmtState.PRE_OPERATIONAL), LOST_AT + 0.3)
+    assert emcy(w.on_frame(nmt("RESET_NODE", 0), LOST_AT + 0.3)) == ["HEARTBEAT_LOST"]
+    # Back and OPERATIONAL: the same command clears it.
+    w.on_frame(heartbeat(), LOST_AT + 0.4)
+    assert emcy(w.on_frame(nmt("RESET_COMMUNICATION", 2), LOST_AT + 0.4)) == ["NO_ERROR"]
+    assert drives(tick(w, 400, torque=3.0)) == [0.0, pytest.approx(3.0)]
+
+
+def test_an_nmt_reset_for_another_node_or_not_a_reset_is_ignored() -> None:
+    w = latched_wheel()
+    w.on_frame(heartbeat(), LOST_AT + 0.1)
+    for command_name, node_id in (
+        ("RESET_NODE", 3),  # the right wheel's
+        ("RESET_NODE", 1),  # the master's
+        ("START", 0),
+        ("ENTER_PRE_OPERATIONAL", 2),
+    ):
+        assert w.on_frame(nmt(command_name, node_id), LOST_AT + 0.2) == []
+    assert w.resets == w.refused_resets == 0 and w.safe
+    assert drives(tick(w, 150)) == [0.0]
+    # A corrupt NMT frame (a value outside the DBC's choices) is never acted on.
+    bad = Received(Frame(VEHICLE, NMT_COMMAND, {}), fault="choice")
+    assert w.on_frame(bad, LOST_AT + 0.3) == [] and w.safe
+
+
+def test_a_lockstep_wheel_restarts_as_at_power_up() -> None:
+    """Lock-step (d = 1): after the reset the first drive is zero, then each tick drives
+    the command of the tick before, and the loop never waits for a command it discarded."""
+    w = WheelBoard(WheelBoardConfig(WheelDriverConfig(side="left"), Mode.LOCKSTEP, 1))
+    w.start(0.0)
+    w.on_frame(heartbeat(), 0.0)
+    for k in range(10):
+        w.on_frame(encoder(k), k * T)
+        w.on_frame(command(k), k * T)
+    w.on_node_lost("MASTER", 10 * T)
+    w.on_frame(heartbeat(), 11 * T)
+    for k in range(10, 14):  # latched: zero, commands ignored
+        assert drives(w.on_frame(encoder(k), k * T)) == [0.0]
+        w.on_frame(command(k), k * T)
+    assert emcy(w.on_frame(nmt("RESET_NODE", 2), 14 * T)) == ["NO_ERROR"]
+    assert drives(w.on_frame(encoder(14), 14 * T)) == [0.0]  # the first, as at power-up
+    assert w.on_frame(command(14, 6.0), 14 * T) == []
+    assert drives(w.on_frame(encoder(15), 15 * T)) == [pytest.approx(6.0)]  # no wait
+
+
+def test_the_nmt_command_on_the_wire_is_cansends() -> None:
+    """`cansend vcan0 000#8100` is RESET_NODE to all nodes, as the DBC decodes it."""
+    codec = Codec(load_vehicle())
+    msg = can.Message(arbitration_id=0x000, data=bytes.fromhex("8100"), is_extended_id=False)
+    decoded = codec.decode_checked(msg)
+    assert decoded is not None
+    name, signals, fault = decoded
+    assert (name, fault) == (NMT_COMMAND, None)
+    assert signals == {"COMMAND": 0x81, "NODE_ID": 0}
