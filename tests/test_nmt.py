@@ -12,6 +12,7 @@ import pytest
 from can_db import load_vehicle
 from can_db.codec import Codec
 from firmware.boards.base import IO, VEHICLE, Frame, Mode, NmtState, Received
+from firmware.boards.hmi import HmiBoard
 from firmware.boards.wheel import NMT_COMMAND, WheelBoard, WheelBoardConfig
 from firmware.wheel_driver import WheelDriverConfig
 
@@ -177,3 +178,46 @@ def test_the_nmt_command_on_the_wire_is_cansends() -> None:
     name, signals, fault = decoded
     assert (name, fault) == (NMT_COMMAND, None)
     assert signals == {"COMMAND": 0x81, "NODE_ID": 0}
+
+
+# --- who sends it: the HMI on a long press ------------------------------------------------
+
+BUTTON_PERIOD_S = 0.02  # HMI_BUTTON's GenMsgCycleTime
+
+
+def hold(hmi: HmiBoard, start: float, seconds: float) -> list[Frame]:
+    """The button pressed for `seconds` from `start`, sampled every 20 ms, then released."""
+    out: list[Frame] = []
+    steps = round(seconds / BUTTON_PERIOD_S)
+    for i in range(steps + 1):
+        level = 1 if i < steps else 0
+        frame = rx(IO, "HMI_BUTTON", BUTTON=level, TICK_LOW=i)
+        out += hmi.on_frame(frame, start + i * BUTTON_PERIOD_S)
+    return out
+
+
+def test_the_hmi_sends_one_reset_to_all_nodes_on_a_2_s_press() -> None:
+    codec = Codec(load_vehicle())
+    hmi = HmiBoard(mode=Mode.REALTIME)
+    hmi.start(0.0)
+    assert hold(hmi, 1.0, 1.9) == []  # a short press counts, resets nothing
+    out = hold(hmi, 5.0, 3.0)  # held 3 s: one command, at 2 s
+    assert [f.name for f in out] == [NMT_COMMAND] and hmi.resets_sent == 1
+    wire = codec.encode(NMT_COMMAND, dict(out[0].signals))
+    assert (wire.arbitration_id, bytes(wire.data)) == (0x000, bytes.fromhex("8100"))
+    assert len(hold(hmi, 10.0, 2.5)) == 1 and hmi.resets_sent == 2  # each long press
+    assert hmi.view().button_presses == 3
+
+
+def test_the_hmis_reset_clears_a_latched_wheel_once_the_master_is_back() -> None:
+    """The whole procedure at board level: the HMI's frame, through the DBC, to the wheel."""
+    codec = Codec(load_vehicle())
+    hmi = HmiBoard(mode=Mode.REALTIME)
+    hmi.start(0.0)
+    w = latched_wheel()
+    w.on_frame(heartbeat(), LOST_AT + 0.1)
+    (frame,) = hold(hmi, LOST_AT + 0.2, 2.1)
+    decoded = codec.decode_checked(codec.encode(NMT_COMMAND, dict(frame.signals)))
+    assert decoded is not None
+    out = w.on_frame(rx(VEHICLE, NMT_COMMAND, **decoded[1]), LOST_AT + 2.2)
+    assert emcy(out) == ["NO_ERROR"] and not w.safe

@@ -37,6 +37,11 @@ ever heard (the real scooter) every lapse counts.
 The **history** is the emergency frames: `HmiView.last_emcy` (the latest code per node)
 and `HmiView.emcy_counts` (how many error frames per node since power-up).
 
+The button is also the rider's way to clear a latched fault (issue 12 §5, docs/faults.md):
+held for `LONG_PRESS_S` (2 s) it makes the HMI, as NMT master, send CiA 301's NMT command
+RESET_NODE to all nodes (NMT_NODE_CONTROL, ID 0, `000#8100`), once per press. The wheels
+act on it only while the master heartbeats OPERATIONAL (`firmware.boards.wheel`).
+
 The state shown follows the master: the STATE of its latest fresh MASTER_STATUS, STOPPED
 when its heartbeat says so, and no state ("no data", with MASTER_LOST) once its heartbeat
 or status is missing, never the last state it was heard in.
@@ -78,6 +83,11 @@ STATUS_TIMEOUT_CYCLES = 5
 MIN_STATUS_TIMEOUT_CYCLES_OF_HMI = 1
 
 MS_TO_KMH = 3.6
+# The button held this long sends an NMT RESET_NODE to all nodes: long enough that no
+# press to count, nor a bump on the handlebar, resets a scooter by accident.
+LONG_PRESS_S = 2.0
+NMT_COMMAND = "NMT_NODE_CONTROL"
+NMT_ALL_NODES = 0
 
 
 @dataclass(frozen=True)
@@ -217,6 +227,9 @@ class HmiBoard(Board):
         self._stopped_name = self._nmt_names["MASTER"].get(int(NmtState.STOPPED), "STOPPED")
         self._ticks: int | None = None  # PLANT_TICKs heard; None: no plant on this bus
         self._button = False
+        self._pressed_at: float | None = None  # when the button went down, this press
+        self._reset_sent = False  # the NMT reset of this press went out
+        self.resets_sent = 0  # NMT resets sent (long presses)
         self._presses = 0
         self._frames_seen = 0
         self._bad_frames = 0
@@ -290,7 +303,7 @@ class HmiBoard(Board):
             if name == TICK_FRAME:
                 self._ticks = (self._ticks or 0) + 1
             elif name == BUTTON_FRAME:
-                self._on_button(int(signals["BUTTON"]) == self._pressed_raw)
+                return self._on_button(int(signals["BUTTON"]) == self._pressed_raw, now)
             return []
         if name == MASTER_STATUS:
             self._heard(self._master, signals)
@@ -316,10 +329,19 @@ class HmiBoard(Board):
     def _heard(self, feed: _StatusFeed, signals: Mapping[str, float]) -> None:
         feed.signals, feed.stale, feed.ticks_at = dict(signals), False, self._ticks or 0
 
-    def _on_button(self, pressed: bool) -> None:
+    def _on_button(self, pressed: bool, now: float) -> list[Frame]:
         if pressed and not self._button:
             self._presses += 1
+            self._pressed_at, self._reset_sent = now, False
         self._button = pressed
+        if not pressed or self._pressed_at is None or self._reset_sent:
+            return []
+        if now - self._pressed_at < LONG_PRESS_S or self.nmt is not NmtState.OPERATIONAL:
+            return []
+        self._reset_sent = True
+        self.resets_sent += 1
+        log.warning("HMI: button held %.1f s: NMT RESET_NODE to all nodes", now - self._pressed_at)
+        return [Frame(VEHICLE, NMT_COMMAND, {"COMMAND": "RESET_NODE", "NODE_ID": NMT_ALL_NODES})]
 
     def on_timeout(self, watched: str, now: float) -> list[Frame]:
         if watched == MASTER_STATUS:
