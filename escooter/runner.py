@@ -53,10 +53,11 @@ from escooter.exit_codes import EXIT_FAILURE, EXIT_OK, EXIT_USAGE
 from escooter.keys import KeyFileError, Security
 from firmware.boards.base import IO, VEHICLE, Board, Mode
 from firmware.boards.hmi import HmiBoard
-from firmware.boards.standby import PrimaryMasterBoard
+from firmware.boards.standby import PrimaryMasterBoard, StandbyMasterBoard
 from firmware.runtime.bus import BusOpenError, BusSpec, SpecError, open_bus, resolve_spec
 from firmware.runtime.node import BUS_ERRORS, BUS_GRACE_S, Node
 from firmware.runtime.stats import percentiles_ms
+from firmware.runtime.waiting import MAX_WAIT_S
 from firmware.wheel_driver import SIDES
 from plant.board import PlantBoard
 from plant.scenario import Scenario
@@ -442,6 +443,8 @@ def run_board(
                 node.stop_node()
                 display.show(board.view(), node.now)  # the last state, skipped or not
                 display.close()
+        elif isinstance(board, StandbyMasterBoard):
+            _run_standby(node, board)
         else:
             node.run()
     finally:
@@ -456,6 +459,21 @@ def run_board(
     return EXIT_OK
 
 
+def _run_standby(node: Node, board: StandbyMasterBoard) -> None:
+    """`Node.run` for the hot-standby master, which at its takeover gets the master's
+    real-time priority: it is the master now, and the chain goes through it."""
+    node.start()
+    raised = False
+    try:
+        while not node.stop_requested:
+            node.poll(MAX_WAIT_S)
+            if board.took_over and not raised:
+                raised = True
+                _prioritise("master", node.mode)
+    finally:
+        node.stop_node()
+
+
 # Real time on a shared machine: the control chain (plant → master → wheels → plant) runs
 # under SCHED_FIFO, as a HIL rig runs its real-time tasks: a display, a recorder or any other
 # program then never delays a frame on its way (they get the rest, and the kernel's RT
@@ -465,12 +483,13 @@ def run_board(
 # plant → wheels → plant, the master runs beside it and the display reads in batches: plain
 # priorities, so that the recorder and the display keep up. Both need root; without it the
 # nodes run as they are.
-# The hot-standby master one step below the chain: it must never delay the primary's
-# chain on a 2-core host (at the master's priority both masters took both cores while the
-# wheels waited, and the primary timed their statuses out); it must still read its samples
-# within the period to count the primary's silence (firmware/boards/standby.py), which at
-# nice -10 on a loaded host it did not (5 s behind its bus). A real standby has a processor
-# of its own; here it shares the kernel's RT budget (95 % of each second) with the chain.
+# The hot-standby master one step below the chain until it takes over (then the master's:
+# `_run_standby`): it must never delay the primary's chain on a 2-core host (at the
+# master's priority both masters took both cores while the wheels waited, and the primary
+# timed their statuses out); it must still read its samples within the period to count the
+# primary's silence (firmware/boards/standby.py), which at nice -10 on a loaded host it did
+# not (5 s behind its bus). A real standby has a processor of its own; here it shares the
+# kernel's RT budget (95 % of each second) with the chain.
 REALTIME_FIFO_PRIORITY = {
     "plant": 10,
     "master": 11,
