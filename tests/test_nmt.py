@@ -221,3 +221,28 @@ def test_the_hmis_reset_clears_a_latched_wheel_once_the_master_is_back() -> None
     assert decoded is not None
     out = w.on_frame(rx(VEHICLE, NMT_COMMAND, **decoded[1]), LOST_AT + 2.2)
     assert emcy(out) == ["NO_ERROR"] and not w.safe
+
+
+# --- who sends it: the host ---------------------------------------------------------------
+
+
+def test_escooter_nmt_reset_puts_cias_frame_on_the_vehicle_bus() -> None:
+    """`escooter nmt reset WHEEL_L --vehicle SPEC`: one frame 000#8102 on that bus."""
+    from escooter.cli import main
+    from firmware.runtime.loopback import LoopbackMulticastBus, free_ports
+
+    (port,) = free_ports(1)
+    group = "239.74.67.9"
+    listener = LoopbackMulticastBus(group, port=port)
+    try:
+        spec = f"loopback:{group},port={port}"
+        assert main(["nmt", "reset", "WHEEL_L", "--vehicle", spec]) == 0
+        assert main(["nmt", "reset", "--communication", "--vehicle", spec]) == 0
+        got = [listener.recv(2.0) for _ in range(2)]
+    finally:
+        listener.shutdown()
+    assert [(m.arbitration_id, bytes(m.data).hex()) for m in got if m] == [
+        (0, "8102"),
+        (0, "8200"),
+    ]
+    assert main(["nmt", "reset", "WHEEL_X", "--vehicle", spec]) == 2  # argparse's usage error

@@ -8,6 +8,7 @@ that registers its arguments and sets `func` to the function that runs it, `(arg
     escooter bridge  frames forwarded both ways between two CAN buses
     escooter sweep   a grid and/or a Monte Carlo of `escooter sim` runs, on a pool or Dask
     escooter campaign  the fault matrix injected into real-time rides, as one table
+    escooter nmt     a CiA 301 NMT reset on the vehicle bus (clears a latched master loss)
 
 Bad input ends with status 2 and one line `escooter: error: ...` on stderr, never a
 traceback.
@@ -17,12 +18,12 @@ from __future__ import annotations
 
 import argparse
 
-from escooter.cli import bridge, campaign, node, run, sim, sweep
+from escooter.cli import bridge, campaign, nmt, node, run, sim, sweep
 from escooter.cli.common import PROG, CliError, error, install_logging
 from escooter.exit_codes import EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE
 from plant.scenario import ScenarioError
 
-SUBCOMMANDS = (sim, node, run, bridge, sweep, campaign)
+SUBCOMMANDS = (sim, node, run, bridge, sweep, campaign, nmt)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -61,4 +62,3 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_INTERRUPTED
     finally:
         remove_logging()
-
