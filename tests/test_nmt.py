@@ -246,3 +246,109 @@ def test_escooter_nmt_reset_puts_cias_frame_on_the_vehicle_bus() -> None:
         (0, "8200"),
     ]
     assert main(["nmt", "reset", "WHEEL_X", "--vehicle", spec]) == 2  # argparse's usage error
+
+
+# --- the whole sequence on the buses, decoded with the DBC ---------------------------------
+
+
+def test_the_reset_sequence_on_the_bus() -> None:
+    """A wheel and the HMI as runtime nodes (real-time logic, a clock the test steps 5 ms at
+    a time), a bench playing the master and the plant: the master goes silent for 400 ms,
+    comes back, the rider holds the button for 2 s. On the vehicle bus, decoded with the
+    DBC: HEARTBEAT_LOST, a reset refused while the master is missing, zero torque with valid
+    commands back, the HMI's NMT frame, the wheel's boot-up heartbeat and NO_ERROR, torque
+    again. Prints the timeline."""
+    import uuid
+
+    from firmware.runtime.node import Node
+
+    class Clock:
+        t = 0.0
+
+        def __call__(self) -> float:
+            return self.t
+
+    clock = Clock()
+    vehicle_ch, io_ch = f"nmt-v-{uuid.uuid4().hex}", f"nmt-io-{uuid.uuid4().hex}"
+
+    def bus(channel: str) -> can.BusABC:
+        return can.Bus(interface="virtual", channel=channel)
+
+    vcodec, iocodec = Codec(load_vehicle()), Codec(__import__("can_db").load_io())
+    wheel = WheelBoard(WheelBoardConfig(WheelDriverConfig(side="left"), Mode.REALTIME, 0))
+    hmi = HmiBoard(mode=Mode.REALTIME)
+    nodes = [
+        Node(b, {VEHICLE: bus(vehicle_ch), IO: bus(io_ch)}, Mode.REALTIME, clock=clock)
+        for b in (wheel, hmi)
+    ]
+    bench_v, bench_io, rec_v, rec_io = bus(vehicle_ch), bus(io_ch), bus(vehicle_ch), bus(io_ch)
+    silent = (0.5, 0.9)  # the master stalls: no heartbeat, no command
+    press = (1.2, 3.4)  # the rider holds the button
+    refused_at = 0.85  # a host's `cansend vcan0 000#8100` while the master is missing
+    timeline: list[tuple[float, str, dict]] = []
+    drive_at: list[tuple[float, float]] = []
+    for node in nodes:
+        node.start()
+    try:
+        for k in range(800):  # 4 s
+            t = clock.t = k * T
+            master_up = not silent[0] <= t < silent[1]
+            bench_io.send(iocodec.encode("ENCODER_L", {"ENCODER_COUNT": 0, "TICK_LOW": k}))
+            if master_up:
+                torque = {"TORQUE_L": 5.0, "TORQUE_R": 5.0, "MODE": 1}
+                bench_v.send(vcodec.encode("TORQUE_CMD", {**torque, "TORQUE_CMD_COUNTER": k % 16}))
+                if k % 20 == 0:
+                    bench_v.send(vcodec.encode("HEARTBEAT_MASTER", {"NMT_STATE": 5}))
+            if k % 4 == 0:
+                pressed = int(press[0] <= t < press[1])
+                bench_io.send(iocodec.encode("HMI_BUTTON", {"BUTTON": pressed, "TICK_LOW": k}))
+            if k == round(refused_at / T):
+                bench_v.send(can.Message(arbitration_id=0, data=b"\x81\x00", is_extended_id=False))
+            for node in nodes:
+                node.poll(0)
+            while (msg := rec_v.recv(0)) is not None:
+                name, signals = vcodec.decode(msg)
+                if name.startswith(("EMCY_", "NMT_", "HEARTBEAT_WHEEL")):
+                    timeline.append((t, name, vcodec.message(name).decode(msg.data)))
+            while (msg := rec_io.recv(0)) is not None:
+                if msg.arbitration_id == iocodec.message("MOTOR_DRIVE_L").frame_id:
+                    drive_at.append((t, iocodec.decode(msg)[1]["DRIVE_TORQUE"]))
+    finally:
+        for node in nodes:
+            node.stop_node()
+        for b in (bench_v, bench_io, rec_v, rec_io):
+            b.shutdown()
+    for t, name, signals in timeline:
+        print(f"{t:6.3f} s  {name:18s} {signals}")
+
+    def first(name: str, after: float = 0.0, **want) -> float:
+        return next(
+            t
+            for t, n, s in timeline
+            if t >= after and n == name and all(s[k] == v for k, v in want.items())
+        )
+
+    lost = first("EMCY_WHEEL_L", ERROR_CODE="HEARTBEAT_LOST")
+    assert 0.5 + 0.2 <= lost <= 0.5 + 0.3 + 2 * T  # 300 ms after the last heartbeat (0.4 s)
+    refused = [t for t, n, s in timeline if n == "EMCY_WHEEL_L" and t == refused_at]
+    assert refused, "the refused reset is said again on the bus"
+    sent = first("NMT_NODE_CONTROL", press[0], COMMAND="RESET_NODE", NODE_ID="ALL")
+    assert press[0] + 2.0 <= sent <= press[0] + 2.0 + 0.03  # at 2 s, by the 20 ms samples
+    boot = first("HEARTBEAT_WHEEL_L", NMT_STATE="BOOT")
+    cleared = first("EMCY_WHEEL_L", ERROR_CODE="NO_ERROR")
+    assert sent <= boot <= sent + T and sent <= cleared <= sent + T
+    # Zero torque from the loss to the reset, though valid commands came from 0.9 s on.
+    assert all(d == 0.0 for t, d in drive_at if lost + T <= t < sent)
+    assert [d for t, d in drive_at if t >= sent + 2 * T][:1] == [pytest.approx(5.0)]
+    operational = [t for t, n, s in timeline if n == "HEARTBEAT_WHEEL_L" and t > boot]
+    assert operational and all(
+        s["NMT_STATE"] == "OPERATIONAL"
+        for t, n, s in timeline
+        if n == "HEARTBEAT_WHEEL_L" and t > boot
+    )
+    print(
+        f"master silent {silent[0]:.3f}-{silent[1]:.3f} s; HEARTBEAT_LOST {lost:.3f} s; "
+        f"reset refused {refused_at:.3f} s; button down {press[0]:.3f} s; NMT sent {sent:.3f} s; "
+        f"boot-up {boot:.3f} s; NO_ERROR {cleared:.3f} s; "
+        f"torque back {next(t for t, d in drive_at if t > sent and d > 0):.3f} s"
+    )
