@@ -106,8 +106,21 @@ def test_valid_to_invalid_on_sequence_and_on_errors() -> None:
     assert not check.usable and sup.cause is E2EStatus.REPEATED
     sup = valid()
     sup.frame(None, "crc", 8 * T)
-    sup.frame(None, "auth", 9 * T)
+    sup.frame(None, "length", 9 * T)
     assert sup.state is E2EState.INVALID and sup.cause is E2EStatus.ERROR
+
+
+def test_frames_failing_their_mac_are_errors_that_leave_the_stream_alone() -> None:
+    """SecOC is below E2E: a forged or replayed frame is not the sender's, so a flood of
+    them (five a period, as the campaign's rogue) neither invalidates the stream nor moves
+    its counter or arrival time."""
+    sup = valid()
+    for k in range(40):
+        check = sup.frame(None, "auth", 8 * T + k * T / 5)
+        assert check.status is E2EStatus.ERROR and not check.usable
+    assert sup.state is E2EState.VALID
+    (check,) = feed(sup, [8], start=8)  # the genuine sender's next counter, in time
+    assert check.status is E2EStatus.OK and check.usable
 
 
 def test_invalid_to_valid_after_min_ok_invalid_without_error() -> None:

@@ -113,6 +113,9 @@ NMT_COMMANDS: Mapping[int, str] = {
 NMT_RESETS = frozenset({"RESET_NODE", "RESET_COMMUNICATION"})
 NMT_ALL_NODES = 0
 # Active faults, by the WHEEL_STATUS bit that shows them (without FAULT_).
+# After a forged TORQUE_CMD, this long without another ends the attack's emergency (one
+# BAD_FRAME per attack, not one per gap between its frames).
+AUTH_QUIET_S = 0.5
 CMD_TIMEOUT, CMD_BAD, MASTER_LOST, BUS_ERROR = "CMD_TIMEOUT", "CMD_BAD", "MASTER_LOST", "BUS_ERROR"
 
 
@@ -167,10 +170,10 @@ class WheelBoard(Board):
         self._cmd_invalid = False  # TORQUE_CMD's E2E stream is INVALID: safe, CMD_BAD active
         self._last_bad: str | None = None  # the reason of the last rejected TORQUE_CMD
         # Frames failing their MAC (a rogue sender, a replay) never reach the E2E window:
-        # one emergency BAD_FRAME (AUTH) per burst of them, NO_ERROR after a status period
+        # one emergency BAD_FRAME (AUTH) per attack, NO_ERROR once AUTH_QUIET_S passed
         # without any.
         self._auth_burst = False
-        self._auth_since_status = False
+        self._auth_last = 0.0  # when the last one came [s, node time]
         # Nodes whose id another sender uses (this board's own, or a second MASTER):
         # latched, safe, not operational with its own id taken.
         self.duplicates: set[str] = set()
@@ -280,11 +283,10 @@ class WheelBoard(Board):
         self.driver.fault &= ~Fault.BAD_COMMAND  # the DBC: "since the last status frame"
         self._drive = None
         out = list(self._status)
-        if self._auth_burst and not self._auth_since_status:
-            self._auth_burst = False  # a whole status period without a forged command
+        if self._auth_burst and self._last_sample_at - self._auth_last >= AUTH_QUIET_S:
+            self._auth_burst = False  # the attack is over
             if not self.active_faults():
                 out.append(self._emergency("NO_ERROR", register=0))
-        self._auth_since_status = False
         if (
             (self.config.mode is Mode.REALTIME and self._timed_out)
             or VEHICLE in self.buses_lost
@@ -331,7 +333,7 @@ class WheelBoard(Board):
             self.driver.fault |= Fault.BAD_COMMAND
             self._last_bad = rx.fault
             if rx.fault == REASON_AUTH:
-                self._auth_since_status = True
+                self._auth_last = now
                 if not self._auth_burst:
                     self._auth_burst = True
                     return [self._emergency("BAD_FRAME", detail="AUTH")]

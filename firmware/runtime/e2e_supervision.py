@@ -67,10 +67,12 @@ import enum
 from collections import deque
 from dataclasses import dataclass
 
+from can_db.codec import REASON_AUTH
+
 # A counter jump after a silence of at least this many periods may be the silence's.
 SKIP_MIN_PERIODS = 2.0
 # Fault reasons of a frame that count as E2E ERROR: the codec's checks and the SecOC MAC.
-ERROR_REASONS = frozenset({"length", "crc", "range", "choice", "auth"})
+ERROR_REASONS = frozenset({"length", "crc", "range", "choice", REASON_AUTH})
 
 
 class E2EStatus(enum.Enum):
@@ -170,6 +172,12 @@ class E2ESupervisor:
         `arrival` when it was sent or reached the bus [s, node time]; None where arrival
         times say nothing (lock-step: time is the plant's, and stops between ticks)."""
         before = self.state
+        if fault == REASON_AUTH:
+            # SecOC sits below E2E (AUTOSAR): a frame that fails its MAC is not its
+            # sender's, so it is dropped there and never touches the genuine stream's
+            # window, counter or arrival; counted in it, any sender on the bus could make
+            # the stream INVALID and the board go safe (a rogue flood would drop the rider).
+            return E2ECheck(E2EStatus.ERROR, self.state, before)
         periods = None  # how many periods since the frame before, by arrival
         if self._last_arrival is not None and arrival is not None:
             periods = (arrival - self._last_arrival) / self.config.period_s
