@@ -664,7 +664,10 @@ class Codec:
             fault = self._value_fault(spec, data, values)
             return spec.name, ({} if fault is not None else values), fault
         if len(data) != spec.length:
-            return spec.name, {}, REASON_LENGTH
+            # No MAC where the layout has it: it does not verify, so SecOC drops it before
+            # E2E sees it (counted there, a fuzzer's short frames could make the genuine
+            # stream INVALID and the board go safe).
+            return spec.name, {}, REASON_AUTH
         # The MAC before the values' checks, as SecOC verifies before anything reads the
         # frame: a forged frame is "auth" whatever it holds.
         values = self._values(spec, data)

@@ -233,6 +233,13 @@ class SecOCSession:
         if tx is None:
             tx = self._tx[layout.frame_id] = TxFreshness(layout.counter_bits)
         fv = tx.next(counter, self._now_ms())
+        # What this node sent is as good as accepted: a copy of it played back later is
+        # stale to this node too, so only a second sender's newer frame verifies here (a
+        # duplicate node id, firmware.runtime.receive), never a replay of its own.
+        rx = self._rx.get(layout.frame_id)
+        if rx is None:
+            rx = self._rx[layout.frame_id] = RxFreshness(layout.counter_bits)
+        rx.accept(fv)
         tag = self._auth.tag(layout.frame_id, layout.authentic(data), fv, layout.mac_bytes)
         data[layout.mac_byte : layout.mac_byte + layout.mac_bytes] = tag
 

@@ -28,6 +28,7 @@ from typing import BinaryIO
 
 import can
 import cantools.database
+from cantools.database.namedsignalvalue import NamedSignalValue
 
 import can_db
 from can_db.bus_load import frame_bits_worst_case
@@ -142,8 +143,11 @@ class Recording:
 
 
 CLEARS = ("NO_ERROR", "BUS_OFF_RECOVERED")  # a board saying its fault is gone
+# An emergency frame that does not decode to a code of the DBC: no board sends one (a
+# fuzzer's, noise), so it says nothing of a board.
+UNDECODABLE = "UNDECODABLE"
 # Not a stop: the hot-standby master took over, and the ride goes on.
-NOT_A_STOP = (*CLEARS, "TAKEOVER")
+NOT_A_STOP = (*CLEARS, "TAKEOVER", UNDECODABLE)
 
 
 def latched_faults(emergencies: list[tuple[float, str, str]]) -> dict[str, str]:
@@ -271,8 +275,8 @@ class Recorder:
         try:
             code = message.decode(bytes(msg.data), decode_choices=True)["ERROR_CODE"]
         except (cantools.database.DecodeError, KeyError, ValueError):
-            return "UNDECODABLE"
-        return str(code)
+            return UNDECODABLE
+        return str(code) if isinstance(code, NamedSignalValue) else UNDECODABLE
 
     def _write(self, role: str, lines: list[str], last_timestamp: float) -> None:
         """One batch into its log, whole; the first failure stops every log."""

@@ -16,6 +16,7 @@ from escooter.campaign.analysis import (
     driven_after,
     latched_master_lost,
     reaction,
+    takeover,
 )
 from escooter.campaign.probes import Row
 from escooter.campaign.report import select, table
@@ -60,6 +61,24 @@ def test_reaction_waits_for_every_live_wheel_at_zero_to_stay() -> None:
     # A dead wheel sends nothing: the live one alone decides.
     left_only = [drive(1.00, "L", 5.0), *[drive(1.01 + 0.005 * k, "L", 0.0) for k in range(12)]]
     assert reaction(Logs([], left_only), after=0.99) == pytest.approx(1.01)
+
+
+def test_the_rides_orderly_stop_is_no_reaction() -> None:
+    """An attack rejected: the wheels drive on, and only the stop brings them to zero."""
+    io = [drive(1.0 + 0.005 * k, s, 0.0 if k >= 40 else 3.0) for k in range(60) for s in "LR"]
+    stop = [(1.2, "HEARTBEAT_MASTER", {"NMT_STATE": 4})]  # STOPPED: the launcher's stop
+    assert reaction(Logs(stop, io), after=1.0) is None
+    assert reaction(Logs([], io), after=1.0) == pytest.approx(1.2)  # without it: a zero
+
+
+def test_takeover_is_the_first_command_after_the_primarys_silence() -> None:
+    cmd = {"TORQUE_L": 1.0}
+    primary = [(1.0 + 0.005 * k, "TORQUE_CMD", cmd) for k in range(5)]  # the last at 1.02
+    standby = [(1.041 + 0.005 * k, "TORQUE_CMD", cmd) for k in range(5)]
+    vehicle = [*primary, (1.03, "HEARTBEAT", {}), *standby]
+    # Killed at 1.018: the primary's last frame, stamped after, is no takeover.
+    assert takeover(Logs(vehicle, []), after=1.018) == pytest.approx(1.041)
+    assert takeover(Logs(primary, []), after=1.0) is None  # nobody took over
 
 
 def test_applied_counts_drives_at_the_rogue_torque_within_the_attack() -> None:

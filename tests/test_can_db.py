@@ -456,12 +456,14 @@ def test_bus_load_of_a_known_database() -> None:
 def test_vehicle_bus_load() -> None:
     db = load_vehicle()
     load_1m = bus_load_percent(db, 1_000_000)
-    assert 10.0 < load_1m < 15.0  # < 25 % required, ≲ 15 % aimed at
+    # < 25 % required; 15.1 % with the MACs of every control-period frame (TORQUE_CMD,
+    # WHEEL_STATUS_L/R, WHEEL_POS_L/R).
+    assert 10.0 < load_1m < 16.0
     assert bus_load_percent(db, 500_000) == pytest.approx(2 * load_1m)
     assert lowest_bitrate(db, limit_percent=50.0) == 500_000
     # Emergency frames only add when something happens: a burst of all five (the standby
-    # master's too) at 5 ms still fits (28.2 %: the MACs of TORQUE_CMD and WHEEL_STATUS_L/R
-    # add 0.8 % to every period).
+    # master's too) at 5 ms still fits (28.7 %: the MACs of the control-period frames add
+    # 1.3 % to every period).
     burst = {emcy_name(n): 5 for n in NODE_IDS}
     assert bus_load_percent(db, 1_000_000, periods_override=burst) < 29.0
 

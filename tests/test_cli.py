@@ -14,9 +14,11 @@ import sys
 import types
 from pathlib import Path
 
+import can
 import numpy as np
 import pytest
 
+import can_db
 from escooter import cli
 from escooter.cli.common import ProgressLine
 from plant.scenario import Scenario
@@ -318,6 +320,15 @@ def test_a_safety_stop_is_a_fault_never_cleared() -> None:
     assert latched_faults([(2.0, "EMCY_MASTER_B", "TAKEOVER")]) == {}  # so it does here
     lost = [*stall, (3.0, "EMCY_WHEEL_R", "HEARTBEAT_LOST")]
     assert latched_faults(lost) == {"EMCY_WHEEL_R": "HEARTBEAT_LOST"}
+    # A fuzzer's frame on an EMCY ID: a code the DBC does not define is no board's word.
+    from escooter.recorder import UNDECODABLE, Recorder
+
+    emcy = can_db.load_vehicle().get_message_by_name("EMCY_HMI")
+    garbage = can.Message(arbitration_id=emcy.frame_id, data=bytes.fromhex("4f93231005a70000"))
+    assert Recorder._emergency_code(emcy, garbage) == UNDECODABLE
+    real = can.Message(arbitration_id=emcy.frame_id, data=bytes.fromhex("5082010000000000"))
+    assert Recorder._emergency_code(emcy, real) == "TORQUE_CMD_TIMEOUT"
+    assert latched_faults([*stall, (4.0, "EMCY_HMI", UNDECODABLE)]) == {}
 
 
 @pytest.mark.parametrize(

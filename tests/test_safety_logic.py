@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from firmware.boards.base import IO, VEHICLE, Frame, Mode, NmtState, Received
 from firmware.boards.master import MasterBoard, MasterBoardConfig
-from firmware.boards.wheel import WheelBoard, WheelBoardConfig
+from firmware.boards.wheel import AUTH_QUIET_S, WheelBoard, WheelBoardConfig
 from firmware.master import MasterConfig
 from firmware.wheel_driver import WheelDriverConfig
 
@@ -94,6 +94,15 @@ def test_wheel_a_second_master_makes_it_safe() -> None:
     assert emcy(out) == [("DUPLICATE_NODE_ID", "DUPLICATE_SENDER")]
     assert [f.signals["FAULT_NODE"] for f in out if f.name == "EMCY_WHEEL_L"] == [1]
     assert w.safe and "MASTER_LOST" in w.active_faults() and w.nmt is NmtState.OPERATIONAL
+
+
+def test_wheel_unauthenticated_frames_of_a_second_master_are_said_once_not_acted_on() -> None:
+    """SecOC on: doubled master heartbeats alone prove no second master (a replay)."""
+    w = wheel()
+    out = w.on_duplicate("HEARTBEAT_MASTER", "MASTER", 0.1, proven=False)
+    assert emcy(out) == [("DUPLICATE_NODE_ID", "AUTH")]
+    assert w.on_duplicate("HEARTBEAT_MASTER", "MASTER", 0.2, proven=False) == []
+    assert not w.safe and not w.duplicates and w.nmt is NmtState.OPERATIONAL
 
 
 # -- the master ---------------------------------------------------------------------------
@@ -211,6 +220,22 @@ def test_master_goes_safe_on_an_invalid_wheel_status_and_shows_bad_frame() -> No
     assert [f.signals["FAULT_DETAIL"] for f in out if f.name == "EMCY_MASTER"] == ["WRONG_SEQUENCE"]
     frame = m._status_frames()[0].signals
     assert frame["FAULT_BAD_FRAME"] == 1 and frame["FAULT_WHEEL_L"] == 1
+
+
+def test_master_unauthenticated_frames_with_its_id_are_said_once_not_acted_on() -> None:
+    m = master()
+    ride(m, range(0, 10))
+    out = m.on_duplicate("HEARTBEAT_MASTER", "MASTER", 0.05, proven=False)
+    assert codes(out) == ["DUPLICATE_NODE_ID"] and not m.faults
+    assert [f.signals["FAULT_DETAIL"] for f in out if f.name == "EMCY_MASTER"] == ["AUTH"]
+    assert m.on_duplicate("HEARTBEAT_MASTER", "MASTER", 0.06, proven=False) == []
+    assert m.nmt is NmtState.OPERATIONAL and not [f for f in out if f.name == "TORQUE_CMD"]
+    # The attack's emergency ends AUTH_QUIET_S after its last frame, and a new one is said.
+    assert codes(m.on_task("MASTER_STATUS", 0.06 + AUTH_QUIET_S - 0.01)) == []
+    assert codes(m.on_task("MASTER_STATUS", 0.06 + AUTH_QUIET_S)) == ["NO_ERROR"]
+    assert codes(m.on_duplicate("HEARTBEAT_MASTER", "MASTER", 1.0, proven=False)) == [
+        "DUPLICATE_NODE_ID"
+    ]
 
 
 def test_master_with_its_id_taken_goes_safe_and_pre_operational() -> None:

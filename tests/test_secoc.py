@@ -33,6 +33,7 @@ from firmware.boards.base import IO, VEHICLE, Mode
 from firmware.runtime.node import Node
 from firmware.runtime.scheduler import LockstepScheduler, inproc_buses
 from plant.scenario import builtin, with_overrides
+from plant.trajectory import COLUMNS
 
 ROOT = Path(__file__).resolve().parents[1]
 KEY = bytes(range(16))
@@ -162,6 +163,23 @@ def test_forged_replayed_and_stale_frames_are_rejected(plain: Codec) -> None:
     assert wheel.session is not None and wheel.session.rejected == {"TORQUE_CMD": 21}
 
 
+def test_a_nodes_own_frames_played_back_fail_but_a_second_senders_verify(plain: Codec) -> None:
+    """What a node sent counts as accepted by it: the copy of its own frame played back is
+    stale to it (a replay is no duplicate node), a newer frame of a second sender with the
+    key verifies (a duplicate id, proven)."""
+    clock = FakeClock()
+    master, _ = pair(plain, clock)
+    sent = []
+    for tick in range(10):
+        sent.append(command(master, tick % 16))
+        clock.t += PERIOD_S
+    for frame in sent[:-1]:
+        assert master.decode_checked(frame)[2] == "auth", frame
+    twin = plain.with_session(SecOCSession(KEY, "MASTER", clock))
+    clock.t += PERIOD_S
+    assert master.decode_checked(command(twin, 10))[2] is None
+
+
 def test_a_wrong_key_is_named_and_logged_once_then_counted(
     plain: Codec, caplog: pytest.LogCaptureFixture
 ) -> None:
@@ -282,7 +300,7 @@ class Ride:
                 if role == VEHICLE:
                     self.recorded.append(msg)
                 name = self.codecs[role].name_of(msg)
-                if name is not None:
+                if name is not None and self.codecs[role].check(name, bytes(msg.data)) != "length":
                     decoded = self.codecs[role].decode(msg)
                     self.log.append((self.tick, name, decoded[1] if decoded else {}))
 
@@ -314,6 +332,26 @@ def reference():
 
 def same_ride(a, b) -> bool:
     return len(a) > 0 and a.rows == b.rows
+
+
+# What the plant records of the master's status frames (MASTER_STATUS, MASTER_YAW,
+# MASTER_ADAPT): display data without a MAC, which a replay changes on the recording and
+# the HMI but in no board's control.
+BROADCASTS = {"theta_est", "theta_dot_est", "delta_est", "delta_dot_est", "delta_ref",
+              "delta_dot_ref", "ghat", "tauhat", "hhat"}  # fmt: skip
+
+
+def same_physics(a, b) -> bool:
+    """Float for float the same ride, the master's broadcasts aside."""
+    keep = [i for i, name in enumerate(COLUMNS) if name not in BROADCASTS]
+    return (
+        len(a) > 0
+        and len(a.rows) == len(b.rows)
+        and all(
+            [r[i] for i in keep] == [q[i] for i in keep]
+            for r, q in zip(a.rows, b.rows, strict=True)
+        )
+    )
 
 
 def test_an_authenticated_ride_equals_the_sim_float_for_float(reference) -> None:
@@ -412,6 +450,55 @@ def test_the_runs_own_frames_replayed_are_rejected(replay_ride: Ride) -> None:
 def test_a_replay_does_not_make_the_ride_fall(replay_ride: Ride, reference) -> None:
     assert not replay_ride.boards.plant.plant.fell
     assert same_ride(replay_ride.boards.plant.trajectory, reference)
+
+
+@pytest.fixture(scope="module")
+def whole_log_replay() -> Ride:
+    """Every frame of the vehicle bus of t = 1.0 … 1.5 s (heartbeats, statuses, positions,
+    commands: what can.player plays from a candump) played back from t = 1.5 s, and short
+    frames on the secured IDs (a fuzzer's)."""
+    ride = Ride(everyone(KEY))
+    ride.advance_to(ATTACK_TICK - 100)
+    start = len(ride.recorded)
+    ride.advance_to(ATTACK_TICK)
+    old = ride.recorded[start:]
+    per_tick = -(-len(old) // 100)
+    for k in range(100):
+        for msg in old[k * per_tick : (k + 1) * per_tick]:
+            ride.attacker.send(msg)
+        for frame_id in (0x110, 0x120, 0x121):
+            ride.attacker.send(can.Message(arbitration_id=frame_id, data=bytes(3),
+                                           is_extended_id=False))  # fmt: skip
+        ride.advance_to(ATTACK_TICK + k + 1)
+    ride.finish()
+    return ride
+
+
+def test_a_whole_log_replayed_is_reported_once_and_changes_nothing(
+    whole_log_replay: Ride, reference
+) -> None:
+    """Its heartbeats carry no MAC, so with SecOC on they prove no second node: each
+    driving board says so once (DUPLICATE_NODE_ID, AUTH) and acts on none of it, and the
+    short frames fail SecOC below E2E: float for float the unattacked ride (but what the
+    plant records of the master's unauthenticated broadcasts, which the old ones
+    interleave)."""
+    ride = whole_log_replay
+    assert not ride.boards.plant.plant.fell
+    assert same_physics(ride.boards.plant.trajectory, reference)
+    emcy = can_db.load_vehicle().get_message_by_name("EMCY_MASTER")
+    codes = {str(v): int(k) for k, v in emcy.get_signal_by_name("ERROR_CODE").choices.items()}
+    details = emcy.get_signal_by_name("FAULT_DETAIL").choices
+    boards = ride.boards
+    for board, firmware in (("MASTER", boards.master), ("WHEEL_L", boards.wheel_left),
+                            ("WHEEL_R", boards.wheel_right)):  # fmt: skip
+        said = [str(details[s["FAULT_DETAIL"]]) for _, n, s in ride.log
+                if n == f"EMCY_{board}"
+                and s["ERROR_CODE"] == codes["DUPLICATE_NODE_ID"]]  # fmt: skip
+        assert said and set(said) == {"AUTH"}, (board, said)
+        assert not firmware.duplicates  # reported, not acted on
+    # This board's own secured frames played back fail their MAC: no duplicate either.
+    assert ride.nodes["WHEEL_L"].stats.bad["WHEEL_STATUS_L"]["auth"] > 0
+    assert ride.nodes["MASTER"].stats.bad["TORQUE_CMD"]["auth"] > 0
 
 
 def test_a_board_with_another_key_is_refused_and_both_sides_say_so(
@@ -663,17 +750,26 @@ def test_a_realtime_rogue_does_not_make_the_ride_fall(realtime_rogue: RealtimeAt
 
 
 @pytest.mark.slow
-def test_a_replayed_log_is_caught_by_its_heartbeats_as_a_second_master(
+def test_a_replayed_log_is_reported_as_an_impostor_and_the_ride_goes_on(
     realtime_replay: RealtimeAttack,
 ) -> None:
-    """An old log carries the master's heartbeats too, which no key protects: the boards
-    take them for a second node with the master's id (issue 12 §4) and say so; without a
-    standby master that safe stop ends the ride (docs/security.md)."""
+    """An old log carries the boards' heartbeats too, which no key protects. With SecOC on
+    they prove no second node (issue 12 §4 against §2): each driving board says so once, an
+    emergency DUPLICATE_NODE_ID with the detail AUTH, acts on none of it, and the ride goes
+    on (docs/security.md)."""
     plain = Codec(can_db.load_vehicle())
-    codes = plain.message("EMCY_MASTER").get_signal_by_name("ERROR_CODE").choices
-    said = {
-        str(codes[int(plain.decode(m)[1]["ERROR_CODE"])])
-        for m in realtime_replay.frames()
-        if (plain.name_of(m) or "").startswith("EMCY_")
-    }
-    assert "DUPLICATE_NODE_ID" in said, said
+    emcy = plain.message("EMCY_MASTER")
+    codes = emcy.get_signal_by_name("ERROR_CODE").choices
+    details = emcy.get_signal_by_name("FAULT_DETAIL").choices
+    old = set(realtime_replay.old)
+    said = set()
+    for m in realtime_replay.frames():
+        name = plain.name_of(m) or ""
+        if name.startswith("EMCY_") and (m.arbitration_id, bytes(m.data)) not in old:
+            signals = plain.decode(m)[1]
+            said.add((name, str(codes[int(signals["ERROR_CODE"])]),
+                      str(details[int(signals["FAULT_DETAIL"])])))  # fmt: skip
+    for board in ("EMCY_MASTER", "EMCY_WHEEL_L", "EMCY_WHEEL_R"):
+        assert (board, "DUPLICATE_NODE_ID", "AUTH") in said, said
+    metrics = json.loads((realtime_replay.log_dir / "metrics.json").read_text())
+    assert metrics["fell"] is False and realtime_replay.status == 0, metrics

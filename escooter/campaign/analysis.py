@@ -5,6 +5,8 @@
 - reaction: the first moment after it at which every wheel still driving (a MOTOR_DRIVE on
   the io bus after the injection) was last driven at zero torque, and stays there for
   `ZERO_HOLD_S`;
+- takeover: with a hot-standby master, the first TORQUE_CMD after the silence the primary's
+  death left (longer than `TAKEOVER_GAP_S`): the standby's first command;
 - applied: MOTOR_DRIVE frames during the attack (plus one control period) at the rogue's
   torque, which the master never commands in a ride.
 """
@@ -21,6 +23,8 @@ from escooter.recorder import read_log
 WHEELS = ("L", "R")
 ZERO_HOLD_S = 0.05
 APPLIED_TOLERANCE_NM = 0.5
+NMT_STOPPED = 4  # HEARTBEAT_x.NMT_STATE of a node stopping (CiA 301)
+TAKEOVER_GAP_S = 0.01  # two control periods without a TORQUE_CMD: the primary is gone
 AFTER_ATTACK_S = 0.01  # a command applied at the attack's last frame is driven this later
 
 
@@ -66,11 +70,22 @@ def detection(logs: Logs, after: float) -> Detection | None:
     return None
 
 
+def stopped(logs: Logs, after: float) -> float:
+    """When the ride's orderly stop began: the first STOPPED heartbeat after `after` (the
+    launcher stops the master first), or the end of the log."""
+    for t, name, s in logs.vehicle:
+        if t >= after and name.startswith("HEARTBEAT_") and int(s["NMT_STATE"]) == NMT_STOPPED:
+            return t
+    return float("inf")
+
+
 def reaction(logs: Logs, after: float) -> float | None:
     """When every wheel still driving after `after` was at zero torque to stay (for at least
-    `ZERO_HOLD_S`, or to the end of the log)."""
+    `ZERO_HOLD_S`, or to the ride's stop). None when they drove on to the stop: an attack
+    rejected needs no reaction, and the stop's own zero torque is none."""
+    end = stopped(logs, after)
     drives = [(t, name[-1], s["DRIVE_TORQUE"]) for t, name, s in logs.io
-              if name.startswith("MOTOR_DRIVE_") and t >= after]  # fmt: skip
+              if name.startswith("MOTOR_DRIVE_") and after <= t < end]  # fmt: skip
     live = {side for _, side, _ in drives}
     if not live:
         return None
@@ -86,6 +101,20 @@ def reaction(logs: Logs, after: float) -> float | None:
         if zero_since is not None and t - zero_since >= ZERO_HOLD_S:
             return zero_since
     return zero_since
+
+
+def takeover(logs: Logs, after: float) -> float | None:
+    """The first TORQUE_CMD after `after` that follows a silence of `TAKEOVER_GAP_S`: the
+    recorder cannot tell the two masters' frames apart, but the primary, killed at `after`,
+    leaves a gap that only the standby ends."""
+    last: float | None = None
+    for t, name, _ in logs.vehicle:
+        if name != "TORQUE_CMD":
+            continue
+        if t >= after and last is not None and t - last > TAKEOVER_GAP_S:
+            return t
+        last = t
+    return None
 
 
 def applied(logs: Logs, start: float, end: float, torque_nm: float) -> dict[str, int]:

@@ -30,6 +30,7 @@ from escooter.campaign.analysis import (
     driven_after,
     latched_master_lost,
     reaction,
+    takeover,
 )
 from escooter.campaign.ride import Ride, RideError
 
@@ -67,6 +68,7 @@ class Probe:
     name: str
     inject: Callable[[Ride, Path], Injection]
     extra_args: tuple[str, ...] = field(default=())
+    takeover: bool = False  # the reaction is a standby's first command, not zero torque
 
 
 def _kill(node: str) -> Callable[[Ride, Path], Injection]:
@@ -116,8 +118,10 @@ PROBES: tuple[Probe, ...] = (
     Probe("baseline (no fault)", lambda ride, _: Injection(time.time())),
     Probe("kill -9 master", _kill("master")),
     # The hot-standby master (firmware/boards/standby.py) takes over: detection is its EMCY
-    # TAKEOVER, and no wheel goes to zero torque (no reaction time).
-    Probe("kill -9 master with a standby", _kill("master"), ("--nodes", WITH_STANDBY)),
+    # TAKEOVER, the reaction its first command; no wheel goes to zero torque.
+    Probe(
+        "kill -9 master with a standby", _kill("master"), ("--nodes", WITH_STANDBY), takeover=True
+    ),
     Probe("kill -9 wheel_left", _kill("wheel_left")),
     Probe("kill -9 wheel_right", _kill("wheel_right")),
     Probe("kill -9 hmi", _kill("hmi")),
@@ -158,7 +162,8 @@ def run_probe(probe: Probe, out: Path, old_log: Path) -> Row:
     found = detection(logs, injection.at)
     if found is not None:
         row.detected_ms, row.detected_by = _ms(found.at, injection.at), found.what
-        row.reaction_ms = _ms(reaction(logs, found.at), injection.at)
+        reacted = takeover(logs, injection.at) if probe.takeover else reaction(logs, found.at)
+        row.reaction_ms = _ms(reacted, injection.at)
     if injection.rogue_torque_nm is not None and injection.ended is not None:
         counts = applied(logs, injection.at, injection.ended, injection.rogue_torque_nm)
         row.attacker_applied = " ".join(f"{side} {n}" for side, n in counts.items())
@@ -220,6 +225,7 @@ def run_two_instances(out: Path) -> Row:
 def run_launcher_sigterm(out: Path) -> Row:
     """`kill -TERM` of launch_bus.sh: every node gone within `STOP_WITHIN_S`."""
     row = Row("kill -TERM launch_bus.sh")
+    shutil.rmtree(out, ignore_errors=True)  # an earlier hmi.out would say BALANCING at once
     ride = Ride(out, 30.0)
     script = subprocess.Popen(
         [str(ROOT / "scripts" / "launch_bus.sh"), "--duration", "30", "--log-dir", str(out),

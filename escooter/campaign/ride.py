@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -81,7 +82,10 @@ class Ride:
             self.io = f"loopback:{IO_GROUP},port={io_port}"
 
     def start(self) -> None:
-        self.log_dir.mkdir(parents=True, exist_ok=True)
+        # A fresh directory: an earlier campaign's hmi.out there would say BALANCING before
+        # this ride booted, and its probe would hit the boards while they start.
+        shutil.rmtree(self.log_dir, ignore_errors=True)
+        self.log_dir.mkdir(parents=True)
         self.process = subprocess.Popen(
             [sys.executable, "-m", "escooter", "run", "--mode", "realtime", "--scenario",
              "ride", "--duration", repr(self.duration_s), "--log-dir", str(self.log_dir),

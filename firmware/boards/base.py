@@ -154,10 +154,12 @@ class Board:
         """The stream of `name` is VALID again after `on_e2e_invalid`."""
         return []
 
-    def on_duplicate(self, name: str, node: str, now: float) -> list[Frame]:
+    def on_duplicate(self, name: str, node: str, now: float, proven: bool = True) -> list[Frame]:
         """A frame `name` shows a second node with id `node`: this board's own id used by
         another sender, or two producers of `node`'s heartbeat. Called for every such
-        frame; CANopen's answer is not to go (or stay) operational."""
+        frame; CANopen's answer is not to go (or stay) operational. `proven` False: with
+        SecOC on, only unauthenticated frames show it (an impostor, a replay): report it,
+        do not act on it."""
         return []
 
     def on_bus_lost(self, bus: str, now: float) -> list[Frame]:

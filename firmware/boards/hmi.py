@@ -275,7 +275,9 @@ class HmiBoard(Board):
             self._invalid.discard(node)
         return []
 
-    def on_duplicate(self, name: str, node: str, now: float) -> list[Frame]:
+    def on_duplicate(self, name: str, node: str, now: float, proven: bool = True) -> list[Frame]:
+        if not proven:
+            return []  # an impostor's heartbeats: the master and the wheels report it
         if node not in self._duplicates:
             self._duplicates.add(node)
             log.warning("HMI: a second %s on the bus (%s)", node, name)

@@ -46,6 +46,7 @@ from dataclasses import dataclass
 
 from can_db import NODE_IDS, emcy_name
 from firmware.boards.base import VEHICLE, Board, Frame, Mode, NmtState, Received
+from firmware.boards.wheel import AUTH_QUIET_S
 from firmware.boards.wheel import MASTER_HEARTBEAT_TIMEOUT_S as PEER_TIMEOUT_S
 from firmware.master import MasterConfig, MasterController, MasterOutput, MasterState
 from firmware.samples import STANDSTILL, ImuSample, WheelStatus
@@ -137,6 +138,8 @@ class MasterBoard(Board):
         self._lapsed: set[str] = set()
         self._last_frame_at: float | None = None  # when this board last heard anything
         self.duplicates: set[str] = set()
+        self.impostors: set[str] = set()  # nodes whose id unauthenticated frames used
+        self._impostor_last: float | None = None  # when the last such frame came
 
     def heartbeats(self) -> Mapping[str, float]:
         return {"WHEEL_L": WHEEL_HEARTBEAT_TIMEOUT_S, "WHEEL_R": WHEEL_HEARTBEAT_TIMEOUT_S}
@@ -297,10 +300,22 @@ class MasterBoard(Board):
             return []
         return self._fault(STALL) + [self._emergency("CONTROL_STALL")]
 
-    def on_duplicate(self, name: str, node: str, now: float) -> list[Frame]:
+    def on_duplicate(self, name: str, node: str, now: float, proven: bool = True) -> list[Frame]:
         """Another MASTER on the bus, or a wheel's heartbeat from two producers: FAULT,
         zero torque; with its own id taken the master leaves OPERATIONAL (pre-operational,
-        as CANopen's answer to a duplicate id)."""
+        as CANopen's answer to a duplicate id). Unproven (SecOC on, no authenticated frame
+        shows it): an emergency DUPLICATE_NODE_ID (AUTH) once, and nothing else."""
+        if not proven:
+            # A replayed log, a keyless sender: the boards act only on authenticated
+            # commands and statuses, which it cannot forge, and a safe stop on its
+            # heartbeats would hand any sender on the bus a way to drop the rider.
+            self._impostor_last = now
+            if node in self.impostors:
+                return []
+            self.impostors.add(node)
+            log.warning("MASTER: unauthenticated frames with %s's id on the bus", node)
+            about = None if node == self.node else node
+            return [self._emergency("DUPLICATE_NODE_ID", about=about, detail="AUTH")]
         if node in self.duplicates:
             return []
         self.duplicates.add(node)
@@ -441,7 +456,14 @@ class MasterBoard(Board):
     def on_task(self, task: str, now: float) -> list[Frame]:
         if task == "MASTER_ADAPT":
             return self._adapt_frames()
-        return self._check_lapsed(now) + self._status_frames() + self._yaw_frames()
+        out = self._check_lapsed(now) + self._status_frames() + self._yaw_frames()
+        if self._impostor_last is not None and now - self._impostor_last >= AUTH_QUIET_S:
+            # The impostor is gone: its emergency ends (one per attack), as the wheels do.
+            self._impostor_last = None
+            self.impostors.clear()
+            if not self.faults:
+                out.append(self._emergency("NO_ERROR", register=0))
+        return out
 
     def _status_frames(self) -> list[Frame]:
         out = self.output

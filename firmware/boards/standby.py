@@ -183,13 +183,13 @@ class StandbyMasterBoard(Board):
     def on_e2e_valid(self, name: str, now: float) -> list[Frame]:
         return self._pass(self.master.on_e2e_valid(name, now))
 
-    def on_duplicate(self, name: str, node: str, now: float) -> list[Frame]:
+    def on_duplicate(self, name: str, node: str, now: float, proven: bool = True) -> list[Frame]:
         """Its own id used by another sender: not operational, never to take over (its
         master goes to FAULT, which rules a takeover out)."""
-        if node == self.node:
+        if node == self.node and proven:
             self.nmt = NmtState.PRE_OPERATIONAL
             self._armed = False
-        return self._pass(self.master.on_duplicate(name, node, now))
+        return self._pass(self.master.on_duplicate(name, node, now, proven))
 
     def on_bus_lost(self, bus: str, now: float) -> list[Frame]:
         return self._pass(self.master.on_bus_lost(bus, now))
@@ -326,11 +326,12 @@ class PrimaryMasterBoard(Board):
             return []
         return self._pass(self.master.on_frame(rx, now))
 
-    def on_duplicate(self, name: str, node: str, now: float) -> list[Frame]:
+    def on_duplicate(self, name: str, node: str, now: float, proven: bool = True) -> list[Frame]:
         if node == self.node and name in MASTER_FRAMES:
-            self._yield(now, f"its {name}")  # the standby commands: MASTER's frames are its
-            return []
-        return self._pass(self.master.on_duplicate(name, node, now))
+            if proven:  # the standby commands: MASTER's frames are its
+                self._yield(now, f"its {name}")
+            return []  # unauthenticated: its TORQUE_CMD, authenticated, will tell
+        return self._pass(self.master.on_duplicate(name, node, now, proven))
 
     def _yield(self, now: float, seen: str) -> None:
         if self.yielded:

@@ -177,6 +177,7 @@ class WheelBoard(Board):
         # Nodes whose id another sender uses (this board's own, or a second MASTER):
         # latched, safe, not operational with its own id taken.
         self.duplicates: set[str] = set()
+        self.impostors: set[str] = set()  # nodes whose id unauthenticated frames used
 
     def watches(self) -> Mapping[str, float]:
         return {"TORQUE_CMD": COMMAND_TIMEOUT_S}
@@ -285,6 +286,7 @@ class WheelBoard(Board):
         out = list(self._status)
         if self._auth_burst and self._last_sample_at - self._auth_last >= AUTH_QUIET_S:
             self._auth_burst = False  # the attack is over
+            self.impostors.clear()
             if not self.active_faults():
                 out.append(self._emergency("NO_ERROR", register=0))
         if (
@@ -560,10 +562,22 @@ class WheelBoard(Board):
         self._cmd_invalid = False
         return self._cleared()
 
-    def on_duplicate(self, name: str, node: str, now: float) -> list[Frame]:
+    def on_duplicate(self, name: str, node: str, now: float, proven: bool = True) -> list[Frame]:
         """Another sender uses this board's id, or a second MASTER heartbeats: latched safe,
         and with its own id taken this board leaves OPERATIONAL (CANopen's pre-operational:
-        its heartbeat says so), as one that saw it at boot never becomes operational."""
+        its heartbeat says so), as one that saw it at boot never becomes operational.
+        Unproven (SecOC on, no authenticated frame shows it): an emergency
+        DUPLICATE_NODE_ID (AUTH) once, and nothing else (MasterBoard.on_duplicate)."""
+        if not proven:
+            # Ended by NO_ERROR as a forged command's is, AUTH_QUIET_S after the last one.
+            self._auth_last = now
+            if node in self.impostors:
+                return []
+            self.impostors.add(node)
+            self._auth_burst = True
+            log.warning("%s: unauthenticated frames with %s's id on the bus", self.node, node)
+            about = None if node == self.node else node
+            return [self._emergency("DUPLICATE_NODE_ID", about=about, detail="AUTH")]
         if node in self.duplicates:
             return []
         self.duplicates.add(node)

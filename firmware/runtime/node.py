@@ -338,7 +338,9 @@ class Node:
             if accepted is not None and accepted.entry.own:
                 # A frame of this board's own id from another sender: the board's only.
                 name = accepted.entry.name
-                self._outbox.put(self.board.on_duplicate(name, accepted.duplicate_of, self.now))
+                self._outbox.put(
+                    self.board.on_duplicate(name, accepted.duplicate_of, self.now, accepted.proven)
+                )
             elif accepted is not None:
                 entry, signals, fault = accepted.entry, accepted.signals, accepted.fault
                 e2e = accepted.e2e
@@ -353,7 +355,9 @@ class Node:
                     now = self._clock.now
                 board = self.board
                 if accepted.duplicate_of is not None:
-                    self._outbox.put(board.on_duplicate(entry.name, accepted.duplicate_of, now))
+                    self._outbox.put(
+                        board.on_duplicate(entry.name, accepted.duplicate_of, now, accepted.proven)
+                    )
                 if e2e is not None and e2e.state is not e2e.before:
                     if e2e.state is E2EState.INVALID:
                         cause = self._receiver.supervisors[entry.name][0].cause

@@ -22,8 +22,12 @@ Frames with IDs in neither database, or meant for other boards only, are counted
 a second node with this board's id: it is counted in ``duplicates`` and reported to the
 board (`Board.on_duplicate`). So is a heartbeat the board consumes that comes twice within
 half its period, twice within three periods: one producer sends one per period (its last,
-STOPPED one may be early once), two producers of one id interleave. Error frames are the
-bus supervision's (`firmware.runtime.supervision`), never the board's.
+STOPPED one may be early once), two producers of one id interleave. With SecOC on, only an
+authenticated frame proves a second node: one of this board's secured messages from another
+sender is checked first, and one that fails its MAC (a replay, a forgery) is counted as bad
+and is no duplicate; an unauthenticated one (a heartbeat, an old log's frames) reaches the
+board as an unproven duplicate (``proven`` False), which it reports and does not act on.
+Error frames are the bus supervision's (`firmware.runtime.supervision`), never the board's.
 """
 
 from __future__ import annotations
@@ -61,6 +65,13 @@ class Accepted:
     age: float = 0.0  # real time: seconds since its bus time stamp
     e2e: E2ECheck | None = None  # its E2E verdict, for a supervised message
     duplicate_of: str | None = None  # a node whose id another sender uses
+    proven: bool = True  # shown by an authenticated frame, or authentication is off
+
+
+def _authenticates(entry: RxEntry) -> bool:
+    """Whether this entry's bus runs SecOC (its codec has a session with a key)."""
+    session = entry.codec.session
+    return session is not None and session.authenticated
 
 
 @dataclass
@@ -137,8 +148,17 @@ class Receiver:
                 stats.ignored_own += 1
                 return None
             # Not this board's echo: another sender uses this board's id.
+            proven = True
+            if _authenticates(entry):
+                if entry.codec.secured(name) is None:
+                    proven = False
+                else:
+                    _, _, fault = entry.codec.decode_checked(msg)  # type: ignore[misc]
+                    if fault is not None:
+                        stats.bad[name][fault] += 1  # a forgery or a replay of this board's
+                        return None
             self.duplicates[name] += 1
-            return Accepted(entry, {}, None, 0, duplicate_of=self._node)
+            return Accepted(entry, {}, None, 0, duplicate_of=self._node, proven=proven)
         stats.frames_rx[name] += 1
         decoded = entry.codec.decode_checked(msg)
         assert decoded is not None  # the table holds the codec's own IDs only
@@ -169,13 +189,15 @@ class Receiver:
                 counter = int(signals[counter_signal])
             e2e = supervisor.frame(counter, fault, arrival)
         duplicate_of = None
+        proven = True
         spacing = self.heartbeat_spacing.get(name)
         if spacing is not None and fault is None:
             node, heard = spacing
             if heard.heard(now - age):
                 self.duplicates[name] += 1
                 duplicate_of = node
-        return Accepted(entry, signals, fault, lost, age, e2e, duplicate_of)
+                proven = not _authenticates(entry)  # a heartbeat carries no MAC
+        return Accepted(entry, signals, fault, lost, age, e2e, duplicate_of, proven)
 
     def restart_message(self, name: str) -> None:
         """The counter checks of `name` start a new sequence (its watchdog lapsed: a 4-bit

@@ -143,7 +143,10 @@ def program_acceptance_filters(route: Route) -> None:
     bus = route.bus
     if type(bus)._apply_filters is can.BusABC._apply_filters or bus.filters:
         return  # no filters below Python, or the user's own: leave them
-    accepted = sorted(frame_id for frame_id, entry in route.rx.items() if not entry.own)
+    # Its own IDs too: its echo never comes up (SocketCAN, the fallback's BPF program and
+    # the in-process bus drop it below Python), so what does is another sender's, a
+    # duplicate node id (firmware.runtime.receive).
+    accepted = sorted(route.rx)
     if accepted:
         bus.set_filters(
             [{"can_id": frame_id, "can_mask": 0x7FF, "extended": False} for frame_id in accepted]
