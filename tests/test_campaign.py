@@ -120,3 +120,15 @@ def test_after_a_stall_non_zero_drives_are_counted_and_the_latch_is_read() -> No
     cleared = [*status, (5.5, "WHEEL_STATUS_L", {"FAULT_MASTER_LOST": 0.0})]
     assert latched_master_lost(Logs(cleared, []), after=1.5) is False
     assert latched_master_lost(Logs(status, []), after=9.0) is None
+
+
+def test_every_chosen_probe_has_its_row_even_one_that_names_itself_otherwise(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from escooter.campaign import report
+
+    said = Row("disk full (1 MiB log dir)", note="its own words")
+    monkeypatch.setattr(report, "SPECIAL", {"disk full": lambda out: said})
+    assert report.run_campaign(["disk full"], tmp_path, progress=False) == [said]
+    saved = (tmp_path / report.ROWS_FILE).read_text().splitlines()
+    assert [json.loads(line)["probe"] for line in saved] == [said.probe]

@@ -38,7 +38,7 @@ SETTLE_S = 3.0  # after BALANCING, before the fault: the ride under way
 RIDE_S = 14.0  # each probe's ride; the fault comes at about 6-8 s of it
 ROOT = Path(__file__).resolve().parents[2]
 STOP_WITHIN_S = 2.0  # issue 12: a SIGTERM of launch_bus.sh stops every node within this
-DISK_BYTES = 2 << 20  # the small disk of the disk-full probe: full a few seconds in
+DISK_BYTES = 1 << 20  # the small disk of the disk-full probe: full a few seconds in
 WITH_STANDBY = "master,wheel_left,wheel_right,hmi,master_standby"
 
 
@@ -210,15 +210,22 @@ def run_two_instances(out: Path) -> Row:
         )  # fmt: skip
         for name in ("first", "second")
     ]
-    codes, fell = [], []
-    for ride in rides:
+    codes, fell, said = [], [], []
+    for name, ride in zip(("first", "second"), rides, strict=True):
         stdout, _ = ride.communicate(timeout=300)
         codes.append(ride.returncode)
         with contextlib.suppress(ValueError):
-            fell.append(bool(json.loads(stdout).get("fell")))
+            metrics = json.loads(stdout)
+            fell.append(bool(metrics.get("fell")))
+            emcy = sorted({f"{sender}:{code}" for _, sender, code in metrics["emergencies"]})
+            said.append(f"{name}: {', '.join(emcy) or 'no EMCY'}")
     row.exit_code = max(codes)
     row.fell = any(fell) if fell else None
-    row.note = f"exit codes {codes}"
+    # Had they shared a bus, each master would have heard the other's authenticated
+    # frames: DUPLICATE_NODE_ID, proven. A fault of another kind is the host's two cores
+    # running two real-time rides at once.
+    shared = any("DUPLICATE_NODE_ID" in line for line in said)
+    row.note = f"exit codes {codes}; a bus shared: {_yes(shared)}; " + "; ".join(said)
     return row
 
 

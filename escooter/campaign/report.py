@@ -57,7 +57,7 @@ def run_campaign(chosen: Sequence[str], out: Path, progress: bool = True) -> lis
     todo = list(chosen)
     if any("replay" in n for n in todo) and baseline.name not in todo:
         todo.insert(0, baseline.name)
-    rows = []
+    rows: list[tuple[str, Row]] = []
     bar = tqdm(todo, unit="probe", disable=not progress)
     with open(out / ROWS_FILE, "a") as saved:
         for name in bar:
@@ -71,10 +71,11 @@ def run_campaign(chosen: Sequence[str], out: Path, progress: bool = True) -> lis
             except Exception as error:  # one probe's failure must not lose the others' rows
                 log.exception("probe %r failed", name)
                 row = Row(name, note=f"the probe itself failed: {type(error).__name__}: {error}")
-            rows.append(row)
+            rows.append((name, row))
             saved.write(json.dumps(dataclasses.asdict(row)) + "\n")
             saved.flush()
-    return [r for r in rows if r.probe in chosen]
+    # By the probe's name, not its row's: a row may say more ("disk full (1 MiB log dir)").
+    return [row for name, row in rows if name in chosen]
 
 
 def _cell(value: object) -> str:

@@ -55,6 +55,8 @@ log = logging.getLogger(__name__)
 
 COUNTER_MODULO = 16
 WHEEL_HEARTBEAT_TIMEOUT_S = 0.3
+HMI = "HMI"
+HMI_HEARTBEAT_TIMEOUT_S = 0.3  # three of its 100 ms heartbeats, as the wheels'
 STATUS_PERIOD_S = 0.02  # MASTER_STATUS and MASTER_YAW (their GenMsgCycleTime)
 ADAPT_PERIOD_S = 0.04  # MASTER_ADAPT: ĝ and τ̂ move slowly, and the bus has little room left
 HEARD_KEPT = 6  # ticks of wheel status kept, below half the counter's 16
@@ -126,6 +128,7 @@ class MasterBoard(Board):
         # Wheels whose heartbeat lapsed before the first control period: not up yet, no
         # fault until that period runs without them.
         self._missing: set[str] = set()
+        self.hmi_lost = False  # the display's heartbeat lapsed: said, never a FAULT
         self.waits = 0  # control periods run without a wheel status of the previous tick
         self.skipped = 0  # lock-step: ticks never run, a sample of theirs lost
         self.stale_periods = 0  # real time: periods skipped, their samples already stale
@@ -142,7 +145,11 @@ class MasterBoard(Board):
         self._impostor_last: float | None = None  # when the last such frame came
 
     def heartbeats(self) -> Mapping[str, float]:
-        return {"WHEEL_L": WHEEL_HEARTBEAT_TIMEOUT_S, "WHEEL_R": WHEEL_HEARTBEAT_TIMEOUT_S}
+        return {
+            "WHEEL_L": WHEEL_HEARTBEAT_TIMEOUT_S,
+            "WHEEL_R": WHEEL_HEARTBEAT_TIMEOUT_S,
+            HMI: HMI_HEARTBEAT_TIMEOUT_S,
+        }
 
     @property
     def _period_s(self) -> float:
@@ -512,7 +519,7 @@ class MasterBoard(Board):
                 "FAULT_IMU_TIMEOUT": int(IMU_TIMEOUT in self.faults),
                 "FAULT_WHEEL_L": int("WHEEL_L" in self.faults),
                 "FAULT_WHEEL_R": int("WHEEL_R" in self.faults),
-                "FAULT_HMI_LOST": 0,
+                "FAULT_HMI_LOST": int(self.hmi_lost),
                 "FAULT_BAD_FRAME": int(bool({BAD_FRAME, DUPLICATE} & self.faults)),
                 "FAULT_BUS_ERROR": int(any(f.startswith(BUS_FAULT) for f in self.faults)),
                 "TORQUE_SATURATED": int(saturated),
@@ -520,14 +527,23 @@ class MasterBoard(Board):
         )
 
     def on_node_lost(self, node: str, now: float) -> list[Frame]:
-        """A wheel driver silent for 300 ms: the scooter cannot balance on one motor."""
+        """A wheel driver silent for 300 ms: the scooter cannot balance on one motor. The
+        HMI silent: FAULT_HMI_LOST and an emergency, and the ride goes on (the display is no
+        part of the balance loop; stopping the motors for it would drop the rider)."""
+        if node == HMI:
+            self.hmi_lost = True
+            return [self._emergency("HEARTBEAT_LOST", about=HMI)]
         if self.output is None:
             self._missing.add(node)  # nothing commanded yet: see _control
             return []
         return self._fault(node) + [self._emergency("HEARTBEAT_LOST", about=node)]
 
     def on_node_back(self, node: str, now: float) -> list[Frame]:
-        """A wheel late at boot is taken back; after the first control period, not."""
+        """A wheel late at boot is taken back; after the first control period, not. The HMI
+        back clears its bit, and NO_ERROR when nothing else is wrong."""
+        if node == HMI:
+            self.hmi_lost = False
+            return [] if self.faults else [self._emergency("NO_ERROR", register=0)]
         self._missing.discard(node)  # never announced: nothing to clear on the bus
         return []
 
