@@ -39,7 +39,7 @@ class Rig:
         # Threads of one process hold no 15 ms deadline (the GIL hands the core round in
         # slices of 5 ms and more): the timeouts on statuses and the E2E arrival
         # tolerance are widened here, and this rig checks what happens, not when (the
-        # multi-process bus times them: tests/test_faults_active.py, scripts/safety_times.py).
+        # multi-process bus times them: tests/test_faults_active.py, escooter campaign).
         self.master = MasterBoard(
             MasterBoardConfig(
                 MasterConfig(calibration_s=0.05),

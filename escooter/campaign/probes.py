@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -210,10 +211,12 @@ def run_two_instances(out: Path) -> Row:
         )  # fmt: skip
         for name in ("first", "second")
     ]
-    codes, fell, said = [], [], []
+    codes, fell, said, buses = [], [], [], []
     for name, ride in zip(("first", "second"), rides, strict=True):
-        stdout, _ = ride.communicate(timeout=300)
+        stdout, stderr = ride.communicate(timeout=300)
         codes.append(ride.returncode)
+        # "escooter run: vehicle bus SPEC; sniff it with: …", as each run announces them.
+        buses.append(set(re.findall(rb"run: (\w+ bus \S+);", stderr)))
         with contextlib.suppress(ValueError):
             metrics = json.loads(stdout)
             fell.append(bool(metrics.get("fell")))
@@ -221,10 +224,7 @@ def run_two_instances(out: Path) -> Row:
             said.append(f"{name}: {', '.join(emcy) or 'no EMCY'}")
     row.exit_code = max(codes)
     row.fell = any(fell) if fell else None
-    # Had they shared a bus, each master would have heard the other's authenticated
-    # frames: DUPLICATE_NODE_ID, proven. A fault of another kind is the host's two cores
-    # running two real-time rides at once.
-    shared = any("DUPLICATE_NODE_ID" in line for line in said)
+    shared = bool(buses[0] & buses[1]) if all(buses) else None
     row.note = f"exit codes {codes}; a bus shared: {_yes(shared)}; " + "; ".join(said)
     return row
 
