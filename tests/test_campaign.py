@@ -89,6 +89,8 @@ def test_applied_counts_drives_at_the_rogue_torque_within_the_attack() -> None:
 
 def test_probes_are_chosen_by_a_word_and_a_wrong_word_is_refused() -> None:
     assert select(["sigstop"]) == ["SIGSTOP master 150 ms", "SIGSTOP master 400 ms"]
+    assert select(["kill -9 master"]) == ["kill -9 master"]  # a whole name: that one
+    assert "kill -9 master with a standby" in select(["master"])
     with pytest.raises(ValueError, match="no probe matches 'nosuch'"):
         select(["nosuch"])
     text = table([Row("kill -9 master", 51.2, "EMCY_WHEEL_L:X", 55.0, fell=True, exit_code=0)])

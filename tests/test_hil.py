@@ -25,6 +25,7 @@ import pytest
 
 import can_db
 from can_db.codec import Codec
+from escooter.exit_codes import EXIT_FELL, EXIT_SAFETY_STOP
 from escooter.recorder import read_log
 from escooter.slcan_pty import SlcanPty
 from firmware.runtime.loopback import LoopbackMulticastBus, free_ports
@@ -126,9 +127,10 @@ def wait_for_boot(buses: Buses, wheel: subprocess.Popen[str]) -> None:
             raise AssertionError(f"the wheel never booted: {wheel.communicate()[1]}") from None
 
 
-def finish(run: subprocess.Popen[str]) -> dict:
+def finish(run: subprocess.Popen[str], *codes: int) -> dict:
+    """The run's metrics, once it exited with one of `codes` (0 when none is given)."""
     out, err = run.communicate(timeout=120)
-    assert run.returncode == 0, err
+    assert run.returncode in (codes or (0,)), err
     return json.loads(out)
 
 
@@ -145,8 +147,10 @@ def stop(wheel: subprocess.Popen[str]) -> tuple[int, str]:
 
 # The comparison assumes a machine that holds real time: the reference's tick latency p50
 # was 1.0-1.35 ms on the machines this test was set on. Above this, the comparison measures
-# the CPU, not the adapter path.
-SLOW_MACHINE_P50_MS = 2.5
+# the CPU, not the adapter path: on a machine at a p50 of 2.2 ms the wheel behind the
+# adapter ran at a p50 of 4.1 ms and missed 151 of 1000 drives (2026-12-24), and the master,
+# which times the statuses out at 3 periods (issue 12 §3), let the rider fall now and then.
+SLOW_MACHINE_P50_MS = 1.8
 
 
 def test_a_ride_with_a_wheel_behind_the_slcan_adapter_matches_the_fallback(
@@ -221,7 +225,9 @@ def test_unplugging_the_adapter_mid_ride_stops_the_wheel_and_faults_the_master(
         adapter.pty.unplug()
         assert wheel.wait(timeout=10) == 1
         gone_at = time.time()
-        metrics = finish(run)
+        # Zero torque with a wheel gone: a self-balancing scooter drops its rider (exit 3),
+        # unless the scenario ends first (the master's FAULT never cleared: exit 4).
+        metrics = finish(run, EXIT_FELL, EXIT_SAFETY_STOP)
     finally:
         code, err = stop(wheel)
         if run is not None and run.poll() is None:
@@ -245,14 +251,14 @@ def test_unplugging_the_adapter_mid_ride_stops_the_wheel_and_faults_the_master(
     assert after and all(torque == 0.0 for _, torque in after)
     assert after[0][0] - unplugged_at < 0.1
     assert any(torque != 0.0 for t, torque in drives if t < unplugged_at)  # it was driving
-    # The master misses the heartbeat (300 ms) and goes to FAULT with zero torque.
+    # The master misses the wheel's statuses (3 periods, issue 12 §3) and goes to FAULT with
+    # zero torque, long before its heartbeat (300 ms) would have said so.
     vehicle = read_log(tmp_path / "vehicle.log", VEH)
     fault = next(
         t for t, n, s in vehicle
         if n == "MASTER_STATUS" and s["STATE"] == FAULT and s["FAULT_WHEEL_R"] == 1
     )  # fmt: skip
-    # Its last heartbeat came up to 100 ms before the unplug: FAULT 200-300 ms after it.
-    assert 0.15 < fault - unplugged_at < 0.6
+    assert 0.0 < fault - unplugged_at < 0.1
     commands = [s for t, n, s in vehicle if n == "TORQUE_CMD" and t > fault]
     # FAULT_STOP until the run's end stops the master (its last word is MODE OFF).
     assert commands and all(s["TORQUE_L"] == s["TORQUE_R"] == 0 for s in commands)

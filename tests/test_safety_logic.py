@@ -225,6 +225,8 @@ def test_master_goes_safe_on_an_invalid_wheel_status_and_shows_bad_frame() -> No
 def test_master_says_the_hmi_is_lost_and_rides_on() -> None:
     m = master()
     ride(m, range(0, 10))
+    assert m.on_node_lost("HMI", 0.3) == []  # never heard: a scooter without a display
+    m.on_frame(rx(VEHICLE, "HEARTBEAT_HMI", NMT_STATE=5), 0.35)
     out = m.on_node_lost("HMI", 0.05)
     assert codes(out) == ["HEARTBEAT_LOST"] and not m.faults
     assert [f.signals["FAULT_NODE"] for f in out] == [4]  # the DBC's HMI

@@ -31,7 +31,8 @@ def _slug(name: str) -> str:
 
 
 def select(wanted: Sequence[str] | None) -> list[str]:
-    """The probes whose names contain one of `wanted` (all when None).
+    """The probes whose names contain one of `wanted` (all when None); a word that is a
+    probe's whole name chooses that one alone ("kill -9 master", not its standby's).
 
     :raises ValueError: a word that names no probe.
     """
@@ -40,7 +41,8 @@ def select(wanted: Sequence[str] | None) -> list[str]:
         return every
     chosen = []
     for word in wanted:
-        hits = [n for n in every if word.lower() in n.lower()]
+        exact = [n for n in every if word.lower() == n.lower()]
+        hits = exact or [n for n in every if word.lower() in n.lower()]
         if not hits:
             raise ValueError(f"no probe matches {word!r}; the probes: {'; '.join(every)}")
         chosen += [n for n in hits if n not in chosen]

@@ -44,7 +44,7 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 
-from can_db import NODE_IDS, emcy_name
+from can_db import NODE_IDS, emcy_name, heartbeat_name
 from firmware.boards.base import VEHICLE, Board, Frame, Mode, NmtState, Received
 from firmware.boards.wheel import AUTH_QUIET_S
 from firmware.boards.wheel import MASTER_HEARTBEAT_TIMEOUT_S as PEER_TIMEOUT_S
@@ -56,6 +56,7 @@ log = logging.getLogger(__name__)
 COUNTER_MODULO = 16
 WHEEL_HEARTBEAT_TIMEOUT_S = 0.3
 HMI = "HMI"
+HMI_HEARTBEAT = heartbeat_name(HMI)
 HMI_HEARTBEAT_TIMEOUT_S = 0.3  # three of its 100 ms heartbeats, as the wheels'
 STATUS_PERIOD_S = 0.02  # MASTER_STATUS and MASTER_YAW (their GenMsgCycleTime)
 ADAPT_PERIOD_S = 0.04  # MASTER_ADAPT: ĝ and τ̂ move slowly, and the bus has little room left
@@ -129,6 +130,7 @@ class MasterBoard(Board):
         # fault until that period runs without them.
         self._missing: set[str] = set()
         self.hmi_lost = False  # the display's heartbeat lapsed: said, never a FAULT
+        self._hmi_heard = False  # a scooter may run without a display: none, none lost
         self.waits = 0  # control periods run without a wheel status of the previous tick
         self.skipped = 0  # lock-step: ticks never run, a sample of theirs lost
         self.stale_periods = 0  # real time: periods skipped, their samples already stale
@@ -188,6 +190,8 @@ class MasterBoard(Board):
         self._last_frame_at = now
         if rx.fault not in (None, "repeated") or not rx.usable:
             return []
+        if name == HMI_HEARTBEAT:
+            self._hmi_heard = True
         if name in SAMPLES:
             if name == IMU_WATCHED:
                 self._imu_heard(int(frame.signals["TICK_LOW"]))  # late or not, it is alive
@@ -531,6 +535,8 @@ class MasterBoard(Board):
         HMI silent: FAULT_HMI_LOST and an emergency, and the ride goes on (the display is no
         part of the balance loop; stopping the motors for it would drop the rider)."""
         if node == HMI:
+            if not self._hmi_heard:
+                return []  # never up (no display, or one not booted yet): nothing lost
             self.hmi_lost = True
             return [self._emergency("HEARTBEAT_LOST", about=HMI)]
         if self.output is None:
@@ -542,8 +548,10 @@ class MasterBoard(Board):
         """A wheel late at boot is taken back; after the first control period, not. The HMI
         back clears its bit, and NO_ERROR when nothing else is wrong."""
         if node == HMI:
-            self.hmi_lost = False
-            return [] if self.faults else [self._emergency("NO_ERROR", register=0)]
+            was_lost, self.hmi_lost = self.hmi_lost, False
+            if not was_lost or self.faults:
+                return []  # a display booting late was never lost
+            return [self._emergency("NO_ERROR", register=0)]
         self._missing.discard(node)  # never announced: nothing to clear on the bus
         return []
 
