@@ -773,3 +773,42 @@ def test_a_replayed_log_is_reported_as_an_impostor_and_the_ride_goes_on(
         assert (board, "DUPLICATE_NODE_ID", "AUTH") in said, said
     metrics = json.loads((realtime_replay.log_dir / "metrics.json").read_text())
     assert metrics["fell"] is False and realtime_replay.status == 0, metrics
+
+
+def test_a_second_board_with_the_key_is_proven_by_three_frames_not_one(plain: Codec) -> None:
+    """One frame of this board's own id that verifies may be a replayed frame whose 16-bit
+    MAC matched another freshness value: a second board is proven by three within 0.1 s
+    (it sends every period); a frame that fails its MAC is counted, never a duplicate."""
+    from types import SimpleNamespace
+
+    from firmware.runtime.receive import PROOF_FRAMES, Receiver
+    from firmware.runtime.routing import RxEntry, message_info
+    from firmware.runtime.stats import NodeStats
+
+    clock = FakeClock()
+    own = plain.with_session(SecOCSession(KEY, "WHEEL_L", clock))
+    twin = plain.with_session(SecOCSession(KEY, "WHEEL_L", clock))
+    name = "WHEEL_STATUS_L"
+    info = message_info(own, name, "WHEEL_L")
+    entry = RxEntry(VEHICLE, name, own, info, (VEHICLE, name), own=True, tick=False)
+    route = SimpleNamespace(rx={own.message(name).frame_id: entry})
+    stats = NodeStats()
+    receiver = Receiver(stats, node="WHEEL_L")
+    values = {s: 0 for s in info.required}
+
+    def frame(codec: Codec, counter: int) -> can.Message:
+        msg = codec.encode(name, {**values, "WHEEL_STATUS_COUNTER": counter})
+        msg.is_rx = True  # another sender's
+        return msg
+
+    sent = [frame(own, k) for k in range(5)]  # this board's own, on the bus
+    clock.t += PERIOD_S
+    assert receiver.accept(sent[0], route, now=clock.t) is None  # played back: stale
+    assert stats.bad[name]["auth"] == 1 and not receiver.duplicates
+    accepted = []
+    for k in range(PROOF_FRAMES):
+        clock.t += PERIOD_S
+        accepted.append(receiver.accept(frame(twin, (5 + k) % 16), route, now=clock.t))
+    assert accepted[:-1] == [None] * (PROOF_FRAMES - 1)  # one or two: not yet
+    assert accepted[-1] is not None and accepted[-1].duplicate_of == "WHEEL_L"
+    assert accepted[-1].proven and receiver.duplicates[name] == 1

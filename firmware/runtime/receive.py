@@ -22,11 +22,13 @@ Frames with IDs in neither database, or meant for other boards only, are counted
 a second node with this board's id: it is counted in ``duplicates`` and reported to the
 board (`Board.on_duplicate`). So is a heartbeat the board consumes that comes twice within
 half its period, twice within three periods: one producer sends one per period (its last,
-STOPPED one may be early once), two producers of one id interleave. With SecOC on, only an
-authenticated frame proves a second node: one of this board's secured messages from another
-sender is checked first, and one that fails its MAC (a replay, a forgery) is counted as bad
-and is no duplicate; an unauthenticated one (a heartbeat, an old log's frames) reaches the
-board as an unproven duplicate (``proven`` False), which it reports and does not act on.
+STOPPED one may be early once), two producers of one id interleave.
+
+With SecOC on, only authenticated frames prove a second node. This board's secured messages
+from another sender are verified first: one that fails its MAC (a replay, a forgery) is
+counted as bad and is no duplicate, and `PROOF_FRAMES` that verify within `PROOF_WINDOW_S`
+prove one. An unauthenticated one (a heartbeat, an old log's frames) reaches the board as an
+unproven duplicate (``proven`` False), which it reports and does not act on.
 Error frames are the bus supervision's (`firmware.runtime.supervision`), never the board's.
 """
 
@@ -52,6 +54,12 @@ MAX_PLAUSIBLE_AGE_S = 5.0
 HEARTBEAT_CLOSE_SHARE = 0.5
 # ... when it happens twice within this many periods.
 HEARTBEAT_CLOSE_WITHIN_PERIODS = 3.0
+# A second board with this one's id and the key is proven by this many of its secured
+# frames verifying within this long (it sends one every period): one alone may be a replayed
+# frame whose 16-bit MAC matched another freshness value (a replay tries 4-5 a frame, so a
+# 3 s replay of a wheel's frames made one such match in about one run of ten).
+PROOF_FRAMES = 3
+PROOF_WINDOW_S = 0.1
 
 
 @dataclass(frozen=True, slots=True)
@@ -113,6 +121,8 @@ class Receiver:
         # Heartbeat message name → its producer's node and when its heartbeats came.
         self.heartbeat_spacing: dict[str, tuple[str, _HeartbeatSpacing]] = {}
         self.duplicates: Counter[str] = Counter()  # by message name
+        # This board's secured messages: when the last ones from another sender verified.
+        self._own_verified: dict[str, deque[float]] = {}
         self._realtime = realtime
         self._wall_time = wall_time  # the clock of python-can's time stamps
 
@@ -157,6 +167,10 @@ class Receiver:
                     if fault is not None:
                         stats.bad[name][fault] += 1  # a forgery or a replay of this board's
                         return None
+                    verified = self._own_verified.setdefault(name, deque(maxlen=PROOF_FRAMES))
+                    verified.append(now)
+                    if len(verified) < PROOF_FRAMES or now - verified[0] > PROOF_WINDOW_S:
+                        return None  # not proven yet (the constants' comment)
             self.duplicates[name] += 1
             return Accepted(entry, {}, None, 0, duplicate_of=self._node, proven=proven)
         stats.frames_rx[name] += 1
