@@ -236,12 +236,15 @@ class SecOCSession:
         # What this node sent is as good as accepted: a copy of it played back later is
         # stale to this node too, so only a second sender's newer frame verifies here (a
         # duplicate node id, firmware.runtime.receive), never a replay of its own.
+        self._rx_freshness(layout).accept(fv)
+        tag = self._auth.tag(layout.frame_id, layout.authentic(data), fv, layout.mac_bytes)
+        data[layout.mac_byte : layout.mac_byte + layout.mac_bytes] = tag
+
+    def _rx_freshness(self, layout: SecuredLayout) -> RxFreshness:
         rx = self._rx.get(layout.frame_id)
         if rx is None:
             rx = self._rx[layout.frame_id] = RxFreshness(layout.counter_bits)
-        rx.accept(fv)
-        tag = self._auth.tag(layout.frame_id, layout.authentic(data), fv, layout.mac_bytes)
-        data[layout.mac_byte : layout.mac_byte + layout.mac_bytes] = tag
+        return rx
 
     def verify(
         self, layout: SecuredLayout, data: bytes, counter: int, stamp: float | None = None
@@ -251,9 +254,7 @@ class SecOCSession:
         anchors the FV window when it is plausible (`MAX_BACKLOG_S`)."""
         auth = self._auth
         assert auth is not None, "verify() needs a key; without one the codec checks the CRC"
-        rx = self._rx.get(layout.frame_id)
-        if rx is None:
-            rx = self._rx[layout.frame_id] = RxFreshness(layout.counter_bits)
+        rx = self._rx_freshness(layout)
         field = bytes(data[layout.mac_byte : layout.mac_byte + layout.mac_bytes])
         authentic = layout.authentic(data)
         wall = now = self._clock()
