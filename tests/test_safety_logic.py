@@ -3,10 +3,11 @@ INVALID stream, a stale command, a silent wheel or IMU, a stall and a duplicate 
 
 from __future__ import annotations
 
+from firmware.boards.attack_report import AUTH_QUIET_S
 from firmware.boards.base import IO, VEHICLE, Frame, Mode, NmtState, Received
 from firmware.boards.master import MasterBoard, MasterBoardConfig
-from firmware.boards.wheel import AUTH_QUIET_S, WheelBoard, WheelBoardConfig
-from firmware.master import MasterConfig, MasterState
+from firmware.boards.wheel import WheelBoard, WheelBoardConfig
+from firmware.master import MasterConfig
 from firmware.wheel_driver import WheelDriverConfig
 
 T = 0.005
@@ -220,20 +221,6 @@ def test_master_goes_safe_on_an_invalid_wheel_status_and_shows_bad_frame() -> No
     assert [f.signals["FAULT_DETAIL"] for f in out if f.name == "EMCY_MASTER"] == ["WRONG_SEQUENCE"]
     frame = m._status_frames()[0].signals
     assert frame["FAULT_BAD_FRAME"] == 1 and frame["FAULT_WHEEL_L"] == 1
-
-
-def test_master_says_the_hmi_is_lost_and_rides_on() -> None:
-    m = master()
-    ride(m, range(0, 10))
-    assert m.on_node_lost("HMI", 0.3) == []  # never heard: a scooter without a display
-    m.on_frame(rx(VEHICLE, "HEARTBEAT_HMI", NMT_STATE=5), 0.35)
-    out = m.on_node_lost("HMI", 0.05)
-    assert codes(out) == ["HEARTBEAT_LOST"] and not m.faults
-    assert [f.signals["FAULT_NODE"] for f in out] == [4]  # the DBC's HMI
-    status = m._status_frames()[0].signals
-    assert status["FAULT_HMI_LOST"] == 1 and status["STATE"] != int(MasterState.FAULT)
-    assert codes(m.on_node_back("HMI", 0.5)) == ["NO_ERROR"]
-    assert m._status_frames()[0].signals["FAULT_HMI_LOST"] == 0
 
 
 def test_master_unauthenticated_frames_with_its_id_are_said_once_not_acted_on() -> None:

@@ -21,14 +21,19 @@ import sys
 from collections import Counter
 from pathlib import Path
 
+import can
 import cantools
 import pytest
+
+import can_db
+from can_db.codec import Codec
 
 REPO = Path(__file__).resolve().parent.parent
 SCRIPT = REPO / "scripts" / "vcan_vm.sh"
 DURATION_S = 1.0
 CALIBRATION_S = 1.0
 RATE_HZ = 200
+VEHICLE_CODEC = Codec(can_db.load_vehicle())
 TICKS = round((DURATION_S + CALIBRATION_S) * RATE_HZ)
 PLANT_COLUMNS = ("x", "v", "theta", "theta_dot", "delta", "delta_dot", "C_L", "C_R")
 LINE = re.compile(r"\((\d+\.\d+)\) (\w+) ([0-9A-Fa-f]+)#([0-9A-Fa-f]*)$")
@@ -46,12 +51,23 @@ def _frames(path: Path) -> list[tuple[int, bytes]]:
     return out
 
 
+def _authentic(fid: int, data: bytes) -> bytes:
+    """The frame without its MAC field, where it has one: the MAC covers a freshness value
+    from the sender's clock, so two runs (and a resend more than a few ms later) differ
+    there and only there (docs/security.md)."""
+    name = VEHICLE_CODEC.name_of(can.Message(arbitration_id=fid, is_extended_id=False))
+    layout = VEHICLE_CODEC.secured(name) if name is not None else None
+    return data if layout is None or len(data) != layout.length else layout.authentic(data)
+
+
 def _distinct(frames: list[tuple[int, bytes]]) -> list[tuple[int, bytes]]:
-    """The frames without the lock-step resends' echoes: a frame equal to the previous one
-    with its id (a board answering a re-sent tick repeats its frame, counter included)."""
+    """The frames without the lock-step resends' echoes, each as its authentic part: a frame
+    equal to the previous one with its id (a board answering a re-sent tick repeats its
+    frame, counter included; its MAC may be new)."""
     last: dict[int, bytes] = {}
     out = []
     for fid, data in frames:
+        data = _authentic(fid, data)
         if last.get(fid) != data:
             out.append((fid, data))
         last[fid] = data

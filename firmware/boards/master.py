@@ -44,9 +44,9 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 
-from can_db import NODE_IDS, emcy_name, heartbeat_name
+from can_db import NODE_IDS, emcy_name
+from firmware.boards.attack_report import AttackReport
 from firmware.boards.base import VEHICLE, Board, Frame, Mode, NmtState, Received
-from firmware.boards.wheel import AUTH_QUIET_S
 from firmware.boards.wheel import MASTER_HEARTBEAT_TIMEOUT_S as PEER_TIMEOUT_S
 from firmware.master import MasterConfig, MasterController, MasterOutput, MasterState
 from firmware.samples import STANDSTILL, ImuSample, WheelStatus
@@ -55,9 +55,6 @@ log = logging.getLogger(__name__)
 
 COUNTER_MODULO = 16
 WHEEL_HEARTBEAT_TIMEOUT_S = 0.3
-HMI = "HMI"
-HMI_HEARTBEAT = heartbeat_name(HMI)
-HMI_HEARTBEAT_TIMEOUT_S = 0.3  # three of its 100 ms heartbeats, as the wheels'
 STATUS_PERIOD_S = 0.02  # MASTER_STATUS and MASTER_YAW (their GenMsgCycleTime)
 ADAPT_PERIOD_S = 0.04  # MASTER_ADAPT: ĝ and τ̂ move slowly, and the bus has little room left
 HEARD_KEPT = 6  # ticks of wheel status kept, below half the counter's 16
@@ -129,8 +126,6 @@ class MasterBoard(Board):
         # Wheels whose heartbeat lapsed before the first control period: not up yet, no
         # fault until that period runs without them.
         self._missing: set[str] = set()
-        self.hmi_lost = False  # the display's heartbeat lapsed: said, never a FAULT
-        self._hmi_heard = False  # a scooter may run without a display: none, none lost
         self.waits = 0  # control periods run without a wheel status of the previous tick
         self.skipped = 0  # lock-step: ticks never run, a sample of theirs lost
         self.stale_periods = 0  # real time: periods skipped, their samples already stale
@@ -143,15 +138,10 @@ class MasterBoard(Board):
         self._lapsed: set[str] = set()
         self._last_frame_at: float | None = None  # when this board last heard anything
         self.duplicates: set[str] = set()
-        self.impostors: set[str] = set()  # nodes whose id unauthenticated frames used
-        self._impostor_last: float | None = None  # when the last such frame came
+        self._attack = AttackReport()  # impostors: unauthenticated frames with a node's id
 
     def heartbeats(self) -> Mapping[str, float]:
-        return {
-            "WHEEL_L": WHEEL_HEARTBEAT_TIMEOUT_S,
-            "WHEEL_R": WHEEL_HEARTBEAT_TIMEOUT_S,
-            HMI: HMI_HEARTBEAT_TIMEOUT_S,
-        }
+        return {"WHEEL_L": WHEEL_HEARTBEAT_TIMEOUT_S, "WHEEL_R": WHEEL_HEARTBEAT_TIMEOUT_S}
 
     @property
     def _period_s(self) -> float:
@@ -190,8 +180,6 @@ class MasterBoard(Board):
         self._last_frame_at = now
         if rx.fault not in (None, "repeated") or not rx.usable:
             return []
-        if name == HMI_HEARTBEAT:
-            self._hmi_heard = True
         if name in SAMPLES:
             if name == IMU_WATCHED:
                 self._imu_heard(int(frame.signals["TICK_LOW"]))  # late or not, it is alive
@@ -320,10 +308,8 @@ class MasterBoard(Board):
             # A replayed log, a keyless sender: the boards act only on authenticated
             # commands and statuses, which it cannot forge, and a safe stop on its
             # heartbeats would hand any sender on the bus a way to drop the rider.
-            self._impostor_last = now
-            if node in self.impostors:
+            if not self._attack.seen(node, now):
                 return []
-            self.impostors.add(node)
             log.warning("MASTER: unauthenticated frames with %s's id on the bus", node)
             about = None if node == self.node else node
             return [self._emergency("DUPLICATE_NODE_ID", about=about, detail="AUTH")]
@@ -468,12 +454,8 @@ class MasterBoard(Board):
         if task == "MASTER_ADAPT":
             return self._adapt_frames()
         out = self._check_lapsed(now) + self._status_frames() + self._yaw_frames()
-        if self._impostor_last is not None and now - self._impostor_last >= AUTH_QUIET_S:
-            # The impostor is gone: its emergency ends (one per attack), as the wheels do.
-            self._impostor_last = None
-            self.impostors.clear()
-            if not self.faults:
-                out.append(self._emergency("NO_ERROR", register=0))
+        if self._attack.over(now) and not self.faults:
+            out.append(self._emergency("NO_ERROR", register=0))  # the impostor is gone
         return out
 
     def _status_frames(self) -> list[Frame]:
@@ -523,7 +505,7 @@ class MasterBoard(Board):
                 "FAULT_IMU_TIMEOUT": int(IMU_TIMEOUT in self.faults),
                 "FAULT_WHEEL_L": int("WHEEL_L" in self.faults),
                 "FAULT_WHEEL_R": int("WHEEL_R" in self.faults),
-                "FAULT_HMI_LOST": int(self.hmi_lost),
+                "FAULT_HMI_LOST": 0,
                 "FAULT_BAD_FRAME": int(bool({BAD_FRAME, DUPLICATE} & self.faults)),
                 "FAULT_BUS_ERROR": int(any(f.startswith(BUS_FAULT) for f in self.faults)),
                 "TORQUE_SATURATED": int(saturated),
@@ -531,27 +513,14 @@ class MasterBoard(Board):
         )
 
     def on_node_lost(self, node: str, now: float) -> list[Frame]:
-        """A wheel driver silent for 300 ms: the scooter cannot balance on one motor. The
-        HMI silent: FAULT_HMI_LOST and an emergency, and the ride goes on (the display is no
-        part of the balance loop; stopping the motors for it would drop the rider)."""
-        if node == HMI:
-            if not self._hmi_heard:
-                return []  # never up (no display, or one not booted yet): nothing lost
-            self.hmi_lost = True
-            return [self._emergency("HEARTBEAT_LOST", about=HMI)]
+        """A wheel driver silent for 300 ms: the scooter cannot balance on one motor."""
         if self.output is None:
             self._missing.add(node)  # nothing commanded yet: see _control
             return []
         return self._fault(node) + [self._emergency("HEARTBEAT_LOST", about=node)]
 
     def on_node_back(self, node: str, now: float) -> list[Frame]:
-        """A wheel late at boot is taken back; after the first control period, not. The HMI
-        back clears its bit, and NO_ERROR when nothing else is wrong."""
-        if node == HMI:
-            was_lost, self.hmi_lost = self.hmi_lost, False
-            if not was_lost or self.faults:
-                return []  # a display booting late was never lost
-            return [self._emergency("NO_ERROR", register=0)]
+        """A wheel late at boot is taken back; after the first control period, not."""
         self._missing.discard(node)  # never announced: nothing to clear on the bus
         return []
 

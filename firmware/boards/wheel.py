@@ -70,6 +70,7 @@ from dataclasses import dataclass
 
 from can_db import NODE_IDS, emcy_name, heartbeat_name, load_vehicle
 from can_db.codec import REASON_AUTH, tick_low
+from firmware.boards.attack_report import AttackReport
 from firmware.boards.base import IO, VEHICLE, Board, Frame, Mode, NmtState, Received
 from firmware.boards.redundancy import STANDBY, takeover_code
 from firmware.wheel_driver import Fault, WheelDriver, WheelDriverConfig
@@ -113,9 +114,6 @@ NMT_COMMANDS: Mapping[int, str] = {
 NMT_RESETS = frozenset({"RESET_NODE", "RESET_COMMUNICATION"})
 NMT_ALL_NODES = 0
 # Active faults, by the WHEEL_STATUS bit that shows them (without FAULT_).
-# After a forged TORQUE_CMD, this long without another ends the attack's emergency (one
-# BAD_FRAME per attack, not one per gap between its frames).
-AUTH_QUIET_S = 0.5
 CMD_TIMEOUT, CMD_BAD, MASTER_LOST, BUS_ERROR = "CMD_TIMEOUT", "CMD_BAD", "MASTER_LOST", "BUS_ERROR"
 
 
@@ -169,15 +167,12 @@ class WheelBoard(Board):
         self._applied_at: float | None = None  # real time: when a command was last applied
         self._cmd_invalid = False  # TORQUE_CMD's E2E stream is INVALID: safe, CMD_BAD active
         self._last_bad: str | None = None  # the reason of the last rejected TORQUE_CMD
-        # Frames failing their MAC (a rogue sender, a replay) never reach the E2E window:
-        # one emergency BAD_FRAME (AUTH) per attack, NO_ERROR once AUTH_QUIET_S passed
-        # without any.
-        self._auth_burst = False
-        self._auth_last = 0.0  # when the last one came [s, node time]
+        # Frames failing their MAC (a rogue sender, a replay) never reach the E2E window,
+        # nor do impostors' (unauthenticated frames with a node's id): said once an attack.
+        self._attack = AttackReport()
         # Nodes whose id another sender uses (this board's own, or a second MASTER):
         # latched, safe, not operational with its own id taken.
         self.duplicates: set[str] = set()
-        self.impostors: set[str] = set()  # nodes whose id unauthenticated frames used
 
     def watches(self) -> Mapping[str, float]:
         return {"TORQUE_CMD": COMMAND_TIMEOUT_S}
@@ -284,11 +279,8 @@ class WheelBoard(Board):
         self.driver.fault &= ~Fault.BAD_COMMAND  # the DBC: "since the last status frame"
         self._drive = None
         out = list(self._status)
-        if self._auth_burst and self._last_sample_at - self._auth_last >= AUTH_QUIET_S:
-            self._auth_burst = False  # the attack is over
-            self.impostors.clear()
-            if not self.active_faults():
-                out.append(self._emergency("NO_ERROR", register=0))
+        if self._attack.over(self._last_sample_at) and not self.active_faults():
+            out.append(self._emergency("NO_ERROR", register=0))
         if (
             (self.config.mode is Mode.REALTIME and self._timed_out)
             or VEHICLE in self.buses_lost
@@ -334,11 +326,8 @@ class WheelBoard(Board):
             self.bad_commands += 1
             self.driver.fault |= Fault.BAD_COMMAND
             self._last_bad = rx.fault
-            if rx.fault == REASON_AUTH:
-                self._auth_last = now
-                if not self._auth_burst:
-                    self._auth_burst = True
-                    return [self._emergency("BAD_FRAME", detail="AUTH")]
+            if rx.fault == REASON_AUTH and self._attack.seen("forged TORQUE_CMD", now):
+                return [self._emergency("BAD_FRAME", detail="AUTH")]
             return []
         if VEHICLE in self.buses_lost or self.safe:
             # A bus that cannot carry this board's status must not steer it; nor may a
@@ -569,12 +558,8 @@ class WheelBoard(Board):
         Unproven (SecOC on, no authenticated frame shows it): an emergency
         DUPLICATE_NODE_ID (AUTH) once, and nothing else (MasterBoard.on_duplicate)."""
         if not proven:
-            # Ended by NO_ERROR as a forged command's is, AUTH_QUIET_S after the last one.
-            self._auth_last = now
-            if node in self.impostors:
+            if not self._attack.seen(node, now):
                 return []
-            self.impostors.add(node)
-            self._auth_burst = True
             log.warning("%s: unauthenticated frames with %s's id on the bus", self.node, node)
             about = None if node == self.node else node
             return [self._emergency("DUPLICATE_NODE_ID", about=about, detail="AUTH")]
