@@ -67,12 +67,13 @@ import enum
 from collections import deque
 from dataclasses import dataclass
 
-from can_db.codec import REASON_AUTH
+from can_db.codec import REASON_AUTH, REASON_CHOICE, REASON_CRC, REASON_LENGTH, REASON_RANGE
 
 # A counter jump after a silence of at least this many periods may be the silence's.
 SKIP_MIN_PERIODS = 2.0
-# Fault reasons of a frame that count as E2E ERROR: the codec's checks and the SecOC MAC.
-ERROR_REASONS = frozenset({"length", "crc", "range", "choice", REASON_AUTH})
+# Fault reasons of a frame that count as E2E ERROR: the codec's checks (a failed MAC is
+# dropped before them, `E2ESupervisor.frame`).
+ERROR_REASONS = frozenset({REASON_LENGTH, REASON_CRC, REASON_RANGE, REASON_CHOICE})
 
 
 class E2EStatus(enum.Enum):
