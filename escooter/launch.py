@@ -35,6 +35,7 @@ from typing import Any, TextIO
 
 from escooter.bus_check import check_bus_is_free
 from escooter.exit_codes import EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_TERMINATED
+from escooter.host_steal import StealMonitor
 from escooter.recorder import Recorder, Recording, latched_faults
 from firmware.boards.base import IO, VEHICLE
 from firmware.runtime.bus import (
@@ -332,6 +333,7 @@ def run_metrics(
     specs: Mapping[str, BusSpec],
     recording: Recording,
     children: Sequence[Child],
+    steal: StealMonitor,
 ) -> dict[str, Any]:
     """The run's metrics object (see `escooter run --help`)."""
     plant = _read_json(config.log_dir / "plant.json") or {}
@@ -383,6 +385,10 @@ def run_metrics(
         bus_bitrate=bitrate,
         realtime_factor=plant.get("realtime_factor"),
         plant_finished=plant.get("finished"),
+        # What the hypervisor took (escooter/host_steal.py): None where the kernel does
+        # not count it; the stalls as [time stamp, CPU, ms].
+        host_steal_ms=steal.total_ms,
+        host_stalls=[[s.at, s.cpu, s.ms] for s in steal.reported()],
         nodes={c.name: {"pid": c.pid, "exit_code": c.exit_code} for c in children},
         logs={role: str(config.log_dir / f"{role}.log") for role in (VEHICLE, IO)},
     )
@@ -487,7 +493,9 @@ def launch(config: LaunchConfig) -> LaunchResult:
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     status, error = 0, None
+    steal = StealMonitor()
     try:
+        steal.start()
         recorder.start()
         _spawn(config, plant)
         _wait_ready(plant, ready, READY_TIMEOUT_S)
@@ -514,7 +522,8 @@ def launch(config: LaunchConfig) -> LaunchResult:
                 signal.signal(signum, handler)
             time.sleep(RECORDER_SETTLE_S)
             recorder.close()
+            steal.stop()
     if recorder.failure is not None and error is None:  # in the last frames, after the ride
         status, error = EXIT_FAILURE, str(recorder.failure)
-    metrics = run_metrics(config, specs, recorder.recording, children)
+    metrics = run_metrics(config, specs, recorder.recording, children, steal)
     return LaunchResult(status, metrics, specs, error)

@@ -30,6 +30,7 @@ from can_db.secoc import MAX_AGE_MS, SKEW_MS, SecOCSession
 from escooter.bench import make_boards, run_lockstep
 from escooter.keys import KeyFileError, Security, default_key_file, ensure_key, read_key
 from firmware.boards.base import IO, VEHICLE, Mode
+from firmware.boards.wheel import COMMAND_TIMEOUT_S
 from firmware.runtime.node import Node
 from firmware.runtime.scheduler import LockstepScheduler, inproc_buses
 from plant.scenario import builtin, with_overrides
@@ -560,6 +561,8 @@ class RealtimeAttack:
     rogue_sent: int = 0
     old: list[tuple[int, bytes]] = field(default_factory=list)  # what can.player played
     status: int = 0
+    metrics: dict = field(default_factory=dict)  # what `escooter run --json` printed
+    attacked: bool = False  # the ride balanced, and the attack was made
 
     def frames(self) -> list[can.Message]:
         return list(can.CanutilsLogReader(self.log_dir / "vehicle.log"))
@@ -599,13 +602,14 @@ def _attacked_ride(base: Path, attack: str) -> RealtimeAttack:
     from escooter.recorder import candump_line
     from firmware.runtime.loopback import LoopbackMulticastBus, free_ports
 
+    base.mkdir(parents=True, exist_ok=True)
     log_dir = base / "run"
     vehicle_port, io_port = free_ports(2)
     group = "239.74.67.91"
     env = {**os.environ, "XDG_CONFIG_HOME": str(base / "config")}
     run = subprocess.Popen(
         [sys.executable, "-m", "escooter", "run", "--mode", "realtime", "--scenario", "ride",
-         "--duration", str(REALTIME_RIDE_S[attack]), "--log-dir", str(log_dir),
+         "--duration", str(REALTIME_RIDE_S[attack]), "--log-dir", str(log_dir), "--json",
          "--vehicle", f"loopback:{group},port={vehicle_port}",
          "--io", f"loopback:239.74.67.92,port={io_port}"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env,
@@ -616,13 +620,13 @@ def _attacked_ride(base: Path, attack: str) -> RealtimeAttack:
         end = time.monotonic() + 240  # five processes start slowly on a loaded machine
         plain = Codec(can_db.load_vehicle())
         balancing = 0  # MASTER_STATUS frames saying so, from the bus itself (the HMI, at a
-        while balancing < 10:  # lower priority, may draw it seconds late on a loaded machine)
-            assert run.poll() is None, run.communicate()
-            assert time.monotonic() < end, "the ride never got to BALANCING"
+        while balancing < 10 and run.poll() is None:  # lower priority, may draw it seconds
+            assert time.monotonic() < end, "the ride never got to BALANCING"  # late)
             msg = bus.recv(0.05)
             if msg is not None and plain.name_of(msg) == "MASTER_STATUS":
                 balancing += plain.decode(msg)[1]["STATE"] == 2
-        if attack == "replay":
+        result.attacked = balancing >= 10  # or the ride ended first (a host stall at start)
+        if result.attacked and attack == "replay":
             old = _sniff_until(bus, time.time() + 3.0)
             replay = base / "old.log"
             replay.write_text("".join(candump_line(m, "vcan0") + "\n" for m in old))
@@ -633,7 +637,7 @@ def _attacked_ride(base: Path, attack: str) -> RealtimeAttack:
                 cwd=ROOT, capture_output=True, timeout=60,
             )  # fmt: skip
             assert player.returncode == 0, player.stderr.decode()
-        else:
+        elif result.attacked:
             _sniff_until(bus, time.time() + 0.5)
             rogue = Codec(can_db.load_vehicle())
             counter = 0
@@ -646,8 +650,9 @@ def _attacked_ride(base: Path, attack: str) -> RealtimeAttack:
                 result.rogue_sent += 1
                 next_at += 0.001
                 time.sleep(max(0.0, next_at - time.monotonic()))
-        _, err = run.communicate(timeout=120)
+        out, err = run.communicate(timeout=120)
         result.status = run.returncode
+        result.metrics = json.loads(out)
         (base / "run.err").write_bytes(err)
     finally:
         bus.shutdown()
@@ -657,14 +662,29 @@ def _attacked_ride(base: Path, attack: str) -> RealtimeAttack:
     return result
 
 
+def _attacked_ride_on_a_steady_host(base: Path, attack: str) -> RealtimeAttack:
+    """`_attacked_ride`, once more if the first ride did not end well while the host
+    stopped a CPU of this VM past the wheels' command timeout (its metrics' host_stalls,
+    escooter/host_steal.py): the wheels then go safe as they must, whatever the attack.
+    The second ride counts, however it goes."""
+    for attempt in ("first", "again"):
+        result = _attacked_ride(base / attempt, attack)
+        timeout_ms = 1e3 * COMMAND_TIMEOUT_S
+        stalled = [s for s in result.metrics["host_stalls"] if s[2] >= timeout_ms]
+        if result.status == 0 or not stalled:
+            break
+    assert result.attacked, ("the ride ended before it balanced", result.metrics)
+    return result
+
+
 @pytest.fixture(scope="module")
 def realtime_rogue(tmp_path_factory: pytest.TempPathFactory) -> RealtimeAttack:
-    return _attacked_ride(tmp_path_factory.mktemp("realtime_rogue"), "rogue")
+    return _attacked_ride_on_a_steady_host(tmp_path_factory.mktemp("realtime_rogue"), "rogue")
 
 
 @pytest.fixture(scope="module")
 def realtime_replay(tmp_path_factory: pytest.TempPathFactory) -> RealtimeAttack:
-    return _attacked_ride(tmp_path_factory.mktemp("realtime_replay"), "replay")
+    return _attacked_ride_on_a_steady_host(tmp_path_factory.mktemp("realtime_replay"), "replay")
 
 
 @pytest.mark.slow
@@ -745,8 +765,8 @@ def test_realtime_replay_is_rejected(realtime_replay: RealtimeAttack) -> None:
 def test_a_realtime_rogue_does_not_make_the_ride_fall(realtime_rogue: RealtimeAttack) -> None:
     """Forged commands fail their MAC below the E2E check (AUTOSAR's layering): they never
     make the genuine stream INVALID, so the wheels ride on; the attack's emergency clears."""
-    metrics = json.loads((realtime_rogue.log_dir / "metrics.json").read_text())
-    assert metrics["fell"] is False and realtime_rogue.status == 0, metrics
+    metrics = realtime_rogue.metrics
+    assert metrics["fell"] is False and realtime_rogue.status == 0, metrics["host_stalls"]
 
 
 @pytest.mark.slow
@@ -771,8 +791,8 @@ def test_a_replayed_log_is_reported_as_an_impostor_and_the_ride_goes_on(
                       str(details[int(signals["FAULT_DETAIL"])])))  # fmt: skip
     for board in ("EMCY_MASTER", "EMCY_WHEEL_L", "EMCY_WHEEL_R"):
         assert (board, "DUPLICATE_NODE_ID", "AUTH") in said, said
-    metrics = json.loads((realtime_replay.log_dir / "metrics.json").read_text())
-    assert metrics["fell"] is False and realtime_replay.status == 0, metrics
+    metrics = realtime_replay.metrics
+    assert metrics["fell"] is False and realtime_replay.status == 0, metrics["host_stalls"]
 
 
 def test_a_second_board_with_the_key_is_proven_by_three_frames_not_one(plain: Codec) -> None:

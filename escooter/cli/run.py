@@ -22,6 +22,7 @@ from escooter.cli.common import (
 )
 from escooter.cli.node import add_auth_args, security_of
 from escooter.exit_codes import EXIT_FAILURE, epilog, ride_status
+from firmware.boards.wheel import COMMAND_TIMEOUT_S
 
 if TYPE_CHECKING:
     from firmware.runtime.bus import BusSpec
@@ -48,7 +49,9 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
             "|TORQUE_CMD interval - control period|), bus_load_percent (vehicle bus, worst-case "
             "bit stuffing, at the SPEC's bitrate or 1 Mbit/s), realtime_factor, nodes, and "
             "emergencies (every EMCY frame), latched_faults (the boards whose last EMCY is a fault "
-            "never cleared: a safety stop). " + epilog()
+            "never cleared: a safety stop), host_steal_ms and host_stalls (CPU time the "
+            "hypervisor took, /proc/stat: [time stamp, CPU, ms] of each stall of 20 ms or "
+            "more). " + epilog()
         ),
     )
     add_bus_args(p)
@@ -176,8 +179,23 @@ def run(args: argparse.Namespace) -> int:
         ended_early=bool(m.get("ended_early", not m.get("plant_finished"))),
     )
     if status != result.status:
-        error(f"run: {_verdict(m)} (exit {status})")
+        error(f"run: {_verdict(m)} (exit {status}){_host_stalls(m)}")
     return status
+
+
+def _host_stalls(m: Mapping[str, Any]) -> str:
+    """Why a sound ride may have failed on a virtual machine: the host stopped a CPU for
+    longer than the wheels wait for a command (escooter/host_steal.py)."""
+    long = [s for s in m.get("host_stalls") or [] if s[2] >= 1e3 * COMMAND_TIMEOUT_S]
+    if not long:
+        return ""
+    worst = max(long, key=lambda s: s[2])
+    return (
+        f"; the host stopped this machine's CPU {worst[1]} for {worst[2]:.0f} ms during the run "
+        f"({len(long)} stall(s) past the wheels' {1e3 * COMMAND_TIMEOUT_S:.0f} ms command "
+        "timeout, steal time in /proc/stat): no real-time run holds its deadlines through "
+        "that, run it again on a quieter machine"
+    )
 
 
 def _verdict(m: Mapping[str, Any]) -> str:
