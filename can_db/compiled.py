@@ -83,7 +83,8 @@ def _literal(value: object, what: str) -> str:
     return repr(value)
 
 
-def _is_integral(signal: Signal) -> bool:
+def is_integral(signal: Signal) -> bool:
+    """Decodes to int: an integer signal whose scale and offset are whole numbers."""
     return (
         not signal.is_float
         and float(signal.scale).is_integer()
@@ -119,7 +120,7 @@ def _decode_lines(index: int, signal: Signal, length_bytes: int) -> tuple[list[s
         scaled = f"{raw} * {scale} + {offset}"
     # An integral signal's scaled value is an int already (integer raw, scale and offset),
     # which is what int(round(·)) would give.
-    value = scaled if _is_integral(signal) else f"float({scaled})"
+    value = scaled if is_integral(signal) else f"float({scaled})"
     return lines, value
 
 

@@ -32,7 +32,6 @@ On exit a node writes ``<log_dir>/<name>.json``; the plant also writes
 from __future__ import annotations
 
 import contextlib
-import gc
 import json
 import logging
 import math
@@ -51,6 +50,7 @@ from can_db.codec import Codec
 from escooter.bench import make_boards
 from escooter.exit_codes import EXIT_FAILURE, EXIT_OK, EXIT_USAGE
 from escooter.keys import KeyFileError, Security
+from escooter.process_priority import prioritise, quiet_garbage_collector
 from firmware.boards.base import IO, VEHICLE, Board, Mode
 from firmware.boards.hmi import HmiBoard
 from firmware.boards.standby import PrimaryMasterBoard, StandbyMasterBoard
@@ -469,67 +469,9 @@ def _run_standby(node: Node, board: StandbyMasterBoard) -> None:
             node.poll(MAX_WAIT_S)
             if board.took_over and not raised:
                 raised = True
-                _prioritise("master", node.mode)
+                prioritise("master", node.mode)
     finally:
         node.stop_node()
-
-
-# Real time on a shared machine: the control chain (plant → master → wheels → plant) runs
-# under SCHED_FIFO, as a HIL rig runs its real-time tasks: a display, a recorder or any other
-# program then never delays a frame on its way (they get the rest, and the kernel's RT
-# throttling keeps 5 % of each second for them whatever happens). The master, one step
-# above: the plant's samples wake it and both wheels at once (one burst of frames), and the
-# tick's chain goes through the master first. In lock-step the chain is
-# plant → wheels → plant, the master runs beside it and the display reads in batches: plain
-# priorities, so that the recorder and the display keep up. Both need root; without it the
-# nodes run as they are.
-# The hot-standby master one step below the chain until it takes over (then the master's:
-# `_run_standby`): it must never delay the primary's chain on a 2-core host (at the
-# master's priority both masters took both cores while the wheels waited, and the primary
-# timed their statuses out); it must still read its samples within the period to count the
-# primary's silence (firmware/boards/standby.py), which at nice -10 on a loaded host it did
-# not (5 s behind its bus). A real standby has a processor of its own; here it shares the
-# kernel's RT budget (95 % of each second) with the chain.
-REALTIME_FIFO_PRIORITY = {
-    "plant": 10,
-    "master": 11,
-    "wheel_left": 10,
-    "wheel_right": 10,
-    "master_standby": 9,
-}
-NICENESS = {
-    Mode.REALTIME: {"hmi": 5},
-    Mode.LOCKSTEP: {"plant": -10, "master": -5, "wheel_left": -10, "wheel_right": -10, "hmi": 10},
-}
-GC_YOUNG_THRESHOLD = 20_000  # objects allocated between young collections (CPython: 700)
-
-
-def _prioritise(name: str, mode: Mode) -> None:
-    fifo = REALTIME_FIFO_PRIORITY.get(name) if mode is Mode.REALTIME else None
-    if fifo is not None:
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo))
-            return
-        except (OSError, AttributeError) as exc:
-            log.info("%s: no SCHED_FIFO (%s), a raised priority instead", name, exc)
-            increment = -10
-    else:
-        increment = NICENESS[mode].get(name, 0)
-    try:
-        os.nice(increment)
-    except OSError as exc:
-        log.info("%s: runs at normal priority (%s)", name, exc.strerror)
-
-
-def _quiet_garbage_collector() -> None:
-    """A full collection scans every object the process holds (numpy, cantools'
-    databases, filterpy, the plant's record) and stalls the control loop for milliseconds,
-    a missed deadline. What exists after start-up lives as long as the process, so it is
-    frozen out of the collector's scans, and the youngest generation is collected less
-    often: the loops allocate short-lived frames, not cycles."""
-    gc.collect()
-    gc.freeze()
-    gc.set_threshold(GC_YOUNG_THRESHOLD, *gc.get_threshold()[1:])
 
 
 def run_node(
@@ -601,8 +543,8 @@ def run_node(
             bus.shutdown()
         raise
     node.install_signal_handlers()
-    _prioritise(choice.attr, mode)
-    _quiet_garbage_collector()
+    prioritise(choice.attr, mode)
+    quiet_garbage_collector()
     if isinstance(board, PlantBoard):
         return run_plant(
             node, board, scenario, mode, expected, log_dir, ready_file, specs, done_file

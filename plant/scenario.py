@@ -49,188 +49,17 @@ from typing import Any
 
 from firmware.master import CONTROLLER_KINDS
 from plant.params import VehicleParams
+from plant.scenario_ranges import (
+    MAX_CONTROL_PERIODS,
+    ScenarioError,
+    finite,
+    one_of,
+    ranged,
+    ranged_int,
+)
 
-# The control rates a scenario may ask for. Below 50 Hz the loop's delay leaves the balance
-# gains (firmware.backstepping.gains_for_rate) too little bandwidth: on the true state the
-# scooter already rocks at 40 Hz and falls at 25 Hz; and the wheels' 50 ms command watchdog
-# would see fewer than three commands per window. Above 1 kHz the vehicle bus at 1 Mbit/s
-# fills up (about 14 % at 200 Hz, 68 % at 1 kHz) and a period is shorter than the plant's
-# slowest physics step (1 ms).
-MIN_CONTROL_RATE_HZ = 50.0
-MAX_CONTROL_RATE_HZ = 1000.0
 MODELS = ("rigorous", "paper")
 BUILTIN_NAMES = ("balance", "push", "ride", "paper-push")
-
-
-class ScenarioError(ValueError):
-    """A scenario that cannot be run; the message says what is wrong and where."""
-
-
-# --- value checks shared by the dataclasses and the TOML reader -----------------------------
-
-
-def _finite(where: str, value: object) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ScenarioError(f"{where} must be a number, got {value!r}")
-    if not math.isfinite(value):
-        raise ScenarioError(f"{where} must be a finite number, got {value!r}")
-    return float(value)
-
-
-def _one_of(where: str, value: object, allowed: tuple[str, ...]) -> str:
-    if not isinstance(value, str) or value not in allowed:
-        raise ScenarioError(
-            f"{where} must be one of {', '.join(map(repr, allowed))}, got {value!r}"
-        )
-    return value
-
-
-# --- the ranges of every numeric field ------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class Range:
-    """Where a numeric field may lie, and why there: the bound is the reason's, not a guess."""
-
-    low: float
-    high: float
-    unit: str
-    reason: str
-    low_open: bool = False  # `low` itself is not allowed (a duration of 0)
-
-    def text(self) -> str:
-        unit = f" {self.unit}" if self.unit else ""
-        low, high = (str(v) if isinstance(v, int) else f"{v:g}" for v in (self.low, self.high))
-        return f"{'>' if self.low_open else '>='} {low} and <= {high}{unit}"
-
-    def contains(self, x: float) -> bool:
-        # A hair of tolerance: a yaw rate given in °/s is checked after the round trip
-        # through rad/s.
-        slack = 1e-12 * max(1.0, abs(x))
-        above = x > self.low if self.low_open else x >= self.low - slack
-        return above and x <= self.high + slack
-
-
-# The longest run: a trajectory row per control period stays in memory (about 1.1 kB each),
-# so it is bounded in periods too: 120,000 is 10 min at 200 Hz, 2 min at 1 kHz, ~130 MB.
-MAX_DURATION_S = 600.0
-MAX_CONTROL_PERIODS = 120_000
-# The wheels find the command they drive by its 4-bit rolling counter (k − d mod 16,
-# firmware.boards.wheel): a delay of 16 periods would read as none.
-MAX_DELAY_PERIODS = 15
-
-# Keyed by the field's dotted name (as a sweep writes it: "vehicle.rider_mass_kg"); a TOML
-# file writes the same field `rider_mass_kg` under [vehicle]. Profiles are checked in the
-# units a file gives them: [[steer]] in °/s.
-RANGES: dict[str, Range] = {
-    "duration_s": Range(
-        0.0, MAX_DURATION_S, "s", "ten minutes; the longest built-in ride is 35 s", low_open=True
-    ),
-    "seed": Range(
-        0, 2**32 - 1, "", "the sweep draws run seeds as 32-bit words: one range for every seed"
-    ),
-    "initial_tilt_deg": Range(
-        -45.0, 45.0, "deg", "past 45 deg the body is on the ground (plant.hardware's fall)"
-    ),
-    "noise_scale": Range(
-        0.0,
-        1000.0,
-        "",
-        "0 is no noise; scripts/margins.py searches up to x300; x1000 is 50 "
-        "deg/s of gyro noise, no IMU's",
-    ),
-    "vehicle.rider_mass_kg": Range(
-        10.0,
-        300.0,
-        "kg",
-        "the paper's rated load is 85 kg (a warning above it); "
-        "scripts/margins.py searches 10-250 kg",
-    ),
-    "vehicle.platform_mass_kg": Range(
-        1.0, 200.0, "kg", "the paper's platform is 20 kg; a body needs one to stand on"
-    ),
-    "vehicle.body_cog_height_m": Range(
-        0.1,
-        3.0,
-        "m",
-        "L, axle to the body's centre of gravity: the Monte Carlo draws "
-        "0.65-1.05 m, scripts/margins.py searches 0.4-1.8 m",
-    ),
-    "vehicle.wheel_mass_kg": Range(
-        0.5, 100.0, "kg", "Table 1's M_W is 7 kg: a hub motor weighs kilograms"
-    ),
-    "vehicle.wheel_radius_m": Range(
-        0.05, 1.0, "m", "Table 1's R is 0.2 m; the encoder and motors are of that scale"
-    ),
-    "vehicle.track_m": Range(0.1, 3.0, "m", "Table 1's D is 0.6 m"),
-    "vehicle.gravity_mps2": Range(1.0, 30.0, "m/s^2", "the Moon's 1.6 to past Jupiter's 24.8"),
-    "vehicle.imu_height_m": Range(
-        0.0, 2.0, "m", "above the axle along the platform: on the scooter"
-    ),
-    "vehicle.rolling_resistance": Range(
-        0.0, 0.5, "", "c_rr of a tyre on asphalt is about 0.01; 0.5 is a wheel in sand"
-    ),
-    "vehicle.bearing_damping_nms": Range(
-        0.0,
-        10.0,
-        "N*m*s",
-        "0.05 by default; at 10 the bearings outbrake the motors' 80 N*m from 8 rad/s",
-    ),
-    "controller.rate_hz": Range(
-        MIN_CONTROL_RATE_HZ,
-        MAX_CONTROL_RATE_HZ,
-        "Hz",
-        "see MIN/MAX_CONTROL_RATE_HZ: slower "
-        "leaves the gains no bandwidth and starves the wheels' 50 ms watchdog, faster fills "
-        "the bus; 200 is the default",
-    ),
-    "controller.delay_periods": Range(
-        0,
-        MAX_DELAY_PERIODS,
-        "periods",
-        "the wheels match a command by its 4-bit counter: 16 periods of delay would read as none",
-    ),
-    "controller.tuned_delay_periods": Range(
-        0, MAX_DELAY_PERIODS, "periods", "the same range as delay_periods"
-    ),
-    "push.at_s": Range(0.0, MAX_DURATION_S, "s", "within the longest run"),
-    "push.force_n": Range(
-        -20_000.0,
-        20_000.0,
-        "N",
-        "the Monte Carlo draws +-3 kN, scripts/margins.py up to "
-        "7.5 kN; 20 kN topples any rider within a period",
-    ),
-    "push.duration_s": Range(0.0, MAX_DURATION_S, "s", "within the longest run", low_open=True),
-    "push.height_m": Range(
-        0.0, 3.0, "m", "on the body, above the ground: shoulder height is about 1.5 m"
-    ),
-    "speed.at_s": Range(0.0, MAX_DURATION_S, "s", "scenario time, within the longest run"),
-    "speed.mps": Range(
-        -10.0, 10.0, "m/s", "twice the motors' no-load speed (27.7 rad/s x R 0.2 m, 5.5 m/s)"
-    ),
-    "steer.at_s": Range(0.0, MAX_DURATION_S, "s", "scenario time, within the longest run"),
-    "steer.yaw_rate_dps": Range(-360.0, 360.0, "deg/s", "a full turn a second"),
-}
-
-
-def _ranged(key: str, value: object, where: str | None = None) -> float:
-    """`value` as a float, if it is a finite number within RANGES[key]; else ScenarioError
-    naming `where` (default: the key), the range and its reason."""
-    where = where or key
-    bounds = RANGES[key]
-    x = _finite(where, value)
-    if not bounds.contains(x):
-        raise ScenarioError(f"{where} must be {bounds.text()}, got {value!r}: {bounds.reason}")
-    return x
-
-
-def _ranged_int(key: str, value: object, where: str | None = None) -> int:
-    """As `_ranged`, for a whole number."""
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise ScenarioError(f"{where or key} must be an integer, got {value!r}")
-    _ranged(key, value, where)
-    return value
 
 
 # --- the scenario's parts -------------------------------------------------------------------
@@ -248,7 +77,7 @@ class Push:
 
     def __post_init__(self) -> None:
         for name in ("at_s", "force_n", "duration_s", "height_m"):
-            object.__setattr__(self, name, _ranged(f"push.{name}", getattr(self, name)))
+            object.__setattr__(self, name, ranged(f"push.{name}", getattr(self, name)))
 
     @property
     def end_s(self) -> float:
@@ -276,8 +105,8 @@ class Profile:
         if not pts:
             raise ScenarioError("a profile needs at least one (time, value) point")
         for i, (t, v) in enumerate(pts):
-            _finite(f"profile point {i + 1} time", t)
-            _finite(f"profile point {i + 1} value", v)
+            finite(f"profile point {i + 1} time", t)
+            finite(f"profile point {i + 1} value", v)
             if i and t <= pts[i - 1][0]:
                 raise ScenarioError(
                     f"profile times must be strictly increasing: point {i + 1} at {t} s "
@@ -317,11 +146,11 @@ class ControllerSpec:
     tuned_delay_periods: int | None = None
 
     def __post_init__(self) -> None:
-        _one_of("controller.kind", self.kind, CONTROLLER_KINDS)
-        object.__setattr__(self, "rate_hz", _ranged("controller.rate_hz", self.rate_hz))
-        _ranged_int("controller.delay_periods", self.delay_periods)
+        one_of("controller.kind", self.kind, CONTROLLER_KINDS)
+        object.__setattr__(self, "rate_hz", ranged("controller.rate_hz", self.rate_hz))
+        ranged_int("controller.delay_periods", self.delay_periods)
         if self.tuned_delay_periods is not None:
-            _ranged_int("controller.tuned_delay_periods", self.tuned_delay_periods)
+            ranged_int("controller.tuned_delay_periods", self.tuned_delay_periods)
 
     @property
     def design_delay_periods(self) -> int:
@@ -351,13 +180,13 @@ class Scenario:
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name.strip():
             raise ScenarioError(f"name must be a non-empty string, got {self.name!r}")
-        object.__setattr__(self, "duration_s", _ranged("duration_s", self.duration_s))
-        _ranged_int("seed", self.seed)
-        _one_of("model", self.model, MODELS)
+        object.__setattr__(self, "duration_s", ranged("duration_s", self.duration_s))
+        ranged_int("seed", self.seed)
+        one_of("model", self.model, MODELS)
         if not isinstance(self.vehicle, VehicleParams):
             raise ScenarioError(f"vehicle must be a VehicleParams, got {type(self.vehicle)}")
         for f in dataclasses.fields(VehicleParams):
-            _ranged(f"vehicle.{f.name}", getattr(self.vehicle, f.name))
+            ranged(f"vehicle.{f.name}", getattr(self.vehicle, f.name))
         if not isinstance(self.controller, ControllerSpec):
             raise ScenarioError(f"controller must be a ControllerSpec, got {self.controller!r}")
         periods = self.duration_s * self.controller.rate_hz
@@ -392,13 +221,13 @@ class Scenario:
             if not isinstance(profile, Profile):
                 raise ScenarioError(f"{which} must be a Profile, got {profile!r}")
             for i, (t, v) in enumerate(profile.points, 1):
-                _ranged(f"{which}.at_s", t, f"{which} point {i} at_s")
-                _ranged(f"{which}.{key}", v * scale, f"{which} point {i} {key}")
-        tilt = _ranged("initial_tilt_deg", self.initial_tilt_deg)
+                ranged(f"{which}.at_s", t, f"{which} point {i} at_s")
+                ranged(f"{which}.{key}", v * scale, f"{which} point {i} {key}")
+        tilt = ranged("initial_tilt_deg", self.initial_tilt_deg)
         object.__setattr__(self, "initial_tilt_deg", tilt)
         if not isinstance(self.noise, bool):
             raise ScenarioError(f"noise must be true or false, got {self.noise!r}")
-        object.__setattr__(self, "noise_scale", _ranged("noise_scale", self.noise_scale))
+        object.__setattr__(self, "noise_scale", ranged("noise_scale", self.noise_scale))
 
     def push_at(self, t: float) -> tuple[float, float]:
         """(force_n, height_m) acting at time t; (0.0, 0.0) when no push acts."""
@@ -568,14 +397,14 @@ def _profile(d: dict[str, Any], key: str, value_key: str, scale: float) -> Profi
         for k in ("at_s", value_key):
             if k not in e:
                 raise ScenarioError(f"{where} is missing {k!r}")
-        t = _ranged(f"{key}.at_s", e["at_s"], f"{where} at_s")
+        t = ranged(f"{key}.at_s", e["at_s"], f"{where} at_s")
         if points and t <= points[-1][0]:
             raise ScenarioError(
                 f"{where}: at_s = {t} must come after the previous point's {points[-1][0]} "
                 "(times must be strictly increasing)"
             )
         points.append(
-            (t, _ranged(f"{key}.{value_key}", e[value_key], f"{where} {value_key}") * scale)
+            (t, ranged(f"{key}.{value_key}", e[value_key], f"{where} {value_key}") * scale)
         )
     return Profile(tuple(points))
 
@@ -583,7 +412,7 @@ def _profile(d: dict[str, Any], key: str, value_key: str, scale: float) -> Profi
 def _vehicle(d: dict[str, Any]) -> VehicleParams:
     table = _table(d, "vehicle")
     _check_keys("[vehicle]", table, _VEHICLE_KEYS)
-    values = {k: _ranged(f"vehicle.{k}", v, f"[vehicle] {k}") for k, v in table.items()}
+    values = {k: ranged(f"vehicle.{k}", v, f"[vehicle] {k}") for k, v in table.items()}
     try:
         return VehicleParams(**values)
     except ValueError as e:

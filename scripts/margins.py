@@ -59,13 +59,8 @@ from escooter.sim import run_scenario
 from firmware.master import CONTROLLER_KINDS
 from plant.metrics import compute_metrics
 from plant.params import MotorParams, VehicleParams
-from plant.scenario import (
-    MAX_CONTROL_RATE_HZ,
-    MIN_CONTROL_RATE_HZ,
-    Push,
-    Scenario,
-    builtin,
-)
+from plant.scenario import Push, Scenario, builtin
+from plant.scenario_ranges import MAX_CONTROL_RATE_HZ, MIN_CONTROL_RATE_HZ
 
 log = logging.getLogger("margins")
 

@@ -23,7 +23,7 @@ import pytest
 
 from escooter import cli
 from escooter.exit_codes import EXIT_USAGE
-from plant.scenario import RANGES
+from plant.scenario_ranges import RANGES
 
 ROOT = Path(__file__).resolve().parents[1]
 

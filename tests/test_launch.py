@@ -340,7 +340,7 @@ def test_the_recorder_logs_what_is_still_queued_when_it_stops(
 
 
 def test_real_time_chain_runs_fifo_or_else_at_a_raised_priority(monkeypatch) -> None:
-    from escooter import runner
+    from escooter import process_priority
     from firmware.boards.base import Mode
 
     calls: list[tuple] = []
@@ -350,18 +350,20 @@ def test_real_time_chain_runs_fifo_or_else_at_a_raised_priority(monkeypatch) -> 
         if refuse:
             raise PermissionError(1, "Operation not permitted")
 
-    monkeypatch.setattr(runner.os, "sched_setscheduler", fifo)
-    monkeypatch.setattr(runner.os, "nice", lambda increment: calls.append(("nice", increment)))
+    monkeypatch.setattr(process_priority.os, "sched_setscheduler", fifo)
+    monkeypatch.setattr(
+        process_priority.os, "nice", lambda increment: calls.append(("nice", increment))
+    )
     refuse = False
-    runner._prioritise("master", Mode.REALTIME)
+    process_priority.prioritise("master", Mode.REALTIME)
     assert calls == [("fifo", os.SCHED_FIFO, 11)]  # the chain's first link, above the rest
     calls.clear()
     refuse = True
-    runner._prioritise("wheel_left", Mode.REALTIME)
+    process_priority.prioritise("wheel_left", Mode.REALTIME)
     assert calls == [("fifo", os.SCHED_FIFO, 10), ("nice", -10)]
     calls.clear()
-    runner._prioritise("hmi", Mode.REALTIME)  # the display: below the chain, never FIFO
-    runner._prioritise("wheel_left", Mode.LOCKSTEP)
+    process_priority.prioritise("hmi", Mode.REALTIME)  # the display: below the chain, never FIFO
+    process_priority.prioritise("wheel_left", Mode.LOCKSTEP)
     assert calls == [("nice", 5), ("nice", -10)]
 
 

@@ -15,7 +15,6 @@ from plant.metrics import compute_metrics
 from plant.params import VehicleParams
 from plant.scenario import (
     BUILTIN_NAMES,
-    RANGES,
     ControllerSpec,
     Profile,
     Push,
@@ -26,6 +25,7 @@ from plant.scenario import (
     load,
     with_overrides,
 )
+from plant.scenario_ranges import RANGES
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "scripts" / "scenarios" / "example.toml"
 DEG = math.pi / 180.0
