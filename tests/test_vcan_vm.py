@@ -186,8 +186,8 @@ def test_same_result_as_the_loopback_bus_on_the_host(vm_run: Path, host_run: Pat
     assert guest["plant_finished"] is True
     assert guest["lost_frames"] == 0 and guest["bad_frames"] == 0
     assert _plant_columns(vm_run / "trajectory.csv") == _plant_columns(host_run / "trajectory.csv")
-    # every metric of the scenario and of the bus's health is the same; only the timing and
-    # the resends (and the frame counts they inflate) may differ
+    # every metric of the scenario and of the bus's health is the same; only the timing, the
+    # host's steal time and the resends (and the frame counts they inflate) may differ
     timing = {
         "frames",
         "repeated_frames",
@@ -197,6 +197,8 @@ def test_same_result_as_the_loopback_bus_on_the_host(vm_run: Path, host_run: Pat
         "realtime_factor",
         "nodes",
         "logs",
+        "host_steal_ms",  # what each machine's hypervisor took (escooter/host_steal.py)
+        "host_stalls",
     }
     differ = {k for k in host if k not in timing and guest.get(k) != host[k]}
     assert not differ, {k: (guest.get(k), host[k]) for k in differ}
