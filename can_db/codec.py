@@ -25,7 +25,7 @@ from functools import partial
 import can
 from cantools.database.can import Database, Message, Signal
 
-from can_db.compiled import is_integral
+from can_db.compiled import MessagePlan, is_integral
 from can_db.e2e import COUNTER_SUFFIX, CRC_SUFFIX, MAC_SUFFIX, crc8_j1850
 from can_db.secoc import SecOCSession, SecuredLayout
 from can_db.spec import (
@@ -194,6 +194,11 @@ class Codec:
             self.message(name)  # raises the KeyError that lists the messages
             raise AssertionError(name)  # pragma: no cover - message() raised
         return spec
+
+    def plan(self, name: str) -> MessagePlan | None:
+        """The compiled codec of `name` (None where cantools' own is used): its generated
+        `source` is for reading, its functions for measuring what a frame costs at least."""
+        return self._spec(name).plan
 
     def _db_name(self) -> str:
         attribute = self._db.dbc.attributes.get("DBName") if self._db.dbc else None

@@ -16,8 +16,12 @@ import logging
 import os
 import threading
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
+
+from firmware.boards.wheel import COMMAND_TIMEOUT_S
 
 log = logging.getLogger(__name__)
 
@@ -35,6 +39,13 @@ class HostStall:
     at: float
     cpu: int
     ms: float
+
+
+def stalls_past_watchdog(metrics: Mapping[str, Any]) -> list[list[float]]:
+    """The host stalls of a run's metrics (``host_stalls``: [at, cpu, ms]) as long as the
+    wheels' command watchdog or longer: those that make them go safe, whatever the boards
+    do."""
+    return [s for s in metrics.get("host_stalls") or [] if s[2] >= 1e3 * COMMAND_TIMEOUT_S]
 
 
 def read_steal(stat: Path = PROC_STAT) -> dict[int, int] | None:

@@ -36,6 +36,7 @@ from typing import Any, TextIO
 from escooter.bus_check import check_bus_is_free
 from escooter.exit_codes import EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_TERMINATED
 from escooter.host_steal import StealMonitor
+from escooter.process_cpu import CpuMonitor
 from escooter.recorder import Recorder, Recording, latched_faults
 from firmware.boards.base import IO, VEHICLE
 from firmware.runtime.bus import (
@@ -334,6 +335,7 @@ def run_metrics(
     recording: Recording,
     children: Sequence[Child],
     steal: StealMonitor,
+    cpu: CpuMonitor,
 ) -> dict[str, Any]:
     """The run's metrics object (see `escooter run --help`)."""
     plant = _read_json(config.log_dir / "plant.json") or {}
@@ -364,6 +366,10 @@ def run_metrics(
     bitrate = specs[VEHICLE].bitrate or DEFAULT_BITRATE
     if span > 0:
         bus_load = 100.0 * recording.vehicle_bits / span / bitrate
+    cpu_per_tick = None
+    window = plant.get("run_window")
+    if window and period and plant.get("simulated_s"):
+        cpu_per_tick = cpu.per_tick_ms(*window, round(plant["simulated_s"] / period))
     metrics.update(
         mode=config.mode,
         frames=dict(sorted(recording.frames.items())),
@@ -384,6 +390,8 @@ def run_metrics(
         bus_load_percent=bus_load,
         bus_bitrate=bitrate,
         realtime_factor=plant.get("realtime_factor"),
+        # Every node's CPU ms per tick over the plant's run, start-up excluded, and "total".
+        cpu_ms_per_tick=cpu_per_tick,
         plant_finished=plant.get("finished"),
         # What the hypervisor took (escooter/host_steal.py): None where the kernel does
         # not count it; the stalls as [time stamp, CPU, ms].
@@ -494,8 +502,10 @@ def launch(config: LaunchConfig) -> LaunchResult:
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     status, error = 0, None
     steal = StealMonitor()
+    cpu = CpuMonitor(lambda: {c.name: c.pid for c in children if c.pid is not None})
     try:
         steal.start()
+        cpu.start()
         recorder.start()
         _spawn(config, plant)
         _wait_ready(plant, ready, READY_TIMEOUT_S)
@@ -523,7 +533,8 @@ def launch(config: LaunchConfig) -> LaunchResult:
             time.sleep(RECORDER_SETTLE_S)
             recorder.close()
             steal.stop()
+            cpu.stop()
     if recorder.failure is not None and error is None:  # in the last frames, after the ride
         status, error = EXIT_FAILURE, str(recorder.failure)
-    metrics = run_metrics(config, specs, recorder.recording, children, steal)
+    metrics = run_metrics(config, specs, recorder.recording, children, steal, cpu)
     return LaunchResult(status, metrics, specs, error)

@@ -216,6 +216,9 @@ class PlantRunStats:
     drive_misses: int = 0  # real time: of the scenario, not of the ticks after it
     wall_s: float = 0.0
     simulated_s: float = 0.0
+    # When the ticks ran, on CLOCK_MONOTONIC (every process's): the launcher's window for
+    # the CPU per tick (escooter/process_cpu.py).
+    run_window: tuple[float, float] | None = None
 
     @property
     def realtime_factor(self) -> float | None:
@@ -289,7 +292,8 @@ def _run_plant_lockstep(node: Node, board: PlantBoard, stats: PlantRunStats) -> 
             last_sent = now
     if board.finished:
         node.drain()  # the master's last commands, which the last rows of the record wait for
-    stats.wall_s = time.monotonic() - start
+    end = time.monotonic()
+    stats.wall_s, stats.run_window = end - start, (start, end)
     stats.simulated_s = (board.tick - first_tick) * dt
 
 
@@ -300,7 +304,8 @@ def _run_plant_realtime(node: Node, board: PlantBoard, stats: PlantRunStats) -> 
     first_tick = board.tick
     while not board.finished and not node.stop_requested:
         node.poll(0.05)
-    stats.wall_s = time.monotonic() - start
+    end = time.monotonic()
+    stats.wall_s, stats.run_window = end - start, (start, end)
     stats.simulated_s = (board.tick - first_tick) * dt
     stats.resends = board.resends
     stats.drive_misses = board.drive_misses
@@ -401,6 +406,7 @@ def _write_plant_results(
         "wall_s": stats.wall_s,
         "simulated_s": stats.simulated_s,
         "realtime_factor": stats.realtime_factor,
+        "run_window": stats.run_window,
         "stats": node.stats.as_dict(),
     }
     if log_dir is not None:

@@ -8,15 +8,18 @@
    until the torque command of the tick before is in; samples → torque command; both
    drives → next tick) through the same transport, in the same bursts (the plant's tick
    and samples in one, a wheel's status and position in one), with no decoding and no
-   work; and the floor of the work: the same five boards in one process on the same
-   transport, visited in turn, so that no frame waits for a process to wake up (CPU per
-   tick).
-2. Real time, `ride` for --realtime-duration seconds (60 by default): deadline misses,
+   work; the median of --lockstep-runs runs (10 by default), each one's CPU per tick
+   summed over the five processes (/proc, start-up excluded); and the floor of the work:
+   the same five boards in one process on the same transport, visited in turn, so that no
+   frame waits for a process to wake up (CPU per tick).
+2. Real time, `ride` for --realtime-duration seconds (60 by default), --realtime-runs
+   times (1 by default): deadline misses,
    latency p50/p99 (a tick's samples leaving the plant → both drives of that tick back),
    TORQUE_CMD period jitter p99, vehicle-bus load.
 3. Vehicle-bus load from the DBC's cycle times at 125/250/500/1000 kbit/s.
 
-    .venv/bin/python scripts/bench_bus.py [--duration 5] [--realtime-duration 60]
+    .venv/bin/python scripts/bench_bus.py [--duration 5] [--lockstep-runs 10]
+        [--realtime-duration 60] [--realtime-runs 1]
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -204,7 +208,9 @@ def work_floor(ticks: int) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--duration", type=float, default=5.0, help="lock-step push [s]")
+    ap.add_argument("--lockstep-runs", type=int, default=10, help="lock-step runs (median)")
     ap.add_argument("--realtime-duration", type=float, default=60.0, help="real-time ride [s]")
+    ap.add_argument("--realtime-runs", type=int, default=1, help="real-time rides")
     ap.add_argument("--ring-node", help=argparse.SUPPRESS)
     ap.add_argument("--port", type=int, help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -212,35 +218,57 @@ def main() -> None:
         ring_node(args.ring_node, args.port)
         return
 
+    if args.lockstep_runs < 1 or args.realtime_runs < 1:
+        ap.error("--lockstep-runs and --realtime-runs take a count of 1 or more")
     print(f"machine: {os.cpu_count()} cores; loopback fallback bus; 200 Hz control", flush=True)
-    lock = escooter_run("lockstep", "push", args.duration)
     ticks = round((args.duration + 1.0) * 200)  # the run's ticks, with the 1 s calibration
     ring = bare_ring(ticks, 0.005)
+    runs = []
+    for n in range(args.lockstep_runs):
+        lock = escooter_run("lockstep", "push", args.duration)
+        runs.append(lock)
+        cpu = lock.get("cpu_ms_per_tick") or {}
+        nodes = ", ".join(f"{name} {ms:.2f}" for name, ms in cpu.items() if name != "total")
+        print(
+            f"  run {n + 1}: {lock['realtime_factor']:.2f}x real time; latency p50 "
+            f"{lock['latency_ms']['p50']:.2f} ms, p99 {lock['latency_ms']['p99']:.2f} ms; "
+            f"resends {lock['resends']}, lost {lock['lost_frames']}, bad {lock['bad_frames']}; "
+            + (f"CPU per tick {cpu['total']:.2f} ms ({nodes})" if cpu else "CPU not measured"),
+            flush=True,
+        )
+    factor = statistics.median(r["realtime_factor"] for r in runs)
+    totals = [r["cpu_ms_per_tick"]["total"] for r in runs if r.get("cpu_ms_per_tick")]
     print(
-        f"lock-step push {args.duration:g} s, 5 processes: {lock['realtime_factor']:.2f}x "
-        f"real time; bare ring {ring:.2f}x; ratio {lock['realtime_factor'] / ring:.2f}"
+        f"lock-step push {args.duration:g} s, 5 processes, median of {len(runs)}: {factor:.2f}x "
+        f"real time; bare ring {ring:.2f}x; ratio {factor / ring:.2f}"
     )
-    print(
-        f"  latency p50 {lock['latency_ms']['p50']:.2f} ms, p99 {lock['latency_ms']['p99']:.2f}"
-        f" ms; resends {lock['resends']}, lost {lock['lost_frames']}, bad {lock['bad_frames']}"
-    )
+    if totals:
+        print(
+            f"  CPU per tick summed over the processes (/proc, start-up excluded), median: "
+            f"{statistics.median(totals):.2f} ms"
+        )
     floor = work_floor(800)
     print(
         f"  the boards in one process, same transport, no wake-ups: {1e3 * floor:.2f} ms of CPU "
         f"per tick (the bare ring takes {1e3 * 0.005 / ring:.2f} ms of wall time per tick)"
     )
 
-    if args.realtime_duration > 0:
+    clean = 0
+    for n in range(args.realtime_runs if args.realtime_duration > 0 else 0):
         rt = escooter_run("realtime", "ride", args.realtime_duration)
         lat = rt["latency_ms"]
+        clean += rt["deadline_misses"] == 0
         print(
-            f"real-time ride {args.realtime_duration:g} s: deadline misses "
+            f"real-time ride {args.realtime_duration:g} s, run {n + 1}: deadline misses "
             f"{rt['deadline_misses']}, drive misses {rt['drive_misses']}, "
             f"latency p50 {lat['p50']:.2f} ms p99 "
             f"{lat['p99']:.2f} ms max {lat['max']:.2f} ms, TORQUE_CMD jitter p99 "
             f"{rt['period_jitter_ms']:.2f} ms, vehicle bus {rt['bus_load_percent']:.1f} % at "
-            f"1 Mbit/s, fell {rt['fell']}"
+            f"1 Mbit/s, host stalls {len(rt['host_stalls'])}, fell {rt['fell']}",
+            flush=True,
         )
+    if args.realtime_duration > 0 and args.realtime_runs > 1:
+        print(f"  runs with no deadline miss: {clean} of {args.realtime_runs}")
 
     vehicle = can_db.load_vehicle()
     loads = {b: bus_load_percent(vehicle, b) for b in STANDARD_BITRATES}

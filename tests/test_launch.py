@@ -187,6 +187,18 @@ def test_escooter_run_records_both_buses(escooter_run) -> None:
     assert set(metrics["nodes"]) == {"plant", "master", "wheel_left", "wheel_right", "hmi"}
     assert all(n["exit_code"] == 0 for n in metrics["nodes"].values())
     assert_gone([n["pid"] for n in metrics["nodes"].values()])
+    # Each node's CPU per tick over the plant's run: every node worked, and no more CPU was
+    # counted than the machine's cores had in that window (with start-up, a second or more
+    # of imports per node, five nodes would count several times that).
+    cpu = metrics["cpu_ms_per_tick"]
+    assert set(cpu) == {*metrics["nodes"], "total"}
+    assert all(cpu[name] > 0 for name in ("plant", "master", "wheel_left", "wheel_right"))
+    assert cpu["total"] == pytest.approx(sum(v for k, v in cpu.items() if k != "total"))
+    plant = json.loads((tmp_path / "plant.json").read_text())
+    start, end = plant["run_window"]
+    ticks = round(plant["simulated_s"] / plant["control_period_s"])
+    slack_s = 5 * 0.01 + 0.02 * (os.cpu_count() or 1)  # a clock tick per node, a sample
+    assert 1e-3 * cpu["total"] * ticks <= (os.cpu_count() or 1) * (end - start) + slack_s
 
     db = cantools.database.load_file(str(ROOT / "can_db" / "escooter.dbc"))
     lines = (tmp_path / "vehicle.log").read_text().splitlines()

@@ -28,9 +28,9 @@ import can_db
 from can_db.codec import Codec
 from can_db.secoc import MAX_AGE_MS, SKEW_MS, SecOCSession
 from escooter.bench import make_boards, run_lockstep
+from escooter.host_steal import stalls_past_watchdog
 from escooter.keys import KeyFileError, Security, default_key_file, ensure_key, read_key
 from firmware.boards.base import IO, VEHICLE, Mode
-from firmware.boards.wheel import COMMAND_TIMEOUT_S
 from firmware.runtime.node import Node
 from firmware.runtime.scheduler import LockstepScheduler, inproc_buses
 from plant.scenario import builtin, with_overrides
@@ -669,9 +669,7 @@ def _attacked_ride_on_a_steady_host(base: Path, attack: str) -> RealtimeAttack:
     The second ride counts, however it goes."""
     for attempt in ("first", "again"):
         result = _attacked_ride(base / attempt, attack)
-        timeout_ms = 1e3 * COMMAND_TIMEOUT_S
-        stalled = [s for s in result.metrics["host_stalls"] if s[2] >= timeout_ms]
-        if result.status == 0 or not stalled:
+        if result.status == 0 or not stalls_past_watchdog(result.metrics):
             break
     assert result.attacked, ("the ride ended before it balanced", result.metrics)
     return result

@@ -199,6 +199,7 @@ def test_same_result_as_the_loopback_bus_on_the_host(vm_run: Path, host_run: Pat
         "logs",
         "host_steal_ms",  # what each machine's hypervisor took (escooter/host_steal.py)
         "host_stalls",
+        "cpu_ms_per_tick",  # each machine's CPU (escooter/process_cpu.py)
     }
     differ = {k for k in host if k not in timing and guest.get(k) != host[k]}
     assert not differ, {k: (guest.get(k), host[k]) for k in differ}

@@ -22,6 +22,7 @@ from escooter.cli.common import (
 )
 from escooter.cli.node import add_auth_args, security_of
 from escooter.exit_codes import EXIT_FAILURE, epilog, ride_status
+from escooter.host_steal import stalls_past_watchdog
 from firmware.boards.wheel import COMMAND_TIMEOUT_S
 
 if TYPE_CHECKING:
@@ -47,7 +48,9 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
             "lock-step resend, are in repeated_frames), deadline_misses, latency_ms (lock-step: "
             "publication of a tick to both drives in), period_jitter_ms (real time: p99 of "
             "|TORQUE_CMD interval - control period|), bus_load_percent (vehicle bus, worst-case "
-            "bit stuffing, at the SPEC's bitrate or 1 Mbit/s), realtime_factor, nodes, and "
+            "bit stuffing, at the SPEC's bitrate or 1 Mbit/s), realtime_factor, cpu_ms_per_tick "
+            "(each node's user + system CPU per tick over the plant's run, start-up excluded, "
+            "and their total; /proc/<pid>/stat), nodes, and "
             "emergencies (every EMCY frame), latched_faults (the boards whose last EMCY is a fault "
             "never cleared: a safety stop), host_steal_ms and host_stalls (CPU time the "
             "hypervisor took, /proc/stat: [time stamp, CPU, ms] of each stall of 20 ms or "
@@ -186,7 +189,7 @@ def run(args: argparse.Namespace) -> int:
 def _host_stalls(m: Mapping[str, Any]) -> str:
     """Why a sound ride may have failed on a virtual machine: the host stopped a CPU for
     longer than the wheels wait for a command (escooter/host_steal.py)."""
-    long = [s for s in m.get("host_stalls") or [] if s[2] >= 1e3 * COMMAND_TIMEOUT_S]
+    long = stalls_past_watchdog(m)
     if not long:
         return ""
     worst = max(long, key=lambda s: s[2])
