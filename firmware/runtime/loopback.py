@@ -53,6 +53,22 @@ from typing import Any
 import can
 from can import BusABC, CanProtocol, Message
 
+from firmware.runtime.loopback_wire import (
+    FLAG_BRS,
+    FLAG_ERROR,
+    FLAG_ESI,
+    FLAG_EXTENDED,
+    FLAG_FD,
+    FLAG_REMOTE,
+    FLAGS_AT,
+    FORMAT_VERSION,
+    HEADER,
+    ID_AT,
+    LENGTH_AT,
+    MAX_BURST_FRAMES,
+    kernel_filter,
+)
+
 log = logging.getLogger(__name__)
 
 #: Default groups and ports of the two buses. 239.0.0.0/8 is administratively scoped:
@@ -66,18 +82,6 @@ LOOPBACK_ADDRESS = "127.0.0.1"
 RECEIVE_BUFFER_BYTES = 4 * 1024 * 1024
 _PROC_NET_UDP = "/proc/net/udp"
 _MAX_DATAGRAM = 2048  # a burst of 8 CAN FD frames is 704 bytes here; anything larger is not ours
-_FORMAT_VERSION = 3
-#: A datagram is one frame or a burst of them, each this header then its data bytes. Fixed
-#: offsets, so that the kernel's filter can read the ID, the sender and the length of each
-#: (see `_kernel_filter`). The data length is not the DLC: a remote frame has a DLC and no
-#: data.
-_HEADER = struct.Struct("!BBBBIQd")  # version, flags, dlc, data length, ID, sender, time
-_VERSION_AT, _FLAGS_AT, _LENGTH_AT, _ID_AT, _SENDER_AT = 0, 1, 3, 4, 8
-#: Frames per datagram at most: what the kernel's filter looks at (a longer `send_burst`
-#: goes out in several datagrams).
-MAX_BURST_FRAMES = 8
-_FLAG_EXTENDED, _FLAG_REMOTE, _FLAG_ERROR = 0x01, 0x02, 0x04
-_FLAG_FD, _FLAG_BRS, _FLAG_ESI = 0x08, 0x10, 0x20
 _SO_ATTACH_FILTER = getattr(socket, "SO_ATTACH_FILTER", 26)  # Linux's value
 _DONTWAIT = getattr(socket, "MSG_DONTWAIT", 0)
 _PEEK = _DONTWAIT | socket.MSG_PEEK
@@ -139,79 +143,6 @@ def _check_pinned_to_loopback(interface: str, ttl: int) -> None:
             f"loopback bus option ttl/hop_limit={ttl!r} is refused: it must be 0 so that "
             "no frame leaves the host"
         )
-
-
-# Classic BPF (linux/filter.h): the opcodes used, and where the datagram starts. A UDP
-# socket's filter sees the packet from the UDP header (8 bytes) on. The loads are indexed
-# (BPF_IND: at X + k), X holding where the frame at hand starts.
-_BPF_LD_W, _BPF_LD_B, _BPF_LD_LEN = 0x40, 0x50, 0x80  # BPF_LD|BPF_W|BPF_IND, B|IND, W|LEN
-_BPF_LDX_IMM, _BPF_TAX = 0x01, 0x07  # X = k; X = A
-_BPF_ADD, _BPF_ADD_X, _BPF_AND = 0x04, 0x0C, 0x54  # A += k, A += X, A &= k
-_BPF_JEQ, _BPF_JSET, _BPF_JGT_X, _BPF_RET = 0x15, 0x45, 0x2D, 0x06  # JMP ..|K, JGT|X; RET|K
-_UDP_HEADER = 8
-_ACCEPT, _DROP = 0xFFFF_FFFF, 0
-
-
-def _kernel_filter(
-    filters: can.typechecking.CanFilters | None, own_sender: int | None
-) -> list[tuple[int, int, int, int]]:
-    """The BPF program that does in the kernel what `BusABC._matches_filters` does in Python,
-    and drops the echo of `own_sender`'s frames: a datagram passes when one of its frames
-    would (the bus filters the others in Python). Datagrams that are not frames of this
-    format pass, for `_decode` to count and report; error frames pass, as python-can's
-    filters do not apply to them on SocketCAN either."""
-    prog = [
-        (_BPF_LDX_IMM, 0, 0, _UDP_HEADER),
-        (_BPF_LD_B, 0, 0, _VERSION_AT),
-        (_BPF_JEQ, 1, 0, _FORMAT_VERSION),
-        (_BPF_RET, 0, 0, _ACCEPT),
-    ]
-    if own_sender is not None:  # one sender per datagram: its first frame says who
-        prog += [
-            (_BPF_LD_W, 0, 0, _SENDER_AT),
-            (_BPF_JEQ, 0, 3, own_sender >> 32),
-            (_BPF_LD_W, 0, 0, _SENDER_AT + 4),
-            (_BPF_JEQ, 0, 1, own_sender & 0xFFFF_FFFF),
-            (_BPF_RET, 0, 0, _DROP),
-        ]
-    if not filters:
-        return [*prog, (_BPF_RET, 0, 0, _ACCEPT)]
-    for _ in range(MAX_BURST_FRAMES):  # unrolled: classic BPF jumps forward only
-        prog += [
-            (_BPF_LD_B, 0, 0, _FLAGS_AT),
-            (_BPF_JSET, 0, 1, _FLAG_ERROR),
-            (_BPF_RET, 0, 0, _ACCEPT),
-        ]
-        for f in filters:
-            mask = int(f["can_mask"]) & 0x1FFF_FFFF
-            match = [
-                (_BPF_LD_W, 0, 0, _ID_AT),
-                (_BPF_AND, 0, 0, mask),
-                (_BPF_JEQ, 0, 0, int(f["can_id"]) & mask),  # jf: to the next filter, below
-            ]
-            if "extended" in f:
-                wanted = _FLAG_EXTENDED if f["extended"] else 0
-                match += [
-                    (_BPF_LD_B, 0, 0, _FLAGS_AT),
-                    (_BPF_AND, 0, 0, _FLAG_EXTENDED),
-                    (_BPF_JEQ, 0, 1, wanted),
-                ]
-            match.append((_BPF_RET, 0, 0, _ACCEPT))
-            op, jt, _, k = match[2]
-            match[2] = (op, jt, len(match) - 3, k)
-            prog += match
-        # No filter took this frame: X moves past it, and the datagram is dropped unless
-        # another frame follows.
-        prog += [
-            (_BPF_LD_B, 0, 0, _LENGTH_AT),
-            (_BPF_ADD, 0, 0, _HEADER.size),
-            (_BPF_ADD_X, 0, 0, 0),
-            (_BPF_TAX, 0, 0, 0),
-            (_BPF_LD_LEN, 0, 0, 0),
-            (_BPF_JGT_X, 1, 0, 0),
-            (_BPF_RET, 0, 0, _DROP),
-        ]
-    return [*prog, (_BPF_RET, 0, 0, _ACCEPT)]  # longer than unrolled: Python filters it
 
 
 class LoopbackMulticastBus(BusABC):
@@ -307,16 +238,16 @@ class LoopbackMulticastBus(BusABC):
 
     def _frame(self, msg: Message, wire_time: float) -> bytes:
         flags = (
-            _FLAG_EXTENDED * msg.is_extended_id
-            | _FLAG_REMOTE * msg.is_remote_frame
-            | _FLAG_ERROR * msg.is_error_frame
-            | _FLAG_FD * msg.is_fd
-            | _FLAG_BRS * msg.bitrate_switch
-            | _FLAG_ESI * msg.error_state_indicator
+            FLAG_EXTENDED * msg.is_extended_id
+            | FLAG_REMOTE * msg.is_remote_frame
+            | FLAG_ERROR * msg.is_error_frame
+            | FLAG_FD * msg.is_fd
+            | FLAG_BRS * msg.bitrate_switch
+            | FLAG_ESI * msg.error_state_indicator
         )
         data = bytes(msg.data)
-        header = _HEADER.pack(
-            _FORMAT_VERSION,
+        header = HEADER.pack(
+            FORMAT_VERSION,
             flags,
             msg.dlc,
             len(data),
@@ -371,7 +302,7 @@ class LoopbackMulticastBus(BusABC):
                 datagram = None
             if datagram is not None:
                 end = len(datagram)
-                if end < _HEADER.size or _HEADER.size + datagram[_LENGTH_AT] >= end:
+                if end < HEADER.size or HEADER.size + datagram[LENGTH_AT] >= end:
                     self._discard_datagram()  # one frame (or not one of ours)
                     msg = self._decode(datagram, source)
                     if msg is not None and not self._inject_loss():
@@ -422,9 +353,7 @@ class LoopbackMulticastBus(BusABC):
         end = len(datagram)
         at = 0
         while at < end:
-            stop = (
-                at + _HEADER.size + (datagram[at + _LENGTH_AT] if at + _HEADER.size <= end else 0)
-            )
+            stop = at + HEADER.size + (datagram[at + LENGTH_AT] if at + HEADER.size <= end else 0)
             if stop > end:
                 self.stats.malformed += 1
                 log.warning(
@@ -442,15 +371,15 @@ class LoopbackMulticastBus(BusABC):
 
     def _wanted(self, datagram: bytes, at: int) -> bool:
         """`BusABC._matches_filters` for the frame at `at`, read from its header; error
-        frames always pass (see `_kernel_filter`)."""
+        frames always pass (see `kernel_filter`)."""
         filters = self._rx_filters
         if filters is None:
             return True
-        flags = datagram[at + _FLAGS_AT]
-        if flags & _FLAG_ERROR:
+        flags = datagram[at + FLAGS_AT]
+        if flags & FLAG_ERROR:
             return True
-        ident = int.from_bytes(datagram[at + _ID_AT : at + _ID_AT + 4], "big")
-        extended = bool(flags & _FLAG_EXTENDED)
+        ident = int.from_bytes(datagram[at + ID_AT : at + ID_AT + 4], "big")
+        extended = bool(flags & FLAG_EXTENDED)
         for can_id, mask, wanted in filters:
             if (wanted is None or wanted == extended) and (ident ^ can_id) & mask == 0:
                 return True
@@ -471,16 +400,16 @@ class LoopbackMulticastBus(BusABC):
             log.warning("dropped a datagram from %s on %s", source, self.channel_info)
             return None
         try:
-            if len(datagram) < _HEADER.size:
+            if len(datagram) < HEADER.size:
                 raise ValueError(f"{len(datagram)} bytes, shorter than a frame header")
-            version, flags, dlc, length, arbitration_id, sender, wire_time = _HEADER.unpack_from(
+            version, flags, dlc, length, arbitration_id, sender, wire_time = HEADER.unpack_from(
                 datagram
             )
-            if version != _FORMAT_VERSION:
-                raise ValueError(f"format version {version}, expected {_FORMAT_VERSION}")
-            if len(datagram) != _HEADER.size + length:
+            if version != FORMAT_VERSION:
+                raise ValueError(f"format version {version}, expected {FORMAT_VERSION}")
+            if len(datagram) != HEADER.size + length:
                 raise ValueError(
-                    f"{len(datagram) - _HEADER.size} data bytes where the header says {length}"
+                    f"{len(datagram) - HEADER.size} data bytes where the header says {length}"
                 )
         except (ValueError, struct.error) as problem:
             self.stats.malformed += 1
@@ -503,20 +432,20 @@ class LoopbackMulticastBus(BusABC):
         return Message(
             timestamp=wire_time,  # the same for every receiver, as on a real bus
             arbitration_id=arbitration_id,
-            is_extended_id=bool(flags & _FLAG_EXTENDED),
-            is_remote_frame=bool(flags & _FLAG_REMOTE),
-            is_error_frame=bool(flags & _FLAG_ERROR),
-            is_fd=bool(flags & _FLAG_FD),
-            bitrate_switch=bool(flags & _FLAG_BRS),
-            error_state_indicator=bool(flags & _FLAG_ESI),
+            is_extended_id=bool(flags & FLAG_EXTENDED),
+            is_remote_frame=bool(flags & FLAG_REMOTE),
+            is_error_frame=bool(flags & FLAG_ERROR),
+            is_fd=bool(flags & FLAG_FD),
+            bitrate_switch=bool(flags & FLAG_BRS),
+            error_state_indicator=bool(flags & FLAG_ESI),
             dlc=dlc,
-            data=datagram[_HEADER.size :],
+            data=datagram[HEADER.size :],
             channel=self.channel,
             is_rx=not own,
         )
 
     def _apply_filters(self, filters: can.typechecking.CanFilters | None) -> None:
-        """`set_filters`: a BPF program on the socket (see `_kernel_filter`); where the
+        """`set_filters`: a BPF program on the socket (see `kernel_filter`); where the
         kernel takes none, `BusABC.recv` applies the filters in Python."""
         self._rx_filters = (
             None
@@ -527,7 +456,7 @@ class LoopbackMulticastBus(BusABC):
             ]
         )
         own = None if self.receive_own_messages else self.sender_id
-        program = _kernel_filter(filters, own)
+        program = kernel_filter(filters, own)
         code = b"".join(struct.pack("HBBI", *insn) for insn in program)
         buffer = ctypes.create_string_buffer(code, len(code))
         fprog = struct.pack("HL", len(program), ctypes.addressof(buffer))  # struct sock_fprog
