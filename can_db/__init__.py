@@ -22,6 +22,8 @@ from types import MappingProxyType
 import cantools
 from cantools.database.can import Database
 
+from can_db.e2e import COUNTER_SUFFIX
+
 VEHICLE_DBC: Path = Path(__file__).resolve().parent / "escooter.dbc"
 IO_DBC: Path = Path(__file__).resolve().parent / "plant_io.dbc"
 
@@ -58,6 +60,20 @@ def load_io() -> Database:
     return _load(IO_DBC)
 
 
+@functools.cache
+def counter_modulo(message: str) -> int:
+    """2**bits of `message`'s rolling counter (its ``*_COUNTER`` signal in the vehicle
+    DBC): where the counter wraps. The DBC is its one home."""
+    counters = [
+        s
+        for s in load_vehicle().get_message_by_name(message).signals
+        if s.name.endswith(COUNTER_SUFFIX)
+    ]
+    if len(counters) != 1:
+        raise KeyError(f"{message} has no rolling counter in {VEHICLE_DBC.name}")
+    return 1 << counters[0].length
+
+
 def _check_node(node: str) -> None:
     if node not in NODE_IDS:
         raise KeyError(f"unknown node {node!r}: the vehicle bus nodes are {sorted(NODE_IDS)}")
@@ -81,6 +97,7 @@ __all__ = [
     "IO_DBC",
     "NODE_IDS",
     "VEHICLE_DBC",
+    "counter_modulo",
     "emcy_name",
     "heartbeat_name",
     "load_io",

@@ -44,7 +44,7 @@ PUBLISHED_KEPT = (
     32  # ticks of publication times kept for the latency  # HMI_BUTTON's 20 ms at 200 Hz
 )
 SATURATION_TOLERANCE_NM = 0.01  # TORQUE_CMD's resolution
-COUNTER_MODULO = 16  # TORQUE_CMD_COUNTER
+COUNTER_MODULO = can_db.counter_modulo("TORQUE_CMD")
 # Lock-step rows waiting for the master's command this long are recorded with the latest
 # it said (a command lost): the master is never more than d + 1 ticks behind otherwise.
 ROWS_WAITING_MAX = 8

@@ -9,6 +9,7 @@ import pytest
 
 from escooter.bench import LockstepBench, run_lockstep
 from firmware.boards.base import IO, VEHICLE, Frame, Mode, Received
+from firmware.boards.command_delay import CommandDelay
 from firmware.boards.master import MasterBoard, MasterBoardConfig
 from firmware.boards.wheel import WheelBoard, WheelBoardConfig
 from firmware.master import MasterConfig, MasterState
@@ -359,3 +360,19 @@ def test_the_lockstep_record_does_not_depend_on_which_board_runs_first_or_late()
     assert record([4, 3, 2, 1, 0]) == reference
     assert record([2, 0, 4, 1, 3]) == reference
     assert record([0, 1, 2, 3, 4], master_every=3) == reference
+
+
+def test_the_command_delay_drives_the_command_of_d_ticks_before() -> None:
+    delay = CommandDelay(delay_periods=1)
+    assert delay.sample(100) == 0.0 and not delay.pending  # nothing could be sent before
+    delay.command(100 % 16, 1.5)
+    assert delay.sample(101) == 1.5  # tick 101 drives the command of tick 100
+    assert delay.sample(102) is None and delay.pending  # the command of 101 is late
+    assert delay.command(0, 9.0) is False  # not the one it waits for
+    assert delay.command(101 % 16, 2.5) is True and not delay.pending
+    delay.command(102 % 16, 3.0)
+    delay.clear(restart=True)  # a reset: as at power-up, and every command forgotten
+    assert delay.sample(103) == 0.0
+    assert delay.sample(104) is None  # 103's command was never sent after the reset
+    delay.give_up()
+    assert not delay.pending

@@ -17,6 +17,7 @@ from can_db import (
     IO_DBC,
     NODE_IDS,
     VEHICLE_DBC,
+    counter_modulo,
     emcy_name,
     heartbeat_name,
     load_io,
@@ -733,3 +734,12 @@ def test_encode_with_values_outside_the_fast_path(vehicle: Codec) -> None:
     # A CRC handed in is allowed and replaced.
     with_crc = vehicle.encode("TORQUE_CMD", {**base, "TORQUE_CMD_MAC": 17})
     assert bytes(with_crc.data) == bytes(vehicle.encode("TORQUE_CMD", base).data)
+
+
+def test_the_command_and_the_wheel_status_counters_wrap_together() -> None:
+    # The master pairs a wheel status with the command of the same tick by their counts,
+    # and the wheels tag their status with the tick the command answers: one width.
+    names = ("TORQUE_CMD", "WHEEL_STATUS_L", "WHEEL_STATUS_R", "WHEEL_POS_L", "WHEEL_POS_R")
+    assert {counter_modulo(name) for name in names} == {16}
+    with pytest.raises(KeyError, match="no rolling counter"):
+        counter_modulo("HMI_STATUS")

@@ -44,7 +44,7 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 
-from can_db import NODE_IDS, emcy_name
+from can_db import NODE_IDS, counter_modulo, emcy_name
 from firmware.boards.attack_report import AttackReport
 from firmware.boards.base import VEHICLE, Board, Frame, Mode, NmtState, Received
 from firmware.boards.wheel import MASTER_HEARTBEAT_TIMEOUT_S as PEER_TIMEOUT_S
@@ -53,7 +53,9 @@ from firmware.samples import STANDSTILL, ImuSample, WheelStatus
 
 log = logging.getLogger(__name__)
 
-COUNTER_MODULO = 16
+# TORQUE_CMD's and the wheels' status counters, one width in the DBC (test_can_db): a
+# status and the command of one tick carry the same count.
+COUNTER_MODULO = counter_modulo("TORQUE_CMD")
 WHEEL_HEARTBEAT_TIMEOUT_S = 0.3
 STATUS_PERIOD_S = 0.02  # MASTER_STATUS and MASTER_YAW (their GenMsgCycleTime)
 ADAPT_PERIOD_S = 0.04  # MASTER_ADAPT: ĝ and τ̂ move slowly, and the bus has little room left

@@ -68,16 +68,17 @@ from collections import Counter
 from collections.abc import Mapping
 from dataclasses import dataclass
 
-from can_db import NODE_IDS, emcy_name, heartbeat_name, load_vehicle
+from can_db import NODE_IDS, counter_modulo, emcy_name, heartbeat_name, load_vehicle
 from can_db.codec import REASON_AUTH, tick_low
 from firmware.boards.attack_report import AttackReport
 from firmware.boards.base import IO, VEHICLE, Board, Frame, Mode, NmtState, Received
+from firmware.boards.command_delay import CommandDelay
 from firmware.boards.redundancy import STANDBY, takeover_code
 from firmware.wheel_driver import Fault, WheelDriver, WheelDriverConfig
 
 log = logging.getLogger(__name__)
 
-COUNTER_MODULO = 16
+COUNTER_MODULO = counter_modulo("TORQUE_CMD")  # and WHEEL_STATUS/POS's (test_can_db)
 COMMAND_TIMEOUT_S = 0.05
 MASTER_HEARTBEAT_TIMEOUT_S = 0.3
 # The drive loop runs while its last encoder sample is at most this many periods old; a
@@ -135,10 +136,7 @@ class WheelBoard(Board):
         self.suffix = "L" if config.driver.side == "left" else "R"
         self.node = f"WHEEL_{self.suffix}"
         self._tick: int | None = None  # tick of the last encoder sample
-        self._ticks = 0  # encoder ticks seen: in lock-step the first d drives are zero
-        # Lock-step: valid commands by rolling counter, for the few ticks still to drive.
-        self._commands: dict[int, float] = {}
-        self._pending = False  # lock-step: the drive of self._tick waits for its command
+        self._delay = CommandDelay(config.delay_periods)  # lock-step only
         self._status: list[Frame] = []
         self._drive: Frame | None = None  # MOTOR_DRIVE of self._tick, once sent
         self._command = 0.0  # latest valid command [N·m]
@@ -190,7 +188,7 @@ class WheelBoard(Board):
         return frozenset({VEHICLE}) if self.config.mode is Mode.LOCKSTEP else frozenset()
 
     def wake_on_background(self) -> bool:
-        return self._pending
+        return self._delay.pending
 
     def start(self, now: float) -> list[Frame]:
         self.nmt = NmtState.OPERATIONAL
@@ -241,11 +239,11 @@ class WheelBoard(Board):
     def _on_encoder(self, signals: Mapping[str, float]) -> list[Frame]:
         tick = int(signals["TICK_LOW"])
         if tick == self._tick:  # the plant re-sent a tick: answer it again, change nothing
-            if self._pending:
+            if self._delay.pending:
                 # Its command never came (lost): drive the latest one, as the master runs a
                 # re-sent tick with the latest wheel status, rather than hang the loop.
                 self.stale_drives += 1
-                self._pending = False
+                self._delay.give_up()
                 self._drive_frame(self._command)
             return self._status + ([self._drive] if self._drive else [])
         self._tick = tick
@@ -291,35 +289,10 @@ class WheelBoard(Board):
             self._ramp_to_zero(1.0 / self.config.driver.rate_hz)
             out.append(self._drive_frame(self._command))
         elif self.config.mode is Mode.LOCKSTEP:
-            self._ticks += 1
-            self._forget_commands(tick)
-            out += self._drive_if_commanded()
+            torque = self._delay.sample(tick)
+            if torque is not None:
+                out.append(self._drive_frame(torque))
         return out
-
-    def _wanted(self) -> int | None:
-        """The rolling counter of the command tick self._tick drives; None: zero torque
-        (the first d ticks, before any command could have been sent)."""
-        assert self._tick is not None
-        if self._ticks <= self.config.delay_periods:
-            return None
-        return (self._tick - self.config.delay_periods) % COUNTER_MODULO
-
-    def _drive_if_commanded(self) -> list[Frame]:
-        want = self._wanted()
-        if want is None:
-            self._pending = False
-            return [self._drive_frame(0.0)]
-        if want in self._commands:
-            self._pending = False
-            return [self._drive_frame(self._commands[want])]
-        self._pending = True
-        return []
-
-    def _forget_commands(self, tick: int) -> None:
-        """Keep the commands that a drive of this tick or the next may still need."""
-        keep = {(tick - back) % COUNTER_MODULO for back in range(-1, self.config.delay_periods + 2)}
-        for counter in [c for c in self._commands if c not in keep]:
-            del self._commands[counter]
 
     def _on_command(self, rx: Received, now: float) -> list[Frame]:
         if rx.fault not in (None, "repeated") or not rx.usable:
@@ -354,9 +327,7 @@ class WheelBoard(Board):
             return [self._drive_frame(command, self._tick_of(counter)), *out]
         self._command = command
         self._timed_out = False
-        self._commands[counter] = command
-        if self._pending and counter == self._wanted():
-            self._pending = False
+        if self._delay.command(counter, command):
             return [self._drive_frame(command), *out]
         return out
 
@@ -513,10 +484,8 @@ class WheelBoard(Board):
         self.driver.fault &= ~(Fault.COMMAND_TIMEOUT | Fault.BAD_COMMAND)
         self._armed = False  # re-armed by the next valid command (docs/faults.md)
         self._command = 0.0
-        self._commands.clear()
-        self._pending = False
+        self._delay.clear(restart=True)  # lock-step: the first d drives zero, as at power-up
         self._timed_out = True  # no command yet: zero until the next valid one
-        self._ticks = 0  # lock-step: the first delay_periods drives are zero, as at power-up
         self._applied_at = None
         log.warning("%s: NMT %s: latched faults cleared, restarting", self.node, command)
         # CiA 301: the boot-up message (a heartbeat saying BOOT), then autostart.
@@ -529,8 +498,7 @@ class WheelBoard(Board):
     def _go_safe(self) -> list[Frame]:
         """Zero torque at once (not ramped: no command it holds can be trusted)."""
         self._command = 0.0
-        self._commands.clear()
-        self._pending = False
+        self._delay.clear()
         self._timed_out = True
         if self.config.mode is Mode.REALTIME and self._tick is not None:
             return [self._drive_frame(0.0)]
@@ -585,8 +553,7 @@ class WheelBoard(Board):
         self._bus_fault = True
         self._timed_out = True
         self._command = 0.0
-        self._commands.clear()
-        self._pending = False
+        self._delay.clear()
         return [self._drive_frame(0.0), self._emergency("BUS_ERROR")]
 
     def on_bus_back(self, bus: str, now: float) -> list[Frame]:
@@ -597,8 +564,7 @@ class WheelBoard(Board):
         super().stop(now)
         self._armed = False
         self._command = 0.0
-        self._commands.clear()
-        self._pending = False
+        self._delay.clear()
         return [self._drive_frame(0.0)]
 
     def _emergency(
