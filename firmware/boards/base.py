@@ -34,7 +34,10 @@ class Mode(IntEnum):
     LOCKSTEP = 1
 
 
-@dataclass(frozen=True)
+# Frame and Received are not frozen: one of each is made for every frame on the bus, and a
+# frozen dataclass's construction costs four times a plain one's (in `escooter sim` that was
+# a twentieth of the run). Treat them as values all the same: the runtime never changes one.
+@dataclass(slots=True)
 class Frame:
     """A frame by name, with physical signal values (enumerations as their numbers)."""
 
@@ -43,7 +46,7 @@ class Frame:
     signals: Mapping[str, float] = field(default_factory=dict)
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class Received:
     frame: Frame
     # None for a good frame, else why it is bad: the codec's check reason ("crc", "range",

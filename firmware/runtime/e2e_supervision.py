@@ -85,6 +85,10 @@ class E2EStatus(enum.Enum):
     NO_NEW_DATA = "no_new_data"
     ERROR = "error"
 
+    # Members are singletons: hash them by identity, in C, not by name as Enum does in
+    # Python (each frame looks up its verdict and counts its status by them).
+    __hash__ = object.__hash__
+
 
 class E2EState(enum.Enum):
     """The stream's state (AUTOSAR E2E_SM_*)."""
@@ -93,6 +97,8 @@ class E2EState(enum.Enum):
     INIT = "init"
     VALID = "valid"
     INVALID = "invalid"
+
+    __hash__ = object.__hash__  # as E2EStatus's
 
 
 @dataclass(frozen=True)
@@ -120,6 +126,8 @@ class E2EConfig:
                 f"E2EConfig.max_delta_counter must be 1..{(1 << self.counter_bits) - 1} "
                 f"for a {self.counter_bits}-bit counter, got {self.max_delta_counter}"
             )
+        if self.window < 1:
+            raise ValueError(f"E2EConfig.window must be ≥ 1 status, got {self.window}")
         for name in ("min_ok_init", "min_ok_valid", "min_ok_invalid"):
             if not 0 <= getattr(self, name) <= self.window:
                 raise ValueError(
@@ -145,6 +153,15 @@ class E2ECheck:
         )
 
 
+# Every verdict there can be, made once: a check is immutable, so each frame shares one.
+_CHECKS: dict[tuple[E2EStatus, E2EState, E2EState], E2ECheck] = {
+    (status, state, before): E2ECheck(status, state, before)
+    for status in E2EStatus
+    for state in E2EState
+    for before in E2EState
+}
+
+
 class E2ESupervisor:
     """The receiver's check and state machine of one protected message."""
 
@@ -153,6 +170,9 @@ class E2ESupervisor:
         self._modulus = 1 << config.counter_bits
         self.state = E2EState.NODATA
         self._window: deque[E2EStatus] = deque(maxlen=config.window)
+        # The OKs and ERRORs in the window, kept as it moves rather than counted per frame.
+        self._ok = 0
+        self._errors = 0
         self._last_counter: int | None = None
         self._last_arrival: float | None = None
         # The status that last pushed the state to INVALID: the cause a board reports.
@@ -164,6 +184,7 @@ class E2ESupervisor:
         counter or arrival to compare with, an empty window."""
         self.state = E2EState.NODATA
         self._window.clear()
+        self._ok = self._errors = 0
         self._last_counter = None
         self._last_arrival = None
 
@@ -178,7 +199,7 @@ class E2ESupervisor:
             # sender's, so it is dropped there and never touches the genuine stream's
             # window, counter or arrival; counted in it, any sender on the bus could make
             # the stream INVALID and the board go safe (a rogue flood would drop the rider).
-            return E2ECheck(E2EStatus.ERROR, self.state, before)
+            return _CHECKS[E2EStatus.ERROR, self.state, before]
         periods = None  # how many periods since the frame before, by arrival
         if self._last_arrival is not None and arrival is not None:
             periods = (arrival - self._last_arrival) / self.config.period_s
@@ -199,12 +220,12 @@ class E2ESupervisor:
             # Lock-step: the plant re-sends a tick whose frame was lost, and every answer to
             # it comes again; that is its recovery, not a stale sender, and counting it
             # would stop the loop (INVALID frames are not used, so nothing answers).
-            return E2ECheck(status, self.state, before)
+            return _CHECKS[status, self.state, before]
         self._add(status)
         if self.state is E2EState.INVALID and before is not E2EState.INVALID:
             # The cause: this frame's own fault, else the gap before it.
             self.cause = E2EStatus.NO_NEW_DATA if gap and status is E2EStatus.OK else status
-        return E2ECheck(status, self.state, before)
+        return _CHECKS[status, self.state, before]
 
     def _sequence(self, counter: int | None, periods: float | None) -> E2EStatus:
         if counter is None:
@@ -233,9 +254,11 @@ class E2ESupervisor:
             if status in (E2EStatus.ERROR, E2EStatus.NO_NEW_DATA):
                 return  # nothing heard yet: neither counts
             state = E2EState.INIT
+        if len(window) == window.maxlen:
+            self._count(window[0], -1)  # about to drop out of the full window
         window.append(status)
-        ok = sum(1 for s in window if s is E2EStatus.OK)
-        errors = sum(1 for s in window if s is E2EStatus.ERROR)
+        self._count(status, 1)
+        ok, errors = self._ok, self._errors
         if state is E2EState.INIT:
             if errors > config.max_error_init:
                 state = E2EState.INVALID
@@ -249,3 +272,9 @@ class E2ESupervisor:
         elif errors <= config.max_error_invalid and ok >= config.min_ok_invalid:
             state = E2EState.VALID  # from INVALID
         self.state = state
+
+    def _count(self, status: E2EStatus, change: int) -> None:
+        if status is E2EStatus.OK:
+            self._ok += change
+        elif status is E2EStatus.ERROR:
+            self._errors += change

@@ -62,9 +62,10 @@ PROOF_FRAMES = 3
 PROOF_WINDOW_S = 0.1
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class Accepted:
-    """What `Receiver.accept` gives for a frame the board receives."""
+    """What `Receiver.accept` gives for a frame the board receives (not frozen: one is made
+    per frame, and a frozen dataclass's construction costs several times more)."""
 
     entry: RxEntry
     signals: dict[str, Any]
@@ -135,7 +136,7 @@ class Receiver:
         self.heartbeat_spacing[name] = (node, _HeartbeatSpacing(period_s))
 
     def _age(self, msg: can.Message) -> float:
-        if not self._realtime or not msg.timestamp:
+        if not msg.timestamp:
             return 0.0
         age = self._wall_time() - msg.timestamp
         return age if 0.0 < age < MAX_PLAUSIBLE_AGE_S else 0.0
@@ -192,8 +193,11 @@ class Receiver:
             # A frame that failed the codec's check comes without values (decode_checked):
             # without them a careless board fails loudly (KeyError) instead of acting on them.
             stats.bad[name][fault] += 1
-        age = self._age(msg)
-        arrival = now - age if self._realtime else None
+        if self._realtime:
+            age = self._age(msg)
+            arrival: float | None = now - age
+        else:
+            age, arrival = 0.0, None
         e2e = None
         supervised = self.supervisors.get(name)
         if supervised is not None:
