@@ -64,6 +64,7 @@ after power-up is driven as before (lock-step equals ``escooter sim``).
 from __future__ import annotations
 
 import enum
+import functools
 from collections import deque
 from dataclasses import dataclass
 
@@ -144,7 +145,7 @@ class E2ECheck:
     state: E2EState
     before: E2EState
 
-    @property
+    @functools.cached_property  # the checks are shared (_CHECKS): each works it out once
     def usable(self) -> bool:
         """Values a board may act on (the module docstring)."""
         return self.state is not E2EState.INVALID and self.status in (

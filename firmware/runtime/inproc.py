@@ -108,7 +108,38 @@ class SharedMessage(can.Message):
         return self.__copy__()
 
 
-_set = object.__setattr__
+# can.Message's slot setters, called straight: SharedMessage's own __setattr__ refuses, and
+# going through object.__setattr__ costs twice as much for each of the twelve fields.
+(
+    _timestamp,
+    _arbitration_id,
+    _is_extended_id,
+    _is_remote_frame,
+    _is_error_frame,
+    _channel,
+    _dlc,
+    _data,
+    _is_fd,
+    _is_rx,
+    _bitrate_switch,
+    _error_state_indicator,
+) = (
+    vars(can.Message)[name].__set__
+    for name in (
+        "timestamp",
+        "arbitration_id",
+        "is_extended_id",
+        "is_remote_frame",
+        "is_error_frame",
+        "channel",
+        "dlc",
+        "data",
+        "is_fd",
+        "is_rx",
+        "bitrate_switch",
+        "error_state_indicator",
+    )
+)
 
 
 def shared_copy(
@@ -116,18 +147,18 @@ def shared_copy(
 ) -> SharedMessage:
     """A read-only copy of `msg` with the given time stamp, channel and direction."""
     twin = SharedMessage.__new__(SharedMessage)
-    _set(twin, "timestamp", timestamp)
-    _set(twin, "arbitration_id", msg.arbitration_id)
-    _set(twin, "is_extended_id", msg.is_extended_id)
-    _set(twin, "is_remote_frame", msg.is_remote_frame)
-    _set(twin, "is_error_frame", msg.is_error_frame)
-    _set(twin, "channel", channel)
-    _set(twin, "dlc", msg.dlc)
-    _set(twin, "data", bytes(msg.data))
-    _set(twin, "is_fd", msg.is_fd)
-    _set(twin, "is_rx", is_rx)
-    _set(twin, "bitrate_switch", msg.bitrate_switch)
-    _set(twin, "error_state_indicator", msg.error_state_indicator)
+    _timestamp(twin, timestamp)
+    _arbitration_id(twin, msg.arbitration_id)
+    _is_extended_id(twin, msg.is_extended_id)
+    _is_remote_frame(twin, msg.is_remote_frame)
+    _is_error_frame(twin, msg.is_error_frame)
+    _channel(twin, channel)
+    _dlc(twin, msg.dlc)
+    _data(twin, bytes(msg.data))
+    _is_fd(twin, msg.is_fd)
+    _is_rx(twin, is_rx)
+    _bitrate_switch(twin, msg.bitrate_switch)
+    _error_state_indicator(twin, msg.error_state_indicator)
     return twin
 
 
