@@ -128,7 +128,7 @@ def codec_floor(
     return encode_s, decode_s
 
 
-def filters_floor(substeps: int, repeat: int) -> float:
+def filters_floor(repeat: int) -> float:
     """CPU seconds of one control period's filterpy calls: the master's pitch, yaw and
     handlebar filters, `predict` then `update`, as the master calls them."""
     master = MasterController(MasterConfig())
@@ -194,9 +194,7 @@ def main() -> None:
     parts_ms = {
         "frames encoded (compiled codec + can.Message)": 1e3 * encode_s / simulated_s,
         "frames decoded (compiled codec)": 1e3 * decode_s / simulated_s,
-        "filterpy, 3 filters at the control rate": 1e3
-        * rate
-        * filters_floor(substeps, args.repeat),
+        "filterpy, 3 filters at the control rate": 1e3 * rate * filters_floor(args.repeat),
         "RK4 on floats at the physics rate": 1e3 * rate * substeps * physics_floor(args.repeat),
     }
     floor_ms = sum(parts_ms.values())
