@@ -14,12 +14,16 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from firmware.board_config import BoardConfig
-from firmware.boards.base import Board, Mode
+from firmware.boards.base import Board
 from firmware.boards.hmi import HmiBoard
 from firmware.boards.master import MasterBoard, MasterBoardConfig
 from firmware.boards.standby import StandbyMasterBoard
 from firmware.boards.wheel import WheelBoard, WheelBoardConfig
 from firmware.master import MasterConfig
+from firmware.runtime.clock import Mode
+from firmware.runtime.lockstep.hmi import LockstepHmi
+from firmware.runtime.lockstep.master import LockstepMaster
+from firmware.runtime.lockstep.wheel import LockstepWheel
 from firmware.runtime.node import Node
 from firmware.runtime.scheduler import LockstepScheduler, inproc_buses
 from firmware.wheel_driver import WheelDriverConfig
@@ -58,29 +62,38 @@ class Boards:
 
 
 def make_boards(scenario: Scenario, mode: Mode, integrator: str = "rk4") -> Boards:
+    """The boards of `scenario`: as firmware runs them in real time, and in lock-step as
+    the plant's ticks clock them (`firmware.runtime.lockstep`)."""
     config = master_config(scenario)
     rate = scenario.controller.rate_hz
     plant = Plant(
         scenario, rate, board=BoardConfig(), integrator=integrator, hold_s=config.calibration_s
     )
-    # Real time has the bus's own latency; lock-step emulates the specified one.
-    delay = scenario.controller.delay_periods if mode is Mode.LOCKSTEP else 0
+    plant_board = PlantBoard(plant, mode, config.torque_limit_nm)
+    master = MasterBoardConfig(config)
 
-    def wheel(side: str) -> WheelBoard:
-        driver = WheelDriverConfig(side=side, rate_hz=rate, torque_limit_nm=config.torque_limit_nm)
-        return WheelBoard(WheelBoardConfig(driver, mode, delay))
+    def driver(side: str) -> WheelBoardConfig:
+        return WheelBoardConfig(
+            WheelDriverConfig(side=side, rate_hz=rate, torque_limit_nm=config.torque_limit_nm)
+        )
 
+    if mode is Mode.LOCKSTEP:
+        # Real time has the bus's own latency; lock-step emulates the specified one.
+        delay = scenario.controller.delay_periods
+        return Boards(
+            plant=plant_board,
+            master=LockstepMaster(master),
+            wheel_left=LockstepWheel(driver("left"), delay),
+            wheel_right=LockstepWheel(driver("right"), delay),
+            hmi=LockstepHmi(),
+        )
     return Boards(
-        plant=PlantBoard(plant, mode, config.torque_limit_nm),
-        master=MasterBoard(MasterBoardConfig(config, mode)),
-        wheel_left=wheel("left"),
-        wheel_right=wheel("right"),
-        hmi=HmiBoard(mode=mode),
-        master_standby=(
-            StandbyMasterBoard(MasterBoard(MasterBoardConfig(config, mode)))
-            if mode is Mode.REALTIME
-            else None
-        ),
+        plant=plant_board,
+        master=MasterBoard(master),
+        wheel_left=WheelBoard(driver("left")),
+        wheel_right=WheelBoard(driver("right")),
+        hmi=HmiBoard(),
+        master_standby=StandbyMasterBoard(MasterBoard(master)),
     )
 
 

@@ -9,7 +9,7 @@ import gc
 import logging
 import os
 
-from firmware.boards.base import Mode
+from firmware.runtime.clock import Mode
 
 log = logging.getLogger(__name__)
 

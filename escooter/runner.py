@@ -51,10 +51,11 @@ from escooter.bench import make_boards
 from escooter.exit_codes import EXIT_FAILURE, EXIT_OK, EXIT_USAGE
 from escooter.keys import KeyFileError, Security
 from escooter.process_priority import prioritise, quiet_garbage_collector
-from firmware.boards.base import IO, VEHICLE, Board, Mode
+from firmware.boards.base import IO, VEHICLE, Board
 from firmware.boards.hmi import HmiBoard
 from firmware.boards.standby import PrimaryMasterBoard, StandbyMasterBoard
 from firmware.runtime.bus import BusOpenError, BusSpec, SpecError, open_bus, resolve_spec
+from firmware.runtime.clock import Mode
 from firmware.runtime.node import BUS_ERRORS, BUS_GRACE_S, Node
 from firmware.runtime.stats import percentiles_ms
 from firmware.runtime.waiting import MAX_WAIT_S

@@ -33,7 +33,8 @@ from collections.abc import Mapping
 
 import can_db
 from can_db.codec import tick_low
-from firmware.boards.base import IO, VEHICLE, Board, Frame, Mode, NmtState, Received
+from firmware.boards.base import IO, VEHICLE, Board, Frame, NmtState, Received
+from firmware.runtime.clock import Mode
 from plant.hardware import Plant, PlantSamples
 from plant.scenario import Scenario
 from plant.trajectory import Trajectory

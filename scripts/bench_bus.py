@@ -40,7 +40,8 @@ import can_db
 from can_db.bus_load import STANDARD_BITRATES, bus_load_percent
 from can_db.codec import Codec
 from escooter.bench import make_boards
-from firmware.boards.base import IO, VEHICLE, Mode
+from firmware.boards.base import IO, VEHICLE
+from firmware.runtime.clock import Mode
 from firmware.runtime.loopback import LoopbackMulticastBus, free_ports
 from firmware.runtime.node import Node
 from plant.scenario import load

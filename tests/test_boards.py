@@ -8,17 +8,21 @@ from dataclasses import replace
 import pytest
 
 from escooter.bench import LockstepBench, run_lockstep
-from firmware.boards.base import IO, VEHICLE, Frame, Mode, Received
-from firmware.boards.command_delay import CommandDelay
+from firmware.boards.base import IO, VEHICLE, Frame, Received
 from firmware.boards.master import MasterBoard, MasterBoardConfig
 from firmware.boards.wheel import WheelBoard, WheelBoardConfig
 from firmware.master import MasterConfig, MasterState
+from firmware.runtime.clock import Mode
+from firmware.runtime.lockstep.command_delay import CommandDelay
+from firmware.runtime.lockstep.master import LockstepMaster
+from firmware.runtime.lockstep.wheel import LockstepWheel
 from firmware.wheel_driver import WheelDriverConfig
 from plant.scenario import builtin
 
 
 def wheel(mode: Mode, delay: int = 1) -> WheelBoard:
-    return WheelBoard(WheelBoardConfig(WheelDriverConfig(side="left"), mode, delay))
+    config = WheelBoardConfig(WheelDriverConfig(side="left"))
+    return LockstepWheel(config, delay) if mode is Mode.LOCKSTEP else WheelBoard(config)
 
 
 def rx(bus: str, name: str, fault: str | None = None, **signals: float) -> Received:
@@ -125,7 +129,7 @@ def test_wheel_ramps_to_zero_after_the_command_watchdog():
 
 
 def master() -> MasterBoard:
-    return MasterBoard(MasterBoardConfig(MasterConfig(calibration_s=0.005), Mode.REALTIME))
+    return MasterBoard(MasterBoardConfig(MasterConfig(calibration_s=0.005)))
 
 
 def feed_tick(m: MasterBoard, tick: int, accel_x: int = 0, gyro_y: int = 0) -> list[Frame]:
@@ -272,8 +276,8 @@ def test_master_announces_a_wheel_still_missing_at_its_first_control_period():
     assert names(feed_tick(m, 1)) == ["TORQUE_CMD"]  # announced once
 
 
-def lockstep_master() -> MasterBoard:
-    return MasterBoard(MasterBoardConfig(MasterConfig(calibration_s=0.005), Mode.LOCKSTEP))
+def lockstep_master() -> LockstepMaster:
+    return LockstepMaster(MasterBoardConfig(MasterConfig(calibration_s=0.005)))
 
 
 def hear_wheels(m: MasterBoard, tick: int) -> list[Frame]:

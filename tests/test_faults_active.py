@@ -25,7 +25,7 @@ import can_db
 from can_db.codec import Codec
 from escooter.bench import LockstepBench
 from escooter.recorder import read_log
-from firmware.boards.base import IO, VEHICLE, Frame, Mode, Received
+from firmware.boards.base import IO, VEHICLE, Frame, Received
 from firmware.boards.wheel import COMMAND_TIMEOUT_S, WheelBoard, WheelBoardConfig
 from firmware.runtime.loopback import free_ports
 from firmware.wheel_driver import WheelDriverConfig
@@ -64,7 +64,7 @@ class Wheel:
     """A real-time left wheel driver fed by a script; time advances in encoder periods."""
 
     def __init__(self) -> None:
-        config = WheelBoardConfig(WheelDriverConfig(side="left"), Mode.REALTIME, 0)
+        config = WheelBoardConfig(WheelDriverConfig(side="left"))
         self.board = WheelBoard(config)
         self.board.start(0.0)
         self.tick = 0

@@ -11,9 +11,11 @@ import pytest
 
 from can_db import load_vehicle
 from can_db.codec import Codec
-from firmware.boards.base import IO, VEHICLE, Frame, Mode, NmtState, Received
+from firmware.boards.base import IO, VEHICLE, Frame, NmtState, Received
 from firmware.boards.hmi import HmiBoard
 from firmware.boards.wheel import NMT_COMMAND, WheelBoard, WheelBoardConfig
+from firmware.runtime.clock import Mode
+from firmware.runtime.lockstep.wheel import LockstepWheel
 from firmware.wheel_driver import WheelDriverConfig
 
 T = 0.005  # the control period
@@ -68,7 +70,7 @@ def tick(w: WheelBoard, k: int, torque: float = 5.0) -> list[Frame]:
 
 def latched_wheel() -> WheelBoard:
     """A real-time left wheel that rode 20 periods, then lost its master's heartbeat."""
-    w = WheelBoard(WheelBoardConfig(WheelDriverConfig(side="left"), Mode.REALTIME, 0))
+    w = WheelBoard(WheelBoardConfig(WheelDriverConfig(side="left")))
     w.start(0.0)
     w.on_frame(heartbeat(), 0.0)
     for k in range(20):
@@ -152,7 +154,7 @@ def test_an_nmt_reset_for_another_node_or_not_a_reset_is_ignored() -> None:
 def test_a_lockstep_wheel_restarts_as_at_power_up() -> None:
     """Lock-step (d = 1): after the reset the first drive is zero, then each tick drives
     the command of the tick before, and the loop never waits for a command it discarded."""
-    w = WheelBoard(WheelBoardConfig(WheelDriverConfig(side="left"), Mode.LOCKSTEP, 1))
+    w = LockstepWheel(WheelBoardConfig(WheelDriverConfig(side="left")), 1)
     w.start(0.0)
     w.on_frame(heartbeat(), 0.0)
     for k in range(10):
@@ -198,7 +200,7 @@ def hold(hmi: HmiBoard, start: float, seconds: float) -> list[Frame]:
 
 def test_the_hmi_sends_one_reset_to_all_nodes_on_a_2_s_press() -> None:
     codec = Codec(load_vehicle())
-    hmi = HmiBoard(mode=Mode.REALTIME)
+    hmi = HmiBoard()
     hmi.start(0.0)
     assert hold(hmi, 1.0, 1.9) == []  # a short press counts, resets nothing
     out = hold(hmi, 5.0, 3.0)  # held 3 s: one command, at 2 s
@@ -212,7 +214,7 @@ def test_the_hmi_sends_one_reset_to_all_nodes_on_a_2_s_press() -> None:
 def test_the_hmis_reset_clears_a_latched_wheel_once_the_master_is_back() -> None:
     """The whole procedure at board level: the HMI's frame, through the DBC, to the wheel."""
     codec = Codec(load_vehicle())
-    hmi = HmiBoard(mode=Mode.REALTIME)
+    hmi = HmiBoard()
     hmi.start(0.0)
     w = latched_wheel()
     w.on_frame(heartbeat(), LOST_AT + 0.1)
@@ -275,8 +277,8 @@ def test_the_reset_sequence_on_the_bus() -> None:
         return can.Bus(interface="virtual", channel=channel)
 
     vcodec, iocodec = Codec(load_vehicle()), Codec(__import__("can_db").load_io())
-    wheel = WheelBoard(WheelBoardConfig(WheelDriverConfig(side="left"), Mode.REALTIME, 0))
-    hmi = HmiBoard(mode=Mode.REALTIME)
+    wheel = WheelBoard(WheelBoardConfig(WheelDriverConfig(side="left")))
+    hmi = HmiBoard()
     nodes = [
         Node(b, {VEHICLE: bus(vehicle_ch), IO: bus(io_ch)}, Mode.REALTIME, clock=clock)
         for b in (wheel, hmi)

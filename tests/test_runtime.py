@@ -28,7 +28,8 @@ from can.interfaces.virtual import VirtualBus
 
 import can_db
 from can_db.codec import Codec
-from firmware.boards.base import IO, VEHICLE, Board, Frame, Mode, NmtState, Received
+from firmware.boards.base import IO, VEHICLE, Board, Frame, NmtState, Received
+from firmware.runtime.clock import Mode
 from firmware.runtime.inproc import InProcBus
 from firmware.runtime.loopback import LoopbackMulticastBus, free_ports
 from firmware.runtime.node import BACKGROUND_BATCH_S, Node

@@ -18,10 +18,10 @@ from conftest import wait_for
 
 import can_db
 from can_db.codec import Codec
-from firmware.boards.base import Mode
 from firmware.boards.master import MasterBoard, MasterBoardConfig
 from firmware.boards.wheel import WheelBoard, WheelBoardConfig
 from firmware.master import MasterConfig, MasterState
+from firmware.runtime.clock import Mode
 from firmware.runtime.node import Node
 from firmware.runtime.scheduler import virtual_buses
 from firmware.wheel_driver import WheelDriverConfig
@@ -43,17 +43,12 @@ class Rig:
         self.master = MasterBoard(
             MasterBoardConfig(
                 MasterConfig(calibration_s=0.05),
-                Mode.REALTIME,
                 status_timeout_periods=8,
                 freshness_periods=8,
             )
         )
         self.wheels = [
-            WheelBoard(
-                WheelBoardConfig(
-                    WheelDriverConfig(side=side), Mode.REALTIME, 0, freshness_periods=8
-                )
-            )
+            WheelBoard(WheelBoardConfig(WheelDriverConfig(side=side), freshness_periods=8))
             for side in ("left", "right")
         ]
         self.nodes = [

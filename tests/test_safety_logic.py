@@ -4,7 +4,7 @@ INVALID stream, a stale command, a silent wheel or IMU, a stall and a duplicate 
 from __future__ import annotations
 
 from firmware.boards.attack_report import AUTH_QUIET_S
-from firmware.boards.base import IO, VEHICLE, Frame, Mode, NmtState, Received
+from firmware.boards.base import IO, VEHICLE, Frame, NmtState, Received
 from firmware.boards.master import MasterBoard, MasterBoardConfig
 from firmware.boards.wheel import WheelBoard, WheelBoardConfig
 from firmware.master import MasterConfig
@@ -18,7 +18,7 @@ def rx(bus: str, name: str, age: float = 0.0, usable: bool = True, **signals) ->
 
 
 def wheel() -> WheelBoard:
-    w = WheelBoard(WheelBoardConfig(WheelDriverConfig(side="left"), Mode.REALTIME, 0))
+    w = WheelBoard(WheelBoardConfig(WheelDriverConfig(side="left")))
     w.start(0.0)
     w.on_frame(rx(VEHICLE, "HEARTBEAT_MASTER", NMT_STATE=5), 0.0)
     return w
@@ -110,7 +110,7 @@ def test_wheel_unauthenticated_frames_of_a_second_master_are_said_once_not_acted
 
 
 def master() -> MasterBoard:
-    m = MasterBoard(MasterBoardConfig(MasterConfig(calibration_s=0.02), Mode.REALTIME))
+    m = MasterBoard(MasterBoardConfig(MasterConfig(calibration_s=0.02)))
     m.start(0.0)
     return m
 

@@ -30,7 +30,8 @@ from can_db.secoc import MAX_AGE_MS, SKEW_MS, SecOCSession
 from escooter.bench import make_boards, run_lockstep
 from escooter.host_steal import stalls_past_watchdog
 from escooter.keys import KeyFileError, Security, default_key_file, ensure_key, read_key
-from firmware.boards.base import IO, VEHICLE, Mode
+from firmware.boards.base import IO, VEHICLE
+from firmware.runtime.clock import Mode
 from firmware.runtime.node import Node
 from firmware.runtime.scheduler import LockstepScheduler, inproc_buses
 from plant.scenario import builtin, with_overrides

@@ -21,14 +21,13 @@ from can_db.codec import Codec
 from escooter.exit_codes import EXIT_OK, EXIT_SAFETY_STOP
 from escooter.launch import LaunchError, parse_nodes
 from escooter.recorder import read_log
-from firmware.boards.base import IO, VEHICLE, Frame, Mode, NmtState, Received
+from firmware.boards.base import IO, VEHICLE, Frame, NmtState, Received
 from firmware.boards.hmi import HmiBoard
 from firmware.boards.master import MasterBoard, MasterBoardConfig
 from firmware.boards.redundancy import takeover_code
 from firmware.boards.standby import (
     TAKEOVER_SILENT_PERIODS,
     PrimaryMasterBoard,
-    StandbyError,
     StandbyMasterBoard,
 )
 from firmware.boards.wheel import WheelBoard, WheelBoardConfig
@@ -48,7 +47,7 @@ def rx(bus: str, name: str, age: float = 0.0, **signals: float) -> Received:
 
 
 def new_master() -> MasterBoard:
-    return MasterBoard(MasterBoardConfig(MasterConfig(calibration_s=0.02), Mode.REALTIME))
+    return MasterBoard(MasterBoardConfig(MasterConfig(calibration_s=0.02)))
 
 
 def standby() -> StandbyMasterBoard:
@@ -251,9 +250,6 @@ def test_a_primary_with_a_standby_still_goes_safe_on_other_faults() -> None:
 
 
 def test_lockstep_is_refused() -> None:
-    lockstep = MasterBoard(MasterBoardConfig(MasterConfig(), Mode.LOCKSTEP))
-    with pytest.raises(StandbyError, match="real time only"):
-        StandbyMasterBoard(lockstep)
     with pytest.raises(LaunchError, match="--mode realtime"):
         parse_nodes("master,wheel_left,wheel_right,hmi,master_standby", "lockstep")
     assert parse_nodes("master,master_b", "realtime") == ("master", "master_standby")
@@ -273,7 +269,7 @@ def test_the_e2e_supervision_sees_a_short_gap_not_a_second_stream() -> None:
 
 
 def wheel() -> WheelBoard:
-    w = WheelBoard(WheelBoardConfig(WheelDriverConfig(side="left"), Mode.REALTIME, 0))
+    w = WheelBoard(WheelBoardConfig(WheelDriverConfig(side="left")))
     w.start(0.0)
     w.on_frame(rx(VEHICLE, "HEARTBEAT_MASTER", NMT_STATE=5), 0.0)
     w.on_frame(rx(VEHICLE, "HEARTBEAT_MASTER_B", NMT_STATE=5), 0.0)

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from escooter.bench import LockstepBench
-from firmware.boards.master import ADAPT_EVERY_TICKS, STATUS_EVERY_TICKS
 from firmware.design_model import PendulumParams, g_of, h_of, tau_of
 from firmware.master import MasterOutput
+from firmware.runtime.lockstep.master import ADAPT_EVERY_TICKS, STATUS_EVERY_TICKS
 from plant.dynamics import THETA_DOT, Inputs, make_model
 from plant.params import VehicleParams
 from plant.scenario import Profile, builtin

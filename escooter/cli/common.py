@@ -198,7 +198,7 @@ def add_scenario_args(p: argparse.ArgumentParser) -> None:
 
 
 def clock_mode(name: str):  # -> firmware.boards.base.Mode
-    from firmware.boards.base import Mode
+    from firmware.runtime.clock import Mode
 
     return Mode.LOCKSTEP if name == "lockstep" else Mode.REALTIME
 

@@ -27,13 +27,6 @@ class NmtState(IntEnum):
     PRE_OPERATIONAL = 127
 
 
-class Mode(IntEnum):
-    """How the boards are clocked."""
-
-    REALTIME = 0
-    LOCKSTEP = 1
-
-
 # Frame and Received are not frozen: one of each is made for every frame on the bus, and a
 # frozen dataclass's construction costs four times a plain one's (in `escooter sim` that was
 # a twentieth of the run). Treat them as values all the same: the runtime never changes one.

@@ -56,7 +56,7 @@ from dataclasses import dataclass, field
 
 import can_db
 from can_db.codec import Codec
-from firmware.boards.base import IO, VEHICLE, Board, Frame, Mode, NmtState, Received
+from firmware.boards.base import IO, VEHICLE, Board, Frame, NmtState, Received
 from firmware.boards.redundancy import PRIMARY, STANDBY, takeover_code
 from firmware.design_model import PendulumParams
 
@@ -170,10 +170,8 @@ class HmiBoard(Board):
         params: PendulumParams | None = None,
         vehicle: Codec | None = None,
         io: Codec | None = None,
-        mode: Mode = Mode.REALTIME,
     ) -> None:
         super().__init__()
-        self.mode = mode
         self._R = (params or PendulumParams()).R
         self._vehicle = vehicle or Codec(can_db.load_vehicle())
         io = io or Codec(can_db.load_io())
@@ -247,11 +245,6 @@ class HmiBoard(Board):
 
     def tasks(self) -> Mapping[str, float]:
         return {STATUS: self._status_period}
-
-    def background_buses(self) -> frozenset[str]:
-        # Lock-step: nothing waits for the display, so it reads both buses in batches (in
-        # time-stamp order) instead of waking for every tick and status frame.
-        return frozenset({VEHICLE, IO}) if self.mode is Mode.LOCKSTEP else frozenset()
 
     def watches(self) -> Mapping[str, float]:
         return dict(self._watch_timeout)

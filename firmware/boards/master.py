@@ -4,18 +4,12 @@ wheels' status frames in, TORQUE_CMD out every control period. Wraps
 (calibrating → balancing → fault).
 
 One control period runs when the three samples of a tick are in (IMU_ACCEL, IMU_GYRO,
-POT_SAMPLE with the same TICK_LOW). In lock-step it also needs both wheels' status of the
-previous tick (rolling counter k − 1 mod 16: they were sent before the plant could start
-tick k, but they come on the other bus, so they may be read after k's samples). The wheels
-drive with a command of an earlier tick, so the plant may publish tick k + 1 before this
-board has read k's statuses: samples wait per tick, and the periods run in tick order,
-each with the statuses of the tick before it, whatever the order the two buses are read
-in. MASTER_STATUS goes out in lock-step with every fourth control period (its 20 ms) and
-MASTER_ADAPT with every eighth (40 ms), carrying that period's estimates, before its
-TORQUE_CMD, and MASTER_YAW (20 ms) after it (a diagnostic frame need not delay the
-command); in real time they are a 20 ms and a 40 ms task. If the plant re-sends a tick
-because a frame was lost, the master answers from its cache, or, still missing a status,
-runs with the latest it has.
+POT_SAMPLE with the same TICK_LOW), with the latest complete status of each wheel.
+MASTER_STATUS and MASTER_YAW are a 20 ms task, MASTER_ADAPT a 40 ms one. If the plant
+re-sends a tick because a frame was lost, the master answers from its cache. This is the
+board as a dsPIC runs it; the lock-step clock runs it as
+`firmware.runtime.lockstep.master.LockstepMaster`, which holds samples until the statuses
+they pair with are in and sends the reports with the control periods.
 
 Safety: a wheel's heartbeat missing for 300 ms, a tilt beyond 45°, or a bus lost
 (`on_bus_lost`: no samples, or no way to command the wheels), and the master goes to FAULT:
@@ -46,7 +40,7 @@ from dataclasses import dataclass
 
 from can_db import NODE_IDS, counter_modulo, emcy_name
 from firmware.boards.attack_report import AttackReport
-from firmware.boards.base import VEHICLE, Board, Frame, Mode, NmtState, Received
+from firmware.boards.base import VEHICLE, Board, Frame, NmtState, Received
 from firmware.boards.wheel import MASTER_HEARTBEAT_TIMEOUT_S as PEER_TIMEOUT_S
 from firmware.master import MasterConfig, MasterController, MasterOutput, MasterState
 from firmware.samples import STANDSTILL, ImuSample, WheelStatus
@@ -60,8 +54,6 @@ WHEEL_HEARTBEAT_TIMEOUT_S = 0.3
 STATUS_PERIOD_S = 0.02  # MASTER_STATUS and MASTER_YAW (their GenMsgCycleTime)
 ADAPT_PERIOD_S = 0.04  # MASTER_ADAPT: ĝ and τ̂ move slowly, and the bus has little room left
 HEARD_KEPT = 6  # ticks of wheel status kept, below half the counter's 16
-STATUS_EVERY_TICKS = 4  # lock-step: the same 20 ms at the 200 Hz control rate
-ADAPT_EVERY_TICKS = 8  # lock-step: 40 ms
 MODE_OFF, MODE_BALANCE, MODE_FAULT_STOP = 0, 1, 2
 SAMPLES = ("IMU_ACCEL", "IMU_GYRO", "POT_SAMPLE")
 BUS_FAULT = "BUS_"  # + the role, in `faults`
@@ -96,7 +88,6 @@ TICK_MODULO = 1 << 16  # TICK_LOW
 @dataclass(frozen=True)
 class MasterBoardConfig:
     controller: MasterConfig
-    mode: Mode = Mode.LOCKSTEP
     # The timeout on the wheels' statuses and the IMU (issue 12 §3); a bench whose threads
     # cannot hold 15 ms (one process, one GIL) may widen it to test the logic.
     status_timeout_periods: float = STATUS_TIMEOUT_PERIODS
@@ -114,12 +105,9 @@ class MasterBoard(Board):
         self.output: MasterOutput | None = None  # of the last control period
         self._samples: dict[str, Mapping[str, float]] = {}
         self._sample_tick: int | None = None
-        # Lock-step: the samples of the ticks not run yet, by TICK_LOW, oldest first.
-        self._waiting: dict[int, dict[str, Mapping[str, float]]] = {}
         self._status: dict[str, WheelStatus] = {side: STANDSTILL for side in SIDES}
-        # What each wheel reported, by rolling counter: in lock-step a wheel may answer
-        # tick k before the master has read its samples of tick k, so the status of k − 1
-        # must still be at hand when those come.
+        # What each wheel reported, by rolling counter: WHEEL_STATUS and WHEEL_POS of one
+        # tick make one status (and the lock-step master pairs a tick with the one before).
         self._heard: dict[str, dict[int, dict[str, float]]] = {side: {} for side in SIDES}
         self._tilt_reported = False
         self._done_tick: int | None = None
@@ -128,8 +116,6 @@ class MasterBoard(Board):
         # Wheels whose heartbeat lapsed before the first control period: not up yet, no
         # fault until that period runs without them.
         self._missing: set[str] = set()
-        self.waits = 0  # control periods run without a wheel status of the previous tick
-        self.skipped = 0  # lock-step: ticks never run, a sample of theirs lost
         self.stale_periods = 0  # real time: periods skipped, their samples already stale
         self.longest_stall_s = 0.0  # real time: the oldest stale sample's age
         self._stale_run: tuple[int, float] = (0, 0.0)  # skipped in a row, the oldest's age
@@ -157,20 +143,7 @@ class MasterBoard(Board):
         return frozenset({"IMU_ACCEL", "IMU_GYRO", "WHEEL_STATUS_L", "WHEEL_STATUS_R"})
 
     def tasks(self) -> Mapping[str, float]:
-        if self.config.mode is Mode.LOCKSTEP:
-            return {}  # sent with the control period (`_control`)
         return {"MASTER_STATUS": STATUS_PERIOD_S, "MASTER_ADAPT": ADAPT_PERIOD_S}
-
-    def background_buses(self) -> frozenset[str]:
-        # Lock-step: the wheels' frames are read when the samples wake the board (before
-        # them): the statuses a period needs came before its samples, and the master need
-        # not take a core from the plant and the wheels for each. In real time they are
-        # read as they come, off the chain, not when the next samples are in a hurry.
-        return frozenset({VEHICLE}) if self.config.mode is Mode.LOCKSTEP else frozenset()
-
-    def wake_on_background(self) -> bool:
-        # Lock-step: a tick whose samples are in waits for a status not read yet.
-        return any(len(samples) == len(SAMPLES) for samples in self._waiting.values())
 
     def start(self, now: float) -> list[Frame]:
         self.nmt = NmtState.OPERATIONAL
@@ -185,10 +158,7 @@ class MasterBoard(Board):
         if name in SAMPLES:
             if name == IMU_WATCHED:
                 self._imu_heard(int(frame.signals["TICK_LOW"]))  # late or not, it is alive
-            if (
-                self.config.mode is Mode.REALTIME
-                and rx.age > self.config.freshness_periods * self._period_s
-            ):
+            if rx.age > self.config.freshness_periods * self._period_s:
                 return self._stale(name, rx.age)
             if self._stale_run[0] and name == SAMPLES[0]:
                 count, oldest = self._stale_run
@@ -266,12 +236,16 @@ class MasterBoard(Board):
         self._lapsed.add(watched)
         return self._check_lapsed(now)
 
-    def _check_lapsed(self, now: float) -> list[Frame]:
-        live = self._last_frame_at is not None and (
+    def _heard_lately(self, now: float) -> bool:
+        """Anything heard within LIVE_PERIODS: else this board stalled, or the plant
+        stopped, and a lapse proves nothing."""
+        return self._last_frame_at is not None and (
             now - self._last_frame_at <= LIVE_PERIODS * self._period_s
         )
-        if not live and self.config.mode is Mode.REALTIME:
-            return []  # this board heard nothing at all: it stalled, or the plant stopped
+
+    def _check_lapsed(self, now: float) -> list[Frame]:
+        if not self._heard_lately(now):
+            return []
         if self._stale_run[0]:
             return []  # this board is behind its own samples: what it read proves nothing
         out = []
@@ -338,7 +312,7 @@ class MasterBoard(Board):
         entry = heard.setdefault(counter, {})
         entry.update(values)
         if len(entry) == 3:
-            self._status[side] = _wheel_status(entry)
+            self._status[side] = wheel_status(entry)
         # Keep the last few ticks only (the counter wraps every 16): in lock-step the wheels
         # may be up to d + 1 ticks ahead of the period that needs a status.
         for old in [c for c in heard if (counter - c) % COUNTER_MODULO > HEARD_KEPT]:
@@ -352,56 +326,21 @@ class MasterBoard(Board):
             if name == SAMPLES[0] and self._command is not None:
                 return [self._command]
             return []
-        if self.config.mode is Mode.LOCKSTEP:
-            samples = self._waiting.setdefault(tick, {})
-            repeated = name in samples
-            samples[name] = signals
-            # A repeated sample of a tick still waiting: a wheel status was lost. Run it
-            # (and any tick before it) with the latest statuses rather than hang.
-            return self._maybe_control(force=tick if repeated else None)
+        return self._collect(tick, name, signals)
+
+    def _collect(self, tick: int, name: str, signals: Mapping[str, float]) -> list[Frame]:
+        """A sample of tick `tick`: the period runs once that tick's three are in."""
         if tick != self._sample_tick:
             self._sample_tick = tick
             self._samples = {}
         self._samples[name] = signals
         return self._maybe_control()
 
-    def _maybe_control(self, force: int | None = None) -> list[Frame]:
-        if self.config.mode is Mode.REALTIME:
-            tick = self._sample_tick
-            if tick is None or tick == self._done_tick or len(self._samples) < len(SAMPLES):
-                return []
-            return self._control(tick)
-        out: list[Frame] = []
-        while self._waiting:
-            tick, samples = next(iter(self._waiting.items()))
-            if len(samples) < len(SAMPLES):
-                if force is None or tick == force:
-                    break
-                # A sample of this tick was lost and the plant has moved on: the tick is
-                # skipped (the wheels drive it with the latest command).
-                del self._waiting[tick]
-                self.skipped += 1
-                continue
-            if self._done_tick is None:
-                del self._waiting[tick]
-                self._samples = samples
-                out += self._control(tick)  # the first period: no status before it
-                continue
-            want = (tick - 1) % COUNTER_MODULO
-            entries = [self._heard[side].get(want, {}) for side in SIDES]
-            statuses: tuple[WheelStatus, ...] = ()
-            if all(len(entry) == 3 for entry in entries):
-                statuses = tuple(_wheel_status(e) for e in entries)
-            elif force is not None:
-                self.waits += 1
-            else:
-                break
-            del self._waiting[tick]
-            self._samples = samples
-            out += self._control(tick, *statuses)
-            if tick == force:
-                force = None
-        return out
+    def _maybe_control(self) -> list[Frame]:
+        tick = self._sample_tick
+        if tick is None or tick == self._done_tick or len(self._samples) < len(SAMPLES):
+            return []
+        return self._control(tick)
 
     def _control(
         self, tick: int, left: WheelStatus | None = None, right: WheelStatus | None = None
@@ -436,21 +375,17 @@ class MasterBoard(Board):
         signals["TORQUE_CMD_COUNTER"] = tick % COUNTER_MODULO
         self._command = Frame(VEHICLE, "TORQUE_CMD", signals)
         self._done_tick = tick
-        out_frames = []
-        lockstep = self.config.mode is Mode.LOCKSTEP
-        if lockstep and tick % STATUS_EVERY_TICKS == 0:
-            out_frames += self._status_frames()
-        if lockstep and tick % ADAPT_EVERY_TICKS == 0:
-            out_frames += self._adapt_frames()
-        out_frames.append(self._command)
-        if lockstep and tick % STATUS_EVERY_TICKS == 0:
-            out_frames += self._yaw_frames()
+        out_frames = self._with_reports(tick, self._command)
         if missing:
             out_frames.append(self._emergency("HEARTBEAT_LOST"))  # missing since boot
         if "TILT_CUTOFF" in self.faults and not self._tilt_reported:
             self._tilt_reported = True
             out_frames.append(self._emergency("TILT_CUTOFF"))
         return out_frames
+
+    def _with_reports(self, tick: int, command: Frame) -> list[Frame]:
+        """What a control period sends: its command (the reports are tasks of their own)."""
+        return [command]
 
     def on_task(self, task: str, now: float) -> list[Frame]:
         if task == "MASTER_ADAPT":
@@ -558,7 +493,7 @@ def _zero_torque(mode: int) -> Frame:
     return Frame(VEHICLE, "TORQUE_CMD", {"TORQUE_L": 0.0, "TORQUE_R": 0.0, "MODE": mode})
 
 
-def _wheel_status(entry: Mapping[str, float]) -> WheelStatus:
+def wheel_status(entry: Mapping[str, float]) -> WheelStatus:
     return WheelStatus(
         speed_rad_s=float(entry["speed"]),
         angle_rad=float(entry["angle"]),

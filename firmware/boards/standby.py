@@ -55,7 +55,7 @@ from collections.abc import Mapping
 
 import can_db
 from can_db import NODE_IDS, emcy_name, heartbeat_name
-from firmware.boards.base import VEHICLE, Board, Frame, Mode, NmtState, Received
+from firmware.boards.base import VEHICLE, Board, Frame, NmtState, Received
 from firmware.boards.master import SAMPLES, MasterBoard
 from firmware.boards.redundancy import PRIMARY, STANDBY, TAKEOVER, takeover_code
 
@@ -77,10 +77,6 @@ PRIMARY_EMCY, STANDBY_EMCY = emcy_name(PRIMARY), emcy_name(STANDBY)
 PRIMARY_HEARTBEAT = heartbeat_name(PRIMARY)
 
 
-class StandbyError(ValueError):
-    """A standby that cannot work as asked; one line."""
-
-
 @functools.cache
 def primary_inputs() -> frozenset[str]:
     """Every message the primary receives, by the DBCs (its samples, the wheels' frames)."""
@@ -98,11 +94,6 @@ class StandbyMasterBoard(Board):
     node = STANDBY
 
     def __init__(self, master: MasterBoard) -> None:
-        if master.config.mode is not Mode.REALTIME:
-            raise StandbyError(
-                "the hot-standby master runs in real time only: in lock-step a master that "
-                "stops stops the plant's clock, so there is no silence to take over from"
-            )
         super().__init__()
         self.master = master
         self._period_s = 1.0 / master.config.controller.rate_hz

@@ -1,18 +1,12 @@
 """The wheel driver board (slave 1 or 2): TORQUE_CMD in, motor drive out, encoder in,
 WHEEL_STATUS and WHEEL_POS out. Wraps `firmware.wheel_driver.WheelDriver`.
 
-Lock-step protocol (the plant is the clock): the plant sends ENCODER_x(k); the board
-answers WHEEL_STATUS_x and WHEEL_POS_x with rolling counter k mod 16 and MOTOR_DRIVE_x(k).
-The torque it drives with is the master's TORQUE_CMD of `delay_periods` ticks before, k − d
-(the bus latency the closed loop is specified with). With d ≥ 1 that command came during the
-previous tick, so the drive goes out with the status at once and the master computes tick
-k's command beside the plant, not in series with it: the control chain is plant → wheels →
-plant. A drive whose command is not in yet (d = 0, or a late master) waits for it. A
-repeated tick is answered from the cache; repeated while its command is still missing (a
-TORQUE_CMD lost), it drives the latest command rather than hang the loop, and counts it.
-
-Real time: the board drives with the latest valid command whenever an encoder sample
-comes, as real firmware does.
+Each encoder sample ENCODER_x(k) is answered with WHEEL_STATUS_x and WHEEL_POS_x (rolling
+counter k mod 16). A valid TORQUE_CMD goes to the motor at once (MOTOR_DRIVE_x, tagged with
+the tick whose samples it answers, so the plant measures the chain's latency); a repeated
+tick is answered from the cache. This is the board as a dsPIC runs it; the lock-step clock
+runs it as `firmware.runtime.lockstep.wheel.LockstepWheel`, which drives each encoder
+sample with the command of a fixed number of ticks before.
 
 Safety (the fault model, docs/faults.md): the command watchdog is armed by the first valid
 TORQUE_CMD in MODE BALANCE after the master's heartbeat said OPERATIONAL, as CANopen's
@@ -71,8 +65,7 @@ from dataclasses import dataclass
 from can_db import NODE_IDS, counter_modulo, emcy_name, heartbeat_name, load_vehicle
 from can_db.codec import REASON_AUTH, tick_low
 from firmware.boards.attack_report import AttackReport
-from firmware.boards.base import IO, VEHICLE, Board, Frame, Mode, NmtState, Received
-from firmware.boards.command_delay import CommandDelay
+from firmware.boards.base import IO, VEHICLE, Board, Frame, NmtState, Received
 from firmware.boards.redundancy import STANDBY, takeover_code
 from firmware.wheel_driver import Fault, WheelDriver, WheelDriverConfig
 
@@ -121,9 +114,7 @@ CMD_TIMEOUT, CMD_BAD, MASTER_LOST, BUS_ERROR = "CMD_TIMEOUT", "CMD_BAD", "MASTER
 @dataclass(frozen=True)
 class WheelBoardConfig:
     driver: WheelDriverConfig
-    mode: Mode = Mode.LOCKSTEP
-    delay_periods: int = 1  # lock-step only: ticks between a command and its drive
-    # Real time: a command answering samples older than this is never applied (issue 12
+    # A command answering samples older than this is never applied (issue 12
     # §1); a bench whose threads cannot hold 10 ms (one process, one GIL) may widen it.
     freshness_periods: int = FRESHNESS_PERIODS
 
@@ -136,7 +127,6 @@ class WheelBoard(Board):
         self.suffix = "L" if config.driver.side == "left" else "R"
         self.node = f"WHEEL_{self.suffix}"
         self._tick: int | None = None  # tick of the last encoder sample
-        self._delay = CommandDelay(config.delay_periods)  # lock-step only
         self._status: list[Frame] = []
         self._drive: Frame | None = None  # MOTOR_DRIVE of self._tick, once sent
         self._command = 0.0  # latest valid command [N·m]
@@ -160,9 +150,8 @@ class WheelBoard(Board):
         self.fault_history: Counter[str] = Counter()
         self.bad_commands = 0
         self.lost_commands = 0
-        self.stale_drives = 0  # lock-step: drives sent without their own command (loss)
-        self.stale_commands = 0  # real time: commands older than the freshness window
-        self._applied_at: float | None = None  # real time: when a command was last applied
+        self.stale_commands = 0  # commands older than the freshness window
+        self._applied_at: float | None = None  # when a command was last applied
         self._cmd_invalid = False  # TORQUE_CMD's E2E stream is INVALID: safe, CMD_BAD active
         self._last_bad: str | None = None  # the reason of the last rejected TORQUE_CMD
         # Frames failing their MAC (a rogue sender, a replay) never reach the E2E window,
@@ -181,14 +170,6 @@ class WheelBoard(Board):
     def heartbeats(self) -> Mapping[str, float]:
         # MASTER_B's lapse matters only once it took over (`on_node_lost`).
         return {MASTER: MASTER_HEARTBEAT_TIMEOUT_S, STANDBY: MASTER_HEARTBEAT_TIMEOUT_S}
-
-    def background_buses(self) -> frozenset[str]:
-        # Lock-step: a command is read when the next encoder sample wakes the board, which
-        # then drives with it at once; only a drive still waiting wakes on the vehicle bus.
-        return frozenset({VEHICLE}) if self.config.mode is Mode.LOCKSTEP else frozenset()
-
-    def wake_on_background(self) -> bool:
-        return self._delay.pending
 
     def start(self, now: float) -> list[Frame]:
         self.nmt = NmtState.OPERATIONAL
@@ -239,13 +220,7 @@ class WheelBoard(Board):
     def _on_encoder(self, signals: Mapping[str, float]) -> list[Frame]:
         tick = int(signals["TICK_LOW"])
         if tick == self._tick:  # the plant re-sent a tick: answer it again, change nothing
-            if self._delay.pending:
-                # Its command never came (lost): drive the latest one, as the master runs a
-                # re-sent tick with the latest wheel status, rather than hang the loop.
-                self.stale_drives += 1
-                self._delay.give_up()
-                self._drive_frame(self._command)
-            return self._status + ([self._drive] if self._drive else [])
+            return self._repeat()
         self._tick = tick
         status = self.driver.read_encoder(int(signals["ENCODER_COUNT"]))
         counter = tick % COUNTER_MODULO
@@ -279,20 +254,28 @@ class WheelBoard(Board):
         out = list(self._status)
         if self._attack.over(self._last_sample_at) and not self.active_faults():
             out.append(self._emergency("NO_ERROR", register=0))
-        if (
-            (self.config.mode is Mode.REALTIME and self._timed_out)
-            or VEHICLE in self.buses_lost
-            or self.safe
-        ):
-            # No commands to answer: the ramp to zero is paced by the encoder's samples (and
-            # without a vehicle bus no command can come, even in lock-step).
-            self._ramp_to_zero(1.0 / self.config.driver.rate_hz)
-            out.append(self._drive_frame(self._command))
-        elif self.config.mode is Mode.LOCKSTEP:
-            torque = self._delay.sample(tick)
-            if torque is not None:
-                out.append(self._drive_frame(torque))
-        return out
+        return out + self._drive_for_sample(tick)
+
+    def _repeat(self) -> list[Frame]:
+        """A re-sent tick's answer: the same frames again."""
+        return self._status + ([self._drive] if self._drive else [])
+
+    def _drive_for_sample(self, tick: int) -> list[Frame]:
+        """What encoder sample `tick` drives: nothing while commands come (each drives the
+        motor as it comes), the ramp to zero when none does."""
+        if self._timed_out or self._cannot_follow():
+            return [self._ramp_drive()]
+        return []
+
+    def _cannot_follow(self) -> bool:
+        """No command may steer the motor: the vehicle bus is lost (none can come, nor
+        can this board's status go out) or the board is safe."""
+        return VEHICLE in self.buses_lost or self.safe
+
+    def _ramp_drive(self) -> Frame:
+        """The drive of one step of the ramp to zero, paced by the encoder's samples."""
+        self._ramp_to_zero(1.0 / self.config.driver.rate_hz)
+        return self._drive_frame(self._command)
 
     def _on_command(self, rx: Received, now: float) -> list[Frame]:
         if rx.fault not in (None, "repeated") or not rx.usable:
@@ -302,11 +285,9 @@ class WheelBoard(Board):
             if rx.fault == REASON_AUTH and self._attack.seen("forged TORQUE_CMD", now):
                 return [self._emergency("BAD_FRAME", detail="AUTH")]
             return []
-        if VEHICLE in self.buses_lost or self.safe:
-            # A bus that cannot carry this board's status must not steer it; nor may a
-            # command when the board is safe (the module docstring).
+        if self._cannot_follow():
             return []
-        if self.config.mode is Mode.REALTIME and self._stale(rx):
+        if self._stale(rx):
             self.stale_commands += 1  # answers samples long gone: never to the motor
             return []
         self.lost_commands += rx.lost
@@ -315,21 +296,20 @@ class WheelBoard(Board):
         mode = int(signals["MODE"])
         command = float(signals[side]) if mode == MODE_BALANCE else 0.0
         counter = int(signals["TORQUE_CMD_COUNTER"])
-        out = self._command_valid(mode) if rx.fault is None else []
-        if self.config.mode is Mode.REALTIME:
-            if rx.fault is not None:
-                return []  # a repeat changes nothing in real time
-            # A new command goes to the motor at once, tagged with the tick whose samples
-            # it answers, so the plant can measure the whole chain's latency.
-            self._command = command
-            self._timed_out = False
-            self._applied_at = now
-            return [self._drive_frame(command, self._tick_of(counter)), *out]
+        valid = self._command_valid(mode) if rx.fault is None else []
+        return self._apply(command, counter, rx.fault is not None, now, valid)
+
+    def _apply(
+        self, command: float, counter: int, repeated: bool, now: float, valid: list[Frame]
+    ) -> list[Frame]:
+        """A command to follow (`valid`: what its arrival clears): to the motor at once,
+        tagged with the tick whose samples it answers; a repeat changes nothing."""
+        if repeated:
+            return []
         self._command = command
         self._timed_out = False
-        if self._delay.command(counter, command):
-            return [self._drive_frame(command), *out]
-        return out
+        self._applied_at = now
+        return [self._drive_frame(command, self._tick_of(counter)), *valid]
 
     def _command_valid(self, mode: int) -> list[Frame]:
         """A good TORQUE_CMD came: arm or disarm the watchdog, clear its fault."""
@@ -378,8 +358,7 @@ class WheelBoard(Board):
         by every good frame, a stale one as well; this one only by what reached the motor."""
         period = 1.0 / self.config.driver.rate_hz
         if (
-            self.config.mode is Mode.REALTIME
-            and self._applied_at is not None
+            self._applied_at is not None
             and now - self._applied_at > COMMAND_TIMEOUT_S + DRIVE_LOOP_ALIVE_PERIODS * period
         ):
             return self.on_timeout("TORQUE_CMD", now)
@@ -484,7 +463,7 @@ class WheelBoard(Board):
         self.driver.fault &= ~(Fault.COMMAND_TIMEOUT | Fault.BAD_COMMAND)
         self._armed = False  # re-armed by the next valid command (docs/faults.md)
         self._command = 0.0
-        self._delay.clear(restart=True)  # lock-step: the first d drives zero, as at power-up
+        self._drop_queued(restart=True)
         self._timed_out = True  # no command yet: zero until the next valid one
         self._applied_at = None
         log.warning("%s: NMT %s: latched faults cleared, restarting", self.node, command)
@@ -497,12 +476,18 @@ class WheelBoard(Board):
 
     def _go_safe(self) -> list[Frame]:
         """Zero torque at once (not ramped: no command it holds can be trusted)."""
+        self._hold_zero()
+        return [] if self._tick is None else [self._drive_frame(0.0)]
+
+    def _hold_zero(self) -> None:
+        """Zero from now on, until a valid command (if the board is not safe) follows."""
         self._command = 0.0
-        self._delay.clear()
+        self._drop_queued()
         self._timed_out = True
-        if self.config.mode is Mode.REALTIME and self._tick is not None:
-            return [self._drive_frame(0.0)]
-        return []  # lock-step: the next encoder sample drives zero
+
+    def _drop_queued(self, restart: bool = False) -> None:
+        """Forget the commands held for later drives (`restart`: as at power-up). None are
+        in real time, where a command drives at once; the lock-step wheel holds d ticks."""
 
     def on_e2e_invalid(self, name: str, cause: str, now: float) -> list[Frame]:
         """TORQUE_CMD's stream is INVALID (two senders, a frozen counter, corrupt frames):
@@ -551,9 +536,7 @@ class WheelBoard(Board):
         """Zero torque on the motor now; say so on whichever bus still works."""
         self.buses_lost.add(bus)
         self._bus_fault = True
-        self._timed_out = True
-        self._command = 0.0
-        self._delay.clear()
+        self._hold_zero()
         return [self._drive_frame(0.0), self._emergency("BUS_ERROR")]
 
     def on_bus_back(self, bus: str, now: float) -> list[Frame]:
@@ -564,7 +547,7 @@ class WheelBoard(Board):
         super().stop(now)
         self._armed = False
         self._command = 0.0
-        self._delay.clear()
+        self._drop_queued()
         return [self._drive_frame(0.0)]
 
     def _emergency(

@@ -17,12 +17,19 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable, Mapping
+from enum import IntEnum
 from typing import Any, Protocol
-
-from firmware.boards.base import Mode
 
 # A child of the node's logger: what a service logs, it logs for its node.
 log = logging.getLogger("firmware.runtime.node.clock")
+
+
+class Mode(IntEnum):
+    """How the nodes are clocked: the wall clock, or the plant's ticks."""
+
+    REALTIME = 0
+    LOCKSTEP = 1
+
 
 TICK_FRAME = "PLANT_TICK"
 # Deadlines are anchor + n·T while plant time is TICK·TICK_PERIOD_US·1e-6: the two roundings

@@ -67,8 +67,8 @@ import can
 
 import can_db
 from can_db.codec import Codec
-from firmware.boards.base import IO, VEHICLE, Board, Frame, Mode, NmtState, Received
-from firmware.runtime.clock import TICK_FRAME, NodeClock, tick_time
+from firmware.boards.base import IO, VEHICLE, Board, Frame, NmtState, Received
+from firmware.runtime.clock import TICK_FRAME, Mode, NodeClock, tick_time
 from firmware.runtime.e2e_supervision import E2EConfig, E2EState, E2ESupervisor
 from firmware.runtime.receive import Receiver
 from firmware.runtime.routing import (

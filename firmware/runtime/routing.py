@@ -28,8 +28,8 @@ from can.interfaces.virtual import VirtualBus
 import can_db
 from can_db.codec import Codec
 from can_db.e2e import FILLED_SUFFIXES, CounterCheck
-from firmware.boards.base import IO, VEHICLE, Board, Mode
-from firmware.runtime.clock import TICK_FRAME
+from firmware.boards.base import IO, VEHICLE, Board
+from firmware.runtime.clock import TICK_FRAME, Mode
 from firmware.runtime.inproc import InProcBus
 from firmware.runtime.loopback import LoopbackMulticastBus
 from firmware.runtime.timers import Lapse, Timers

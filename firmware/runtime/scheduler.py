@@ -25,7 +25,8 @@ from dataclasses import dataclass, field
 import can
 from can.interfaces.virtual import VirtualBus
 
-from firmware.boards.base import IO, VEHICLE, Mode
+from firmware.boards.base import IO, VEHICLE
+from firmware.runtime.clock import Mode
 from firmware.runtime.inproc import InProcBus
 from firmware.runtime.node import Node
 

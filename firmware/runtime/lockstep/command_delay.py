@@ -1,5 +1,5 @@
-"""Lock-step only: the bus latency the closed loop is specified with, d ticks between a
-TORQUE_CMD and the drive that applies it (`firmware.boards.wheel`'s module docstring).
+"""The lock-step wheel's line of commands: d ticks between a TORQUE_CMD and the drive that
+applies it (`firmware.runtime.lockstep.wheel`).
 
 The plant is the clock: encoder sample k asks for the command of tick k − d, which the
 master tagged with rolling counter (k − d) mod 16. With d ≥ 1 that command came during an
