@@ -387,7 +387,7 @@ def test_a_full_disk_mid_run_stops_the_ride_and_says_so(
 
 
 def test_a_node_that_cannot_write_its_results_says_so_in_one_line(tmp_path: Path) -> None:
-    from escooter.runner import NodeError, write_json
+    from escooter.node_io import NodeError, write_json
 
     blocker = tmp_path / "a-file"
     blocker.write_text("not a directory")

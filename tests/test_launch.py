@@ -353,7 +353,7 @@ def test_the_recorder_logs_what_is_still_queued_when_it_stops(
 
 def test_real_time_chain_runs_fifo_or_else_at_a_raised_priority(monkeypatch) -> None:
     from escooter import process_priority
-    from firmware.boards.base import Mode
+    from firmware.runtime.clock import Mode
 
     calls: list[tuple] = []
 

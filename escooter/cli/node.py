@@ -102,7 +102,8 @@ def security_of(args: argparse.Namespace) -> Security:
 
 def run(args: argparse.Namespace) -> int:
     from escooter.launch import die_with_launcher
-    from escooter.runner import NodeError, run_node
+    from escooter.node_io import NodeError
+    from escooter.runner import run_node
 
     die_with_launcher()
 
