@@ -8,13 +8,15 @@ CANopenNode has one file per service, all run from one documented ``CO_process``
 - `firmware.runtime.routing`: the bus objects in drain order, the receive tables compiled
   once at construction, the acceptance filters programmed from them;
 - `firmware.runtime.receive`: decoding and the E2E checks (CRC, range, rolling counter) of
-  a received frame, into the board's `Received`;
+  a received frame, into the board's `Received`, and the E2E supervision a board asks for
+  (`supervise_board`);
 - `firmware.runtime.transmit`: the outbox, encoding with the rolling counters, bursts,
   send failures;
 - `firmware.runtime.timers`: periodic tasks, heartbeat producer and consumer, watchdogs;
 - `firmware.runtime.clock`: real time, or the plant's time from its ticks (lock-step);
 - `firmware.runtime.supervision`: a bus lost, back, reopened or given up; error frames;
 - `firmware.runtime.waiting`: the select on the buses and the wake-up of a stop request;
+- `firmware.runtime.stop_request`: SIGINT/SIGTERM, a stop asked from another thread;
 - `firmware.runtime.stats`: what the node counts (`NodeStats`).
 
 The poll
@@ -54,13 +56,10 @@ One step, one send
 
 from __future__ import annotations
 
-import contextlib
 import logging
-import signal
 import threading
 import time
 from collections.abc import Callable, Iterable, Mapping
-from types import FrameType
 from typing import Any
 
 import can
@@ -69,8 +68,8 @@ import can_db
 from can_db.codec import Codec
 from firmware.boards.base import IO, VEHICLE, Board, Frame, NmtState, Received
 from firmware.runtime.clock import TICK_FRAME, Mode, NodeClock, tick_time
-from firmware.runtime.e2e_supervision import E2EConfig, E2EState, E2ESupervisor
-from firmware.runtime.receive import Receiver
+from firmware.runtime.e2e_supervision import E2EState
+from firmware.runtime.receive import Receiver, supervise_board
 from firmware.runtime.routing import (
     PLANT_NODE,
     ROLE_ORDER,
@@ -80,6 +79,7 @@ from firmware.runtime.routing import (
     nonblocking_receiver,
 )
 from firmware.runtime.stats import NodeStats
+from firmware.runtime.stop_request import StopRequest
 from firmware.runtime.supervision import BUS_GRACE_S, BusFailure, BusSupervisor
 from firmware.runtime.timers import Timers, positive
 from firmware.runtime.transmit import BUS_ERRORS, Outbox, Transmitter
@@ -99,49 +99,6 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 MAX_FRAMES_PER_POLL = 1000  # per bus: a flooded bus must not starve the timers
-
-
-# The counter of an io sample: the tick it belongs to (plant_io.dbc has no *_COUNTER).
-IO_COUNTER_SIGNAL = "TICK_LOW"
-
-
-def supervise(
-    board: Board,
-    codecs: Mapping[str, Codec],
-    receiver: Receiver,
-    overrides: Mapping[str, Any] | None = None,
-) -> None:
-    """Give `receiver` an E2E state machine for each of `board.supervised()` (its period
-    from the DBC's GenMsgCycleTime, its counter the ``*_COUNTER`` or, on the io bus,
-    TICK_LOW; `overrides`: E2EConfig fields to change) and a spacing check for each
-    heartbeat it consumes."""
-    for name in sorted(board.supervised()):
-        role = next((r for r in ROLE_ORDER if r in codecs and name in codecs[r].names), None)
-        if role is None:
-            raise ValueError(
-                f"node {board.node} supervises {name!r}, in none of its buses' databases "
-                f"({sorted(codecs)}); fix the name in supervised()"
-            )
-        codec = codecs[role]
-        cycle_ms = codec.cycle_ms(name)
-        if not cycle_ms:
-            raise ValueError(
-                f"node {board.node} supervises {name!r}, which has no GenMsgCycleTime: "
-                "its arrival cannot be judged"
-            )
-        counter = codec.counter_signal(name)
-        signals = {s.name: s for s in codec.message(name).signals}
-        if counter is None and IO_COUNTER_SIGNAL in signals:
-            counter = IO_COUNTER_SIGNAL
-        bits = signals[counter].length if counter is not None else 4
-        config = E2EConfig(period_s=cycle_ms / 1000.0, counter_bits=bits, **(overrides or {}))
-        receiver.supervise(role, name, E2ESupervisor(config), counter)
-    if VEHICLE in codecs:
-        for other in board.heartbeats():
-            name = can_db.heartbeat_name(other)
-            cycle_ms = codecs[VEHICLE].cycle_ms(name)
-            if cycle_ms:
-                receiver.watch_heartbeat(name, other, cycle_ms / 1000.0)
 
 
 class Node:
@@ -235,7 +192,7 @@ class Node:
         self._routing = Routing(
             board, buses, codecs, self.mode, self._timers, self._receiver.checks
         )
-        supervise(board, codecs, self._receiver, e2e_overrides)
+        supervise_board(board, codecs, self._receiver, e2e_overrides)
         self._supervisor = BusSupervisor(
             board.node,
             board,
@@ -263,7 +220,7 @@ class Node:
             board.wake_on_background,
             take=self._take,
             handle=self._receive,
-            stopping=lambda: self._stop_requested,
+            stopping=lambda: self._stop.requested,
         )
         # In lock-step a PLANT_TICK the node sends (the PLANT's) sets its own time.
         self._sends_time = self.mode is Mode.LOCKSTEP
@@ -273,8 +230,7 @@ class Node:
         # A plain flag, not a threading.Event: a signal handler sets it, and Event.set takes a
         # lock that the handler may have interrupted (a second signal inside the first
         # handler's Event.set deadlocked a node for good).
-        self._stop_requested = False
-        self._previous_handlers: dict[int, Any] = {}
+        self._stop = StopRequest(self._waiter.wake)
 
     # -- what the node shows --------------------------------------------------------------
 
@@ -522,40 +478,25 @@ class Node:
         if not self._started:
             self.start()
         try:
-            while not self._stop_requested and not (stop is not None and stop.is_set()):
+            while not self._stop.requested and not (stop is not None and stop.is_set()):
                 self.poll(MAX_WAIT_S)
-            if self._stop_requested and self.failure is None:
+            if self._stop.requested and self.failure is None:
                 log.info("%s: stop requested", self)
         finally:
             self.stop_node()
 
     def request_stop(self) -> None:
         """Ask `run` to stop soon; safe from another thread and from a signal handler."""
-        self._stop_requested = True
-        self._waiter.wake()
+        self._stop.request()
 
     @property
     def stop_requested(self) -> bool:
-        return self._stop_requested
+        return self._stop.requested
 
     def install_signal_handlers(self) -> None:
         """SIGINT/SIGTERM request a clean stop of `run`; a second one raises
         KeyboardInterrupt, for a board stuck in a handler. Main thread only."""
-        for signum in (signal.SIGINT, signal.SIGTERM):
-            self._previous_handlers[signum] = signal.signal(signum, self._on_signal)
-
-    def _on_signal(self, signum: int, frame: FrameType | None) -> None:
-        # No logging here: the handler may interrupt the main thread inside logging.
-        if self._stop_requested:
-            raise KeyboardInterrupt
-        self.request_stop()
-
-    def _restore_signal_handlers(self) -> None:
-        for signum, handler in self._previous_handlers.items():
-            # ValueError: not the main thread; TypeError: a handler installed from C.
-            with contextlib.suppress(ValueError, TypeError):
-                signal.signal(signum, handler)
-        self._previous_handlers.clear()
+        self._stop.install_signal_handlers()
 
     def stop_node(self) -> None:
         """Send `board.stop(now)`'s frames, then a heartbeat saying STOPPED, then shut the
@@ -577,7 +518,7 @@ class Node:
                 except BUS_ERRORS as error:
                     log.warning("%s: shutting down %s failed: %s", self, route.bus, error)
             self._waiter.close()
-            self._restore_signal_handlers()
+            self._stop.restore_signal_handlers()
             log.info("%s stopped", self)
 
     def __repr__(self) -> str:

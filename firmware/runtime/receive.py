@@ -36,15 +36,18 @@ from __future__ import annotations
 
 import time
 from collections import Counter, deque
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
 import can
 
+import can_db
+from can_db.codec import Codec
 from can_db.e2e import CounterCheck, CounterStatus
-from firmware.runtime.e2e_supervision import E2ECheck, E2ESupervisor
-from firmware.runtime.routing import Route, RxEntry
+from firmware.boards.base import VEHICLE, Board
+from firmware.runtime.e2e_supervision import E2ECheck, E2EConfig, E2ESupervisor
+from firmware.runtime.routing import ROLE_ORDER, Route, RxEntry
 from firmware.runtime.stats import NodeStats
 
 REASON_REPEATED = "repeated"
@@ -237,3 +240,46 @@ class Receiver:
         for supervisor, _, role in self.supervisors.values():
             if role in roles:
                 supervisor.restart()
+
+
+# The counter of an io sample: the tick it belongs to (plant_io.dbc has no *_COUNTER).
+IO_COUNTER_SIGNAL = "TICK_LOW"
+
+
+def supervise_board(
+    board: Board,
+    codecs: Mapping[str, Codec],
+    receiver: Receiver,
+    overrides: Mapping[str, Any] | None = None,
+) -> None:
+    """Give `receiver` an E2E state machine for each of `board.supervised()` (its period
+    from the DBC's GenMsgCycleTime, its counter the ``*_COUNTER`` or, on the io bus,
+    TICK_LOW; `overrides`: E2EConfig fields to change) and a spacing check for each
+    heartbeat it consumes."""
+    for name in sorted(board.supervised()):
+        role = next((r for r in ROLE_ORDER if r in codecs and name in codecs[r].names), None)
+        if role is None:
+            raise ValueError(
+                f"node {board.node} supervises {name!r}, in none of its buses' databases "
+                f"({sorted(codecs)}); fix the name in supervised()"
+            )
+        codec = codecs[role]
+        cycle_ms = codec.cycle_ms(name)
+        if not cycle_ms:
+            raise ValueError(
+                f"node {board.node} supervises {name!r}, which has no GenMsgCycleTime: "
+                "its arrival cannot be judged"
+            )
+        counter = codec.counter_signal(name)
+        signals = {s.name: s for s in codec.message(name).signals}
+        if counter is None and IO_COUNTER_SIGNAL in signals:
+            counter = IO_COUNTER_SIGNAL
+        bits = signals[counter].length if counter is not None else 4
+        config = E2EConfig(period_s=cycle_ms / 1000.0, counter_bits=bits, **(overrides or {}))
+        receiver.supervise(role, name, E2ESupervisor(config), counter)
+    if VEHICLE in codecs:
+        for other in board.heartbeats():
+            name = can_db.heartbeat_name(other)
+            cycle_ms = codecs[VEHICLE].cycle_ms(name)
+            if cycle_ms:
+                receiver.watch_heartbeat(name, other, cycle_ms / 1000.0)
