@@ -41,6 +41,7 @@ from dataclasses import dataclass
 from can_db import NODE_IDS, counter_modulo, emcy_name
 from firmware.boards.attack_report import AttackReport
 from firmware.boards.base import VEHICLE, Board, Frame, NmtState, Received
+from firmware.boards.sample_watch import IMU_WATCHED, STATUS_TIMEOUT_PERIODS, SampleWatch
 from firmware.boards.wheel import MASTER_HEARTBEAT_TIMEOUT_S as PEER_TIMEOUT_S
 from firmware.master import MasterConfig, MasterController, MasterOutput, MasterState
 from firmware.samples import STANDSTILL, ImuSample, WheelStatus
@@ -59,18 +60,8 @@ SAMPLES = ("IMU_ACCEL", "IMU_GYRO", "POT_SAMPLE")
 BUS_FAULT = "BUS_"  # + the role, in `faults`
 SIDES = ("L", "R")
 WHEELS = {"L": "WHEEL_L", "R": "WHEEL_R"}
-IMU_WATCHED = "IMU_ACCEL"  # one of the IMU's two frames stands for the sample's arrival
-# What the controller uses times out after this many periods (issue 12 §3); a watchdog
-# lapse is a fault only while the other half of the hardware shows the plant running:
-# the wheels' statuses (answers to encoder samples) for the IMU, the IMU for a wheel.
-STATUS_TIMEOUT_PERIODS = 3
-# The ticks the IMU (or the wheels) must have gone on past the silent one: the watchdog's
-# 3 periods. Judged when the watchdog lapses, after the node has read all its buses (the
-# io bus before the vehicle bus: a status may be read ticks ahead of an IMU sample that
-# came in between, so fewer would take a master descheduled for two periods mid-read for
-# a silent IMU), and again at each status task while it stays lapsed; never while this
-# board itself has heard nothing for LIVE_PERIODS (it stalled: its buses hold a backlog).
-RUNNING_TICKS = 3
+# A watchdog lapse is judged only if this board heard anything within this many periods
+# (else it stalled, its buses holding a backlog, or the plant stopped).
 LIVE_PERIODS = 1.5
 # A real-time sample older than this many periods is stale: a period skipped, not run late.
 FRESHNESS_PERIODS = 2
@@ -82,7 +73,6 @@ E2E_DETAIL = {
     "repeated": "COUNTER_REPEATED",
     "error": "CRC",
 }
-TICK_MODULO = 1 << 16  # TICK_LOW
 
 
 @dataclass(frozen=True)
@@ -116,14 +106,8 @@ class MasterBoard(Board):
         # Wheels whose heartbeat lapsed before the first control period: not up yet, no
         # fault until that period runs without them.
         self._missing: set[str] = set()
-        self.stale_periods = 0  # real time: periods skipped, their samples already stale
-        self.longest_stall_s = 0.0  # real time: the oldest stale sample's age
-        self._stale_run: tuple[int, float] = (0, 0.0)  # skipped in a row, the oldest's age
-        # The watchdogs of §3: the last tick heard of the IMU and of each wheel's status
-        # (unwrapped against the IMU's), and which watch has lapsed.
-        self._imu_tick: int | None = None
-        self._status_tick: dict[str, int | None] = dict.fromkeys(SIDES)
-        self._lapsed: set[str] = set()
+        # The timeouts of §3 and, in real time, the stale samples of §5.
+        self._watch = SampleWatch(SIDES)
         self._last_frame_at: float | None = None  # when this board last heard anything
         self.duplicates: set[str] = set()
         self._attack = AttackReport()  # impostors: unauthenticated frames with a node's id
@@ -157,22 +141,20 @@ class MasterBoard(Board):
             return []
         if name in SAMPLES:
             if name == IMU_WATCHED:
-                self._imu_heard(int(frame.signals["TICK_LOW"]))  # late or not, it is alive
-            if rx.age > self.config.freshness_periods * self._period_s:
+                self._watch.imu_heard(int(frame.signals["TICK_LOW"]))  # late or not
+            if self._late(rx.age):
                 return self._stale(name, rx.age)
-            if self._stale_run[0] and name == SAMPLES[0]:
-                count, oldest = self._stale_run
-                self._stale_run = (0, 0.0)
+            if name == SAMPLES[0] and (run := self._watch.caught_up()):
                 log.warning(
                     "MASTER: skipped %d control periods whose samples were up to %.0f ms old "
                     "(this board stalled)",
-                    count,
-                    1e3 * oldest,
+                    run[0],
+                    1e3 * run[1],
                 )
             return self._on_sample(name, frame.signals)
         if name.startswith("WHEEL_STATUS_"):
             s = frame.signals
-            self._status_heard(name[-1], int(s["WHEEL_STATUS_COUNTER"]), rx.age)
+            self._watch.status_heard(name[-1], int(s["WHEEL_STATUS_COUNTER"]), self._late(rx.age))
             self._hear(
                 name[-1],
                 int(s["WHEEL_STATUS_COUNTER"]),
@@ -190,50 +172,10 @@ class MasterBoard(Board):
         """Armed: once the first control period ran, until the master stops."""
         return self.output is not None and self.nmt is NmtState.OPERATIONAL
 
-    def _imu_heard(self, tick: int) -> None:
-        self._imu_tick = tick
-        self._lapsed.discard(IMU_WATCHED)
-
-    def _status_heard(self, side: str, counter: int, age: float) -> None:
-        self._lapsed.discard(f"WHEEL_STATUS_{side}")
-        if age > self.config.freshness_periods * self._period_s:
-            return  # a backlog's: its 4-bit counter cannot be placed against the IMU's tick
-        if self._imu_tick is None:
-            self._status_tick[side] = counter
-            return
-        # The 4-bit counter is the tick mod 16: the tick nearest the IMU's.
-        ahead = (counter - self._imu_tick) % COUNTER_MODULO
-        if ahead >= COUNTER_MODULO // 2:
-            ahead -= COUNTER_MODULO
-        self._status_tick[side] = self._imu_tick + ahead
-
-    def _ticks_past(self, tick: int | None, since: int | None) -> int:
-        """How many ticks `tick` is after `since` (TICK_LOW wraps); 0 when it is not."""
-        if tick is None or since is None:
-            return 0
-        ahead = (tick - since) % TICK_MODULO
-        return ahead if ahead < TICK_MODULO // 2 else 0
-
-    def _check_status(self, side: str) -> list[Frame]:
-        wheel = WHEELS[side]
-        if not self._watching() or wheel in self.faults:
-            return []
-        if self._ticks_past(self._imu_tick, self._status_tick[side]) < RUNNING_TICKS:
-            return []
-        return self._fault(wheel) + [self._emergency("WHEEL_STATUS_TIMEOUT", about=wheel)]
-
-    def _check_imu(self) -> list[Frame]:
-        if not self._watching() or IMU_TIMEOUT in self.faults:
-            return []
-        newest = max((t for t in self._status_tick.values() if t is not None), default=None)
-        if self._ticks_past(newest, self._imu_tick) < RUNNING_TICKS:
-            return []
-        return self._fault(IMU_TIMEOUT) + [self._emergency("IMU_TIMEOUT")]
-
     def on_timeout(self, watched: str, now: float) -> list[Frame]:
         """A wheel's status or the IMU silent for 3 periods: FAULT, zero torque to both,
-        if the plant is shown running by the other (the module docstring)."""
-        self._lapsed.add(watched)
+        if the plant is shown running by the other (`firmware.boards.sample_watch`)."""
+        self._watch.lapse(watched)
         return self._check_lapsed(now)
 
     def _heard_lately(self, now: float) -> bool:
@@ -244,14 +186,23 @@ class MasterBoard(Board):
         )
 
     def _check_lapsed(self, now: float) -> list[Frame]:
-        if not self._heard_lately(now):
+        if not self._heard_lately(now) or not self._watching():
             return []
-        if self._stale_run[0]:
-            return []  # this board is behind its own samples: what it read proves nothing
         out = []
-        for watched in sorted(self._lapsed):
-            out += self._check_imu() if watched == IMU_WATCHED else self._check_status(watched[-1])
+        for watched in self._watch.overdue():
+            out += self._timed_out(watched)
         return out
+
+    def _timed_out(self, watched: str) -> list[Frame]:
+        """FAULT for a watch the plant ran past: zero torque, an emergency naming it once."""
+        if watched == IMU_WATCHED:
+            if IMU_TIMEOUT in self.faults:
+                return []
+            return self._fault(IMU_TIMEOUT) + [self._emergency("IMU_TIMEOUT")]
+        wheel = WHEELS[watched[-1]]
+        if wheel in self.faults:
+            return []
+        return self._fault(wheel) + [self._emergency("WHEEL_STATUS_TIMEOUT", about=wheel)]
 
     # -- E2E, stalls, duplicates (issue 12 §1, §4, §5) ------------------------------------
 
@@ -262,15 +213,25 @@ class MasterBoard(Board):
             self._emergency("BAD_FRAME", about=about, detail=E2E_DETAIL.get(cause, "CRC"))
         ]
 
+    @property
+    def stale_periods(self) -> int:
+        """Real time: control periods skipped, their samples already stale."""
+        return self._watch.stale_periods
+
+    @property
+    def longest_stall_s(self) -> float:
+        """Real time: the oldest stale sample's age."""
+        return self._watch.longest_stall_s
+
+    def _late(self, age: float) -> bool:
+        """Read after its freshness window: this board stalled, the frame is a backlog's."""
+        return age > self.config.freshness_periods * self._period_s
+
     def _stale(self, name: str, age: float) -> list[Frame]:
         """A sample read after its freshness window (this board stalled): the period is
         skipped, not run late and sent in a burst; a stall beyond the wheels' timeout of
         this board's heartbeat (they have gone safe, latched) makes the master go safe."""
-        if name == SAMPLES[0]:
-            self.stale_periods += 1
-            count, oldest = self._stale_run
-            self._stale_run = (count + 1, max(oldest, age))
-        self.longest_stall_s = max(self.longest_stall_s, age)
+        self._watch.stale(name == SAMPLES[0], age)
         if age <= PEER_TIMEOUT_S or STALL in self.faults or self.output is None:
             return []
         return self._fault(STALL) + [self._emergency("CONTROL_STALL")]
