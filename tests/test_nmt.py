@@ -13,7 +13,8 @@ from can_db import load_vehicle
 from can_db.codec import Codec
 from firmware.boards.base import IO, VEHICLE, Frame, NmtState, Received
 from firmware.boards.hmi import HmiBoard
-from firmware.boards.wheel import NMT_COMMAND, WheelBoard, WheelBoardConfig
+from firmware.boards.nmt_control import NMT_COMMAND
+from firmware.boards.wheel import WheelBoard, WheelBoardConfig
 from firmware.runtime.clock import Mode
 from firmware.runtime.lockstep.wheel import LockstepWheel
 from firmware.wheel_driver import WheelDriverConfig

@@ -57,6 +57,7 @@ from dataclasses import dataclass, field
 import can_db
 from can_db.codec import Codec
 from firmware.boards.base import IO, VEHICLE, Board, Frame, NmtState, Received
+from firmware.boards.nmt_control import NMT_ALL_NODES, NMT_COMMAND
 from firmware.boards.redundancy import PRIMARY, STANDBY, takeover_code
 from firmware.design_model import PendulumParams
 
@@ -86,8 +87,6 @@ MS_TO_KMH = 3.6
 # The button held this long sends an NMT RESET_NODE to all nodes: long enough that no
 # press to count, nor a bump on the handlebar, resets a scooter by accident.
 LONG_PRESS_S = 2.0
-NMT_COMMAND = "NMT_NODE_CONTROL"
-NMT_ALL_NODES = 0
 
 
 @dataclass(frozen=True)

@@ -41,8 +41,8 @@ from dataclasses import dataclass
 from can_db import NODE_IDS, counter_modulo, emcy_name
 from firmware.boards.attack_report import AttackReport
 from firmware.boards.base import VEHICLE, Board, Frame, NmtState, Received
+from firmware.boards.master_watch import MASTER_HEARTBEAT_TIMEOUT_S as PEER_TIMEOUT_S
 from firmware.boards.sample_watch import IMU_WATCHED, STATUS_TIMEOUT_PERIODS, SampleWatch
-from firmware.boards.wheel import MASTER_HEARTBEAT_TIMEOUT_S as PEER_TIMEOUT_S
 from firmware.master import MasterConfig, MasterController, MasterOutput, MasterState
 from firmware.samples import STANDSTILL, ImuSample, WheelStatus
 

@@ -21,22 +21,22 @@ the active fault (an emergency NO_ERROR says so once nothing is active) and the 
 drives it: a master that stalled for a moment is followed again. The history is what was
 sent: the emergency frames, and their count by code in `fault_history`. A rejected
 TORQUE_CMD (CRC, range, counter) is counted, ignored, and FAULT_CMD_BAD is set in the next
-status frame only ("since the last status frame"). The master's heartbeat, once heard,
-lapsing for 300 ms (unless its last one said STOPPED) → FAULT_MASTER_LOST active, zero
-torque at once and an emergency HEARTBEAT_LOST about the master; latched (issue 12 §5): a
-master back from a stall is not followed again silently, the wheel stays safe until it is
-restarted or reset. The reset is CiA 301's NMT command (NMT_NODE_CONTROL, ID 0: RESET_NODE
-or RESET_COMMUNICATION with this wheel's node id or 0 = all; the HMI sends it on a 2 s
-press of its button, a host tool as `cansend vcan0 000#8100`): only while the master
-heartbeats OPERATIONAL again does it clear the latched faults (the master lost, a duplicate
-id, the bus error of a bus that is back), restart the NMT state machine (a boot-up heartbeat,
-then OPERATIONAL), send NO_ERROR once nothing is active and leave the watchdog disarmed until
-the next valid command arms it; the held command is zero and, in lock-step, the first
-`delay_periods` drives are zero, as at power-up. With the master still missing it refuses:
-nothing changes, a warning is logged and the emergency HEARTBEAT_LOST is sent again. START,
-STOP and ENTER_PRE_OPERATIONAL are logged and ignored. The master is MASTER, or the
-hot-standby MASTER_B once its EMCY TAKEOVER came (`firmware.boards.standby`: its
-TORQUE_CMD continue the primary's sequence, so only the watched heartbeat changes).
+status frame only ("since the last status frame").
+
+The master lost (`firmware.boards.master_watch`: its heartbeat, once heard, lapsing for
+300 ms unless its last one said STOPPED; the master is MASTER, or the hot-standby MASTER_B
+after its takeover) → FAULT_MASTER_LOST active, zero torque at once and an emergency
+HEARTBEAT_LOST about the master; latched (issue 12 §5): a master back from a stall is not
+followed again silently, the wheel stays safe until it is restarted or reset. The reset is
+CiA 301's NMT command (`firmware.boards.nmt_control`: RESET_NODE or RESET_COMMUNICATION with
+this wheel's node id or 0 = all): only while the master heartbeats OPERATIONAL again does it
+clear the latched faults (the master lost, a duplicate id, the bus error of a bus that is
+back), restart the NMT state machine (a boot-up heartbeat, then OPERATIONAL), send NO_ERROR
+once nothing is active and leave the watchdog disarmed until the next valid command arms it;
+the held command is zero and, in lock-step, the first `delay_periods` drives are zero, as at
+power-up. With the master still missing it refuses: nothing changes, a warning is logged and
+the emergency HEARTBEAT_LOST is sent again. START, STOP and ENTER_PRE_OPERATIONAL are logged
+and ignored.
 
 E2E (issue 12 §1, `firmware.runtime.e2e_supervision`): TORQUE_CMD is supervised; while its
 stream is INVALID the wheel drives zero, FAULT_CMD_BAD stays set, and an emergency
@@ -62,18 +62,19 @@ from collections import Counter
 from collections.abc import Mapping
 from dataclasses import dataclass
 
-from can_db import NODE_IDS, counter_modulo, emcy_name, heartbeat_name, load_vehicle
+from can_db import NODE_IDS, counter_modulo, emcy_name, heartbeat_name
 from can_db.codec import REASON_AUTH, tick_low
 from firmware.boards.attack_report import AttackReport
 from firmware.boards.base import IO, VEHICLE, Board, Frame, NmtState, Received
-from firmware.boards.redundancy import STANDBY, takeover_code
+from firmware.boards.master_watch import MasterWatch
+from firmware.boards.nmt_control import NMT_COMMAND, NMT_RESETS, command_for
+from firmware.boards.redundancy import PRIMARY
 from firmware.wheel_driver import Fault, WheelDriver, WheelDriverConfig
 
 log = logging.getLogger(__name__)
 
 COUNTER_MODULO = counter_modulo("TORQUE_CMD")  # and WHEEL_STATUS/POS's (test_can_db)
 COMMAND_TIMEOUT_S = 0.05
-MASTER_HEARTBEAT_TIMEOUT_S = 0.3
 # The drive loop runs while its last encoder sample is at most this many periods old; a
 # command watchdog lapsing while it does not (the plant stopped: no motor to drive) is no
 # fault, as a watchdog checked in the control loop is not checked when the loop stops.
@@ -91,22 +92,6 @@ E2E_DETAIL = {
 }
 RAMP_NM_PER_S = 800.0  # zero from the full 80 N·m in 0.1 s
 MODE_OFF, MODE_BALANCE = 0, 1
-MASTER = "MASTER"
-MASTER_HEARTBEAT = heartbeat_name(MASTER)
-# The hot-standby master's frames (firmware/boards/standby.py): its EMCY TAKEOVER makes its
-# heartbeat the one that stands for the master's.
-STANDBY_FRAMES = frozenset({heartbeat_name(STANDBY), emcy_name(STANDBY)})
-# CiA 301's NMT node control (the DBC's): command specifiers by name, and the resets.
-NMT_COMMAND = "NMT_NODE_CONTROL"
-NMT_COMMANDS: Mapping[int, str] = {
-    int(k): str(v)
-    for k, v in load_vehicle()
-    .get_message_by_name(NMT_COMMAND)
-    .get_signal_by_name("COMMAND")
-    .choices.items()
-}
-NMT_RESETS = frozenset({"RESET_NODE", "RESET_COMMUNICATION"})
-NMT_ALL_NODES = 0
 # Active faults, by the WHEEL_STATUS bit that shows them (without FAULT_).
 CMD_TIMEOUT, CMD_BAD, MASTER_LOST, BUS_ERROR = "CMD_TIMEOUT", "CMD_BAD", "MASTER_LOST", "BUS_ERROR"
 
@@ -134,13 +119,8 @@ class WheelBoard(Board):
         # The command watchdog: armed by a valid BALANCE command while the master is
         # OPERATIONAL (see the module docstring); a lapse while disarmed is no fault.
         self._armed = False
-        self._master_nmt: int | None = None  # the master's last heartbeat; None: never heard
-        # Whose heartbeat is the master's: MASTER, or the hot-standby MASTER_B once its
-        # EMCY TAKEOVER said it commands (then MASTER's silence is no fault: it was replaced).
-        self._master_node = MASTER
-        self._standby_nmt: int | None = None  # MASTER_B's last heartbeat
-        self._master_lost = False  # active: its heartbeat, once heard, lapsed
-        self._master_alive = False  # its heartbeat heard and not lapsed since
+        # Which node is the master, what its heartbeat said, lost (latched) or back.
+        self._master = MasterWatch()
         self.resets = 0  # NMT resets acted on
         self.refused_resets = 0  # NMT resets refused: the master not back
         self._last_sample_at: float | None = None  # time of the last encoder sample
@@ -168,8 +148,7 @@ class WheelBoard(Board):
         return frozenset({"TORQUE_CMD"})
 
     def heartbeats(self) -> Mapping[str, float]:
-        # MASTER_B's lapse matters only once it took over (`on_node_lost`).
-        return {MASTER: MASTER_HEARTBEAT_TIMEOUT_S, STANDBY: MASTER_HEARTBEAT_TIMEOUT_S}
+        return self._master.heartbeats()
 
     def start(self, now: float) -> list[Frame]:
         self.nmt = NmtState.OPERATIONAL
@@ -186,7 +165,7 @@ class WheelBoard(Board):
         active = {
             CMD_TIMEOUT: bool(fault & Fault.COMMAND_TIMEOUT),
             CMD_BAD: bool(fault & Fault.BAD_COMMAND) or self._cmd_invalid,
-            MASTER_LOST: self._master_lost or MASTER in self.duplicates,
+            MASTER_LOST: self._master.lost or PRIMARY in self.duplicates,
             BUS_ERROR: self._bus_fault,
         }
         return [name for name, on in active.items() if on] + (
@@ -197,7 +176,7 @@ class WheelBoard(Board):
     def safe(self) -> bool:
         """Held at zero torque whatever comes: no command it could trust (the TORQUE_CMD
         stream INVALID, the master lost, a second node with an id it depends on)."""
-        return self._cmd_invalid or self._master_lost or bool(self.duplicates)
+        return self._cmd_invalid or self._master.lost or bool(self.duplicates)
 
     def on_frame(self, rx: Received, now: float) -> list[Frame]:
         name = rx.frame.name
@@ -208,13 +187,8 @@ class WheelBoard(Board):
             return self._on_command(rx, now)
         if name == NMT_COMMAND:
             return self._on_nmt(rx)
-        if name in STANDBY_FRAMES:
-            self._from_standby(rx)
-        if name == heartbeat_name(self._master_node) and rx.fault is None:
-            self._master_nmt = int(rx.frame.signals["NMT_STATE"])
-            self._master_alive = True
-            if self._master_nmt != NmtState.OPERATIONAL:
-                self._armed = False  # stopped (or not yet running): its silence is no fault
+        if self._master.on_frame(rx, self.safe):
+            self._armed = False  # stopped (or not yet running): its silence is no fault
         return []
 
     def _on_encoder(self, signals: Mapping[str, float]) -> list[Frame]:
@@ -234,7 +208,7 @@ class WheelBoard(Board):
                     "WHEEL_TORQUE": status.torque_nm,
                     "FAULT_CMD_TIMEOUT": int(bool(fault & Fault.COMMAND_TIMEOUT)),
                     "FAULT_CMD_BAD": int(bool(fault & Fault.BAD_COMMAND) or self._cmd_invalid),
-                    "FAULT_MASTER_LOST": int(self._master_lost or MASTER in self.duplicates),
+                    "FAULT_MASTER_LOST": int(self._master.lost or PRIMARY in self.duplicates),
                     "FAULT_ENCODER": 0,
                     "FAULT_OVERSPEED": 0,
                     "FAULT_BUS_ERROR": int(self._bus_fault),
@@ -315,7 +289,7 @@ class WheelBoard(Board):
         """A good TORQUE_CMD came: arm or disarm the watchdog, clear its fault."""
         if mode == MODE_OFF:
             self._armed = False  # the master switched the bridge off: silence is expected
-        elif mode == MODE_BALANCE and self._master_nmt == NmtState.OPERATIONAL:
+        elif mode == MODE_BALANCE and self._master.operational:
             self._armed = True
         if not self.driver.fault & Fault.COMMAND_TIMEOUT:
             return []
@@ -383,33 +357,11 @@ class WheelBoard(Board):
         step = RAMP_NM_PER_S * dt
         self._command -= max(-step, min(step, self._command))
 
-    def _from_standby(self, rx: Received) -> None:
-        """The hot-standby master's heartbeat, or its EMCY: TAKEOVER makes it the master
-        whose heartbeat this board watches (its commands are TORQUE_CMD as the primary's,
-        authenticated and in sequence; a board already safe stays safe, latched)."""
-        if rx.fault is not None:
-            return
-        signals = rx.frame.signals
-        if "NMT_STATE" in signals:
-            self._standby_nmt = int(signals["NMT_STATE"])
-        elif (
-            int(signals["ERROR_CODE"]) == takeover_code()
-            and self._master_node == MASTER
-            and not self.safe
-        ):
-            self._master_node = STANDBY
-            self._master_nmt = self._standby_nmt
-
     def on_node_lost(self, node: str, now: float) -> list[Frame]:
-        """The master's heartbeat lapsed: a fault only if it was heard and not STOPPED (a
-        consumer monitors a node once it has heard it, CiA 301). The master is MASTER, or
-        MASTER_B after its takeover (`_from_standby`): the other one's lapse is no fault."""
-        if node != self._master_node:
+        """A watched heartbeat lapsed: the master lost (`MasterWatch.lapsed`) → zero torque
+        at once and an emergency HEARTBEAT_LOST about it."""
+        if not self._master.lapsed(node):
             return []
-        self._master_alive = False
-        if self._master_nmt in (None, NmtState.STOPPED):
-            return []
-        self._master_lost = True
         return self._go_safe() + [self._emergency("HEARTBEAT_LOST", about=node)]
 
     def on_node_back(self, node: str, now: float) -> list[Frame]:
@@ -425,10 +377,9 @@ class WheelBoard(Board):
         if rx.fault is not None:
             log.warning("%s: NMT command ignored: bad frame (%s)", self.node, rx.fault)
             return []
-        signals = rx.frame.signals
-        if int(signals["NODE_ID"]) not in (NMT_ALL_NODES, NODE_IDS[self.node]):
+        command = command_for(rx.frame.signals, self.node)
+        if command is None:
             return []
-        command = NMT_COMMANDS.get(int(signals["COMMAND"]), str(signals["COMMAND"]))
         if command not in NMT_RESETS:
             log.info("%s: NMT %s ignored: a wheel acts on %s", self.node, command, NMT_RESETS)
             return []
@@ -437,7 +388,7 @@ class WheelBoard(Board):
     @property
     def master_back(self) -> bool:
         """The master (or the standby that took over) heartbeats OPERATIONAL, unlapsed."""
-        return self._master_alive and self._master_nmt == NmtState.OPERATIONAL
+        return self._master.back
 
     def reset(self, command: str = "RESET_NODE") -> list[Frame]:
         """NMT RESET_NODE / RESET_COMMUNICATION (the module docstring): with the master back,
@@ -449,14 +400,14 @@ class WheelBoard(Board):
                 "the wheel stays at zero torque until it does and the reset is sent again",
                 self.node,
                 command,
-                self._master_node,
+                self._master.node,
             )
-            if self._master_lost:
-                return [self._emergency("HEARTBEAT_LOST", about=self._master_node)]
+            if self._master.lost:
+                return [self._emergency("HEARTBEAT_LOST", about=self._master.node)]
             return []
         self.resets += 1
         faulty = bool(self.active_faults())
-        self._master_lost = False
+        self._master.clear()
         self.duplicates.clear()  # a second node still there is reported again at its next frame
         if not self.buses_lost:
             self._bus_fault = False
