@@ -9,9 +9,13 @@ HMI_BUTTON at its own cycle, all with TICK_LOW = k.
   tick k, then publishes k + 1. If they do not come (a frame lost on the multicast
   fallback), whoever runs the node calls `resend()` and the boards answer the repeated
   tick from their caches.
-- Real time: the runner calls `on_task("TICK")` every control period of wall time; the plant
-  integrates with the last torque each motor got (a real motor keeps its last command) and
-  counts a miss for each drive that did not arrive in time.
+- Real time: the runner calls `on_task("TICK")` every control period of wall time, and the
+  tick's frames leave at once: the sensors sample at the tick. The work of emulating the
+  next period (RK4, the sensors, the rider, the record) is done as soon as both drives of
+  the tick are in, off the chain plant → master → wheels → plant whose latency is measured
+  (a real scooter's physics costs no time); when a drive did not come by the next tick,
+  the plant integrates then, with the last torque each motor got (a real motor keeps its
+  last command), and counts a miss for each drive missing.
 
 It also listens to the vehicle bus, as a bench does, to record what the master reports
 (its estimates, δ_ref, ĝ, τ̂, commands) beside the true state, and beside each estimate
@@ -70,6 +74,7 @@ class PlantBoard(Board):
         self._drives: dict[str, float] = {}
         self._held = {"L": 0.0, "R": 0.0}  # the motors' last command (real time)
         self._frames: list[Frame] = []
+        self._next: list[Frame] | None = None  # real time: the next tick's, computed early
         self._master: dict[str, float] = {}  # the latest of what the master says on the bus
         # Lock-step: what the master had said up to its TORQUE_CMD of a tick, by tick; and
         # the rows (tick, plant columns) still waiting for the one of tick − 1.
@@ -81,7 +86,6 @@ class PlantBoard(Board):
         self.lingering = False
         self.fell = False  # whether the body fell within the scenario (set once finished)
         # Real time: when each tick was published, and which drives answered it so far.
-        self._now = 0.0
         self._published: dict[int, float] = {}
         self._answered: dict[int, set[str]] = {}
         self.latencies_s: list[float] = []
@@ -109,8 +113,15 @@ class PlantBoard(Board):
 
     def start(self, now: float) -> list[Frame]:
         self.nmt = NmtState.OPERATIONAL
-        self._now = now
-        return self._publish()
+        return self._released(self._publish(), now)
+
+    def _released(self, frames: list[Frame], now: float) -> list[Frame]:
+        """The tick's frames as they leave `now`: the time its latency is measured from."""
+        if frames:
+            k = tick_low(self.tick)
+            self._published[k] = now
+            self._published.pop(tick_low(k - PUBLISHED_KEPT), None)
+        return frames
 
     def resend(self) -> list[Frame]:
         """The current tick's frames again (lock-step, after a timeout)."""
@@ -162,8 +173,6 @@ class PlantBoard(Board):
             frames.append(Frame(IO, "HMI_BUTTON", {"BUTTON": 0, "TICK_LOW": k}))
         self._frames = frames
         self._drives = {}
-        self._published[k] = self._now
-        self._published.pop(tick_low(k - PUBLISHED_KEPT), None)
         return list(frames)
 
     def on_frame(self, rx: Received, now: float) -> list[Frame]:
@@ -176,9 +185,11 @@ class PlantBoard(Board):
             tick = int(signals["TICK_LOW"])
             if tick == tick_low(self.tick):
                 self._drives[side] = float(signals["DRIVE_TORQUE"])
+            self._held[side] = float(signals["DRIVE_TORQUE"])
             if self.mode is Mode.REALTIME:
                 self._time_drive(tick, side, now)
-            self._held[side] = float(signals["DRIVE_TORQUE"])
+                if len(self._drives) == 2 and self._next is None and self._ticking():
+                    self._next = self._advance(self._drives["L"], self._drives["R"])
             if self.mode is Mode.LOCKSTEP and len(self._drives) == 2 and not self.finished:
                 return self._advance(self._drives["L"], self._drives["R"])
         elif name in MASTER_FRAMES:
@@ -225,12 +236,17 @@ class PlantBoard(Board):
         """
         self.lingering = True
 
+    def _ticking(self) -> bool:
+        return not self.finished or self.lingering
+
     def on_task(self, task: str, now: float) -> list[Frame]:
-        self._now = now
-        if self.finished and not self.lingering:
+        if not self._ticking():
             return []
-        self.drive_misses += 2 - len(self._drives)
-        return self._advance(self._held["L"], self._held["R"])
+        frames, self._next = self._next, None
+        if frames is None:  # a drive missing: the period is integrated now
+            self.drive_misses += 2 - len(self._drives)
+            frames = self._advance(self._held["L"], self._held["R"])
+        return self._released(frames, now)
 
     def _advance(self, left_nm: float, right_nm: float) -> list[Frame]:
         plant = self.plant
