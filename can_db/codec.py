@@ -27,13 +27,13 @@ from cantools.database.can import Database, Message, Signal
 
 from can_db.compiled import MessagePlan, is_integral
 from can_db.e2e import COUNTER_SUFFIX, CRC_SUFFIX, MAC_SUFFIX, crc8_j1850
+from can_db.frames import EncodedMessage, FrameError, SignalValues
+from can_db.payload_checks import frame_fault, payload_values, value_fault
 from can_db.secoc import SecOCSession, SecuredLayout
 from can_db.spec import (
     REASON_AUTH,
-    REASON_CHOICE,
     REASON_CRC,
     REASON_LENGTH,
-    REASON_RANGE,
     MessageSpec,
     build_spec,
     crc_byte_index,
@@ -41,68 +41,6 @@ from can_db.spec import (
 )
 
 log = logging.getLogger(__name__)
-
-TICK_LOW_BITS = 16  # the sample and drive frames of plant_io.dbc carry tick mod 2**16
-
-SignalValues = dict[str, float | int]
-
-
-class EncodedMessage(can.Message):
-    """The `can.Message` that `Codec.encode` returns: the same frame, with a cheap deep copy.
-
-    python-can's ``virtual`` bus deep-copies every frame it sends once per receiving queue;
-    the generic `can.Message.__deepcopy__` copies the data through `copy`'s reduce protocol,
-    which costs more than decoding the frame. This copies the fields directly, with a fresh
-    ``data`` bytearray, so the copy is as independent as the generic one.
-    """
-
-    __slots__ = ()
-
-    @classmethod
-    def standard(cls, arbitration_id: int, data: bytes | bytearray) -> EncodedMessage:
-        """``EncodedMessage(arbitration_id=…, data=…, is_extended_id=False)``, every other
-        field at `can.Message`'s default, without the keyword-argument constructor."""
-        msg = cls.__new__(cls)
-        msg.timestamp = 0.0
-        msg.arbitration_id = arbitration_id
-        msg.is_extended_id = False
-        msg.is_remote_frame = False
-        msg.is_error_frame = False
-        msg.channel = None
-        msg.data = data if isinstance(data, bytearray) else bytearray(data)
-        msg.dlc = len(msg.data)
-        msg.is_fd = False
-        msg.is_rx = True
-        msg.bitrate_switch = False
-        msg.error_state_indicator = False
-        return msg
-
-    def __deepcopy__(self, memo: dict[int, object] | None) -> EncodedMessage:
-        channel = self.channel
-        if not (channel is None or isinstance(channel, (str, int))):
-            channel = copy.deepcopy(channel, memo)
-        twin = EncodedMessage.__new__(EncodedMessage)
-        twin.timestamp = self.timestamp
-        twin.arbitration_id = self.arbitration_id
-        twin.is_extended_id = self.is_extended_id
-        twin.is_remote_frame = self.is_remote_frame
-        twin.is_error_frame = self.is_error_frame
-        twin.channel = channel
-        twin.dlc = self.dlc
-        twin.data = bytearray(self.data)
-        twin.is_fd = self.is_fd
-        twin.is_rx = self.is_rx
-        twin.bitrate_switch = self.bitrate_switch
-        twin.error_state_indicator = self.error_state_indicator
-        return twin
-
-
-class FrameError(ValueError):
-    """A frame with a known ID that cannot be decoded; `reason` is one of check's reasons."""
-
-    def __init__(self, reason: str, message: str) -> None:
-        super().__init__(message)
-        self.reason = reason
 
 
 class Codec:
@@ -378,7 +316,7 @@ class Codec:
                 f"{spec.name} (0x{spec.frame_id:03X}) must have {spec.length} data bytes, "
                 f"got {len(data)}: the sender uses another version of the DBC",
             )
-        return spec.name, self._values(spec, data)
+        return spec.name, payload_values(spec, data)
 
     def decode_checked(self, msg: can.Message) -> tuple[str, SignalValues, str | None] | None:
         """(name, values, fault) with a single decode, or None for a foreign ID.
@@ -404,10 +342,10 @@ class Codec:
         if plan is not None and plan.decode_checked is not None:
             values, fault = plan.decode_checked(data)
         else:
-            fault = self._frame_fault(spec, data)
+            fault = frame_fault(spec, data)
             if fault is None:
-                values = self._values(spec, data)
-                fault = self._value_fault(spec, data, values)
+                values = payload_values(spec, data)
+                fault = value_fault(spec, data, values)
                 if fault is not None:
                     values = {}
             else:
@@ -424,13 +362,13 @@ class Codec:
         layout = spec.secured
         assert layout is not None
         if not session.authenticated:
-            fault = self._frame_fault(spec, data)
+            fault = frame_fault(spec, data)
             if fault == REASON_CRC:
                 session.crc_failed(layout)
             if fault is not None:
                 return spec.name, {}, fault
-            values = self._values(spec, data)
-            fault = self._value_fault(spec, data, values)
+            values = payload_values(spec, data)
+            fault = value_fault(spec, data, values)
             return spec.name, ({} if fault is not None else values), fault
         if len(data) != spec.length:
             # No MAC where the layout has it: it does not verify, so SecOC drops it before
@@ -439,56 +377,11 @@ class Codec:
             return spec.name, {}, REASON_AUTH
         # The MAC before the values' checks, as SecOC verifies before anything reads the
         # frame: a forged frame is "auth" whatever it holds.
-        values = self._values(spec, data)
+        values = payload_values(spec, data)
         if not session.verify(layout, data, int(values[layout.counter]), stamp):
             return spec.name, {}, REASON_AUTH
-        fault = self._value_fault(spec, data, values)
+        fault = value_fault(spec, data, values)
         return spec.name, ({} if fault is not None else values), fault
-
-    @staticmethod
-    def _values(spec: MessageSpec, data: bytes) -> SignalValues:
-        if spec.plan is not None:
-            return spec.plan.decode(data)
-        message = spec.message
-        decoded = message.decode(data, decode_choices=False, scaling=True, allow_excess=False)
-        if spec.as_decoded:
-            return decoded  # type: ignore[return-value]  # numbers only, see MessageSpec
-        out: SignalValues = {}
-        for name, integral in spec.rx:
-            value = decoded[name]
-            if not isinstance(value, (int, float)):  # decode_choices=False gives numbers only
-                raise TypeError(f"{message.name}.{name} decoded to {value!r}")
-            out[name] = int(round(value)) if integral else float(value)
-        return out
-
-    @staticmethod
-    def _frame_fault(spec: MessageSpec, data: bytes) -> str | None:
-        """The length or CRC fault of the raw bytes ("length", "crc"), or None."""
-        if len(data) != spec.length:
-            return REASON_LENGTH
-        if spec.crc_name is not None:
-            crc_byte = spec.crc_byte
-            covered = data[:crc_byte] + data[crc_byte + 1 :] if spec.crc_inner else data[:crc_byte]
-            if data[crc_byte] != crc8_j1850(covered):
-                return REASON_CRC
-        return None
-
-    @staticmethod
-    def _value_fault(spec: MessageSpec, data: bytes, values: SignalValues) -> str | None:
-        """The range or choice fault of the decoded values ("range", "choice"), or None."""
-        for name, low, high in spec.ranges:
-            value = values[name]
-            if value < low or value > high:  # NaN is in range, as it always was
-                return REASON_RANGE
-        for name, named, scale, offset in spec.choices:
-            if (int(values[name]) - offset) // scale not in named:
-                return REASON_CHOICE
-        if spec.raw_choices:
-            raw = spec.message.decode(data, decode_choices=False, scaling=False)
-            for name, named in spec.raw_choices:
-                if int(raw[name]) not in named:
-                    return REASON_CHOICE
-        return None
 
     def check(self, name: str, data: bytes) -> str | None:
         """Why the payload `data` of `name` is bad, or None when it is good.
@@ -501,23 +394,7 @@ class Codec:
         """
         spec = self._spec(name)
         data = bytes(data)
-        fault = self._frame_fault(spec, data)
+        fault = frame_fault(spec, data)
         if fault is not None:
             return fault
-        return self._value_fault(spec, data, self._values(spec, data))
-
-
-def tick_low(tick: int) -> int:
-    """The TICK_LOW a frame of `tick` carries."""
-    return tick % (1 << TICK_LOW_BITS)
-
-
-def extend_tick(low: int, reference: int) -> int:
-    """The full tick nearest `reference` whose low 16 bits are `low` (undoes `tick_low`)."""
-    modulus = 1 << TICK_LOW_BITS
-    if not 0 <= low < modulus:
-        raise ValueError(f"TICK_LOW {low} is outside 0..{modulus - 1}")
-    diff = (low - reference) % modulus
-    if diff >= modulus // 2:
-        diff -= modulus
-    return reference + diff
+        return value_fault(spec, data, payload_values(spec, data))

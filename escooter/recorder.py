@@ -32,7 +32,8 @@ from cantools.database.namedsignalvalue import NamedSignalValue
 
 import can_db
 from can_db.bus_load import frame_bits_worst_case
-from can_db.codec import Codec, FrameError
+from can_db.codec import Codec
+from can_db.frames import FrameError
 from firmware.boards.base import IO, VEHICLE
 from firmware.runtime.bus import BusOpenError, BusSpec, open_bus
 from firmware.runtime.node import nonblocking_receiver

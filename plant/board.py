@@ -36,7 +36,7 @@ from collections import deque
 from collections.abc import Mapping
 
 import can_db
-from can_db.codec import tick_low
+from can_db.frames import tick_low
 from firmware.boards.base import IO, VEHICLE, Board, Frame, NmtState, Received
 from firmware.runtime.clock import Mode
 from plant.hardware import Plant, PlantSamples

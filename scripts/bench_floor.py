@@ -32,8 +32,9 @@ import can
 import numpy as np
 
 import can_db
-from can_db.codec import Codec, EncodedMessage
+from can_db.codec import Codec
 from can_db.e2e import CRC_SUFFIX, MAC_SUFFIX
+from can_db.frames import EncodedMessage
 from escooter.bench import LockstepBench
 from firmware.master import MasterConfig, MasterController
 from firmware.runtime.inproc import InProcBus

@@ -24,7 +24,7 @@ from can_db import (
     load_vehicle,
 )
 from can_db.bus_load import bus_load_percent, frame_bits_worst_case, lowest_bitrate
-from can_db.codec import Codec, FrameError, extend_tick, tick_low
+from can_db.codec import Codec
 from can_db.e2e import (
     FILLED_SUFFIXES,
     CounterCheck,
@@ -32,6 +32,7 @@ from can_db.e2e import (
     RollingCounter,
     crc8_j1850,
 )
+from can_db.frames import FrameError, extend_tick, tick_low
 
 BOTH = pytest.mark.parametrize("load", [load_vehicle, load_io], ids=["vehicle", "io"])
 # CiA 301's NMT node control: ID 0, the highest priority on any bus (a reset must win

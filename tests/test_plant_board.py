@@ -8,7 +8,7 @@ import math
 
 import numpy as np
 
-from can_db.codec import tick_low
+from can_db.frames import tick_low
 from escooter.bench import make_boards
 from firmware.boards.base import IO, Frame, Received
 from firmware.runtime.clock import Mode

@@ -63,7 +63,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 
 from can_db import NODE_IDS, counter_modulo, emcy_name, heartbeat_name
-from can_db.codec import REASON_AUTH, tick_low
+from can_db.frames import tick_low
+from can_db.spec import REASON_AUTH
 from firmware.boards.attack_report import AttackReport
 from firmware.boards.base import IO, VEHICLE, Board, Frame, NmtState, Received
 from firmware.boards.master_watch import MasterWatch

@@ -68,7 +68,7 @@ import functools
 from collections import deque
 from dataclasses import dataclass
 
-from can_db.codec import REASON_AUTH, REASON_CHOICE, REASON_CRC, REASON_LENGTH, REASON_RANGE
+from can_db.spec import REASON_AUTH, REASON_CHOICE, REASON_CRC, REASON_LENGTH, REASON_RANGE
 
 # A counter jump after a silence of at least this many periods may be the silence's.
 SKIP_MIN_PERIODS = 2.0
