@@ -1,0 +1,231 @@
+#!/usr/bin/env python3
+"""The floor under the real-time latency target: a tick's chain with no boards on it.
+
+Issue 10 asks of a real-time `ride` a latency p99 of 1.5 ms (a tick's samples leaving the
+plant → both drives of that tick back, as `escooter run` measures it). The chain of a tick
+is plant → master → both wheels → plant, three wake-ups of processes that share the
+machine's cores with the HMI and with each other. This measures that chain bare, on the
+same loopback transport and at the same 200 Hz, with the same frames in the same bursts
+(`scripts/bench_bus.py`'s ring: the plant's tick and samples in one burst, each wheel
+answering its encoder sample with its status and position, the master answering the
+samples with TORQUE_CMD, each wheel answering TORQUE_CMD with its drive at once, as the
+real-time wheel board does), in three variants run one after the other:
+
+- **bare**: no work at all, only the transport and the wake-ups;
+- **floor**: on the chain, each process spins (CPU time) for the floor of its board's
+  part of it, timed in this run as `scripts/bench_floor.py` times the floor: the master
+  decodes its three samples, runs filterpy's three filters and encodes TORQUE_CMD; a wheel
+  decodes TORQUE_CMD and encodes its drive (compiled codecs, no E2E supervision, no MAC,
+  no routing, no control law);
+- **measured**: the same with each board's CPU per tick as `escooter run --mode lockstep`
+  measured it (--master-ms, --wheel-ms; bench_bus.py prints them), all of which a
+  real-time board does in the period but not all on the chain; an upper reference.
+
+The latency's p50 and p99 of each, against the 1.5 ms target. No design of the boards can
+bring the real system's p99 below the floor variant's, on this transport and host.
+
+    .venv/bin/python scripts/bench_chain.py [--duration 20] [--master-ms 0.72] [--wheel-ms 0.42]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import subprocess
+import sys
+import time
+from functools import partial
+
+from bench_bus import GROUP, PLANT_FRAMES, WHEEL_FRAMES, _frames
+from bench_floor import _encode, cpu_per_call, filters_floor, frames_of
+
+import can_db
+from can_db.codec import Codec
+from can_db.e2e import CRC_SUFFIX, MAC_SUFFIX
+from escooter.process_priority import prioritise
+from firmware.runtime.clock import Mode
+from firmware.runtime.loopback import LoopbackMulticastBus, free_ports
+
+PERIOD_S = 0.005  # 200 Hz, the boards' control and sample rate
+LATENCY_TARGET_MS = 1.5
+ROLES = ("master", *WHEEL_FRAMES, "hmi")
+MASTER_SAMPLES = ("IMU_ACCEL", "IMU_GYRO", "POT_SAMPLE")
+
+
+def spin(cpu_s: float) -> None:
+    """Burn `cpu_s` of this process's CPU time: a board's work, without the board."""
+    end = time.process_time() + cpu_s
+    while time.process_time() < end:
+        pass
+
+
+def chain_node(role: str, port: int, work_s: float) -> None:
+    """One process of the chain: answers as the real-time board of `role` does."""
+    frames = _frames()
+    bus = LoopbackMulticastBus(channel=GROUP, port=port)
+    # As `escooter run` runs the board of `role`, from the normal class (not the plant's).
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    prioritise(role, Mode.REALTIME)
+    bus.send(frames["HEARTBEAT_HMI"])  # ready
+    stop_id = frames["EMCY_MASTER"].arbitration_id
+    last_sample = frames["POT_SAMPLE"].arbitration_id  # the tick's last: the period runs
+    command = frames["TORQUE_CMD"]
+    wheel = WHEEL_FRAMES.get(role)
+    if wheel is not None:
+        encoder_id = frames[wheel[0]].arbitration_id
+        status = [frames[n] for n in wheel[1]]
+        drive = frames[wheel[2]]
+    while True:
+        msg = bus.recv(1.0)
+        if msg is None:
+            continue
+        if msg.arbitration_id == stop_id:
+            break
+        if role == "master" and msg.arbitration_id == last_sample:
+            spin(work_s)
+            bus.send(command)
+        elif wheel is not None and msg.arbitration_id == encoder_id:
+            bus.send_burst(status)
+        elif wheel is not None and msg.arbitration_id == command.arbitration_id:
+            spin(work_s)
+            bus.send(drive)
+    bus.shutdown()
+
+
+def chain_latencies(seconds: float, master_s: float, wheel_s: float) -> tuple[list[float], int]:
+    """Latencies [ms] of `seconds` of ticks at 200 Hz, and the ticks whose drives were not
+    both back by the next tick (a deadline miss)."""
+    port = free_ports()[0]
+    frames = _frames()
+    bus = LoopbackMulticastBus(channel=GROUP, port=port)
+    work = {"master": master_s, "wheel_left": wheel_s, "wheel_right": wheel_s, "hmi": 0.0}
+    procs = [
+        subprocess.Popen(
+            [
+                sys.executable,
+                __file__,
+                "--node",
+                role,
+                "--port",
+                str(port),
+                "--work",
+                f"{work[role]!r}",
+            ]
+        )
+        for role in ROLES
+    ]
+    latencies: list[float] = []
+    misses = 0
+    try:
+        ready_id = frames["HEARTBEAT_HMI"].arbitration_id
+        seen = 0
+        deadline = time.monotonic() + 30.0
+        while seen < len(ROLES) and time.monotonic() < deadline:
+            msg = bus.recv(0.5)
+            seen += msg is not None and msg.arbitration_id == ready_id
+        if seen < len(ROLES):
+            raise SystemExit("bench_chain: the chain's processes did not come up in 30 s")
+        drives = {frames["MOTOR_DRIVE_L"].arbitration_id, frames["MOTOR_DRIVE_R"].arbitration_id}
+        burst = [frames[name] for name in PLANT_FRAMES]
+        ticks = round(seconds / PERIOD_S)
+        next_tick = time.perf_counter() + PERIOD_S
+        for _ in range(ticks):
+            time.sleep(max(0.0, next_tick - time.perf_counter()))
+            sent = time.perf_counter()
+            bus.send_burst(burst)
+            next_tick += PERIOD_S
+            got: set[int] = set()
+            while got != drives:
+                msg = bus.recv(max(0.0, next_tick - time.perf_counter()))
+                if msg is None:
+                    break
+                if msg.arbitration_id in drives:
+                    got.add(msg.arbitration_id)
+            if got == drives:
+                latencies.append(1e3 * (time.perf_counter() - sent))
+            else:
+                misses += 1
+                while bus.recv(0.0) is not None:  # the late drives: not the next tick's
+                    pass
+        bus.send(frames["EMCY_MASTER"])
+    finally:
+        for p in procs:
+            try:
+                p.wait(5)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        bus.shutdown()
+    return latencies, misses
+
+
+def board_floors(repeat: int) -> tuple[float, float]:
+    """CPU seconds of the floor of the master's and a wheel's part of the chain."""
+    _, payloads, _, _ = frames_of("ride")
+    vehicle, io = Codec(can_db.load_vehicle()), Codec(can_db.load_io())
+
+    def timed(codec: Codec, name: str) -> tuple[float, float]:
+        plan = codec.plan(name)
+        if plan is None or plan.encode_checked is None or plan.decode_checked is None:
+            raise SystemExit(f"bench_chain: {name} has no compiled codec to time")
+        values, fault = plan.decode_checked(payloads[name])
+        if fault is not None:
+            raise SystemExit(f"bench_chain: the recorded {name} does not decode: {fault}")
+        signals = {k: v for k, v in values.items() if not k.endswith((CRC_SUFFIX, MAC_SUFFIX))}
+        frame_id = codec.message(name).frame_id
+        encode = cpu_per_call(
+            partial(_encode, frame_id, plan.encode_checked, signals), 2000, repeat
+        )
+        decode = cpu_per_call(partial(plan.decode_checked, payloads[name]), 2000, repeat)
+        return encode, decode
+
+    master = sum(timed(io, name)[1] for name in MASTER_SAMPLES) + filters_floor(repeat)
+    master += timed(vehicle, "TORQUE_CMD")[0]
+    wheel = timed(vehicle, "TORQUE_CMD")[1] + timed(io, "MOTOR_DRIVE_L")[0]
+    return master, wheel
+
+
+def report(name: str, master_s: float, wheel_s: float, seconds: float) -> None:
+    latencies, misses = chain_latencies(seconds, master_s, wheel_s)
+    if len(latencies) < 100:
+        raise SystemExit(f"bench_chain: only {len(latencies)} ticks came back; run it again")
+    cuts = statistics.quantiles(latencies, n=100)
+    print(
+        f"  {name:9s} master {1e3 * master_s:.3f} ms, wheel {1e3 * wheel_s:.3f} ms on the chain: "
+        f"latency p50 {statistics.median(latencies):.2f} ms, p99 {cuts[98]:.2f} ms, "
+        f"max {max(latencies):.2f} ms; {misses} of {len(latencies) + misses} ticks late "
+        f"(target p99 {LATENCY_TARGET_MS:g} ms)",
+        flush=True,
+    )
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--duration", type=float, default=20.0, help="seconds of ticks per variant")
+    ap.add_argument("--master-ms", type=float, default=0.72, help="master's CPU per tick [ms]")
+    ap.add_argument("--wheel-ms", type=float, default=0.42, help="a wheel's CPU per tick [ms]")
+    ap.add_argument("--repeat", type=int, default=3, help="timings of each floor part (best of)")
+    ap.add_argument("--node", help=argparse.SUPPRESS)
+    ap.add_argument("--port", type=int, help=argparse.SUPPRESS)
+    ap.add_argument("--work", type=float, default=0.0, help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.node:
+        chain_node(args.node, args.port, args.work)
+        return
+    if args.duration < 1.0 or args.repeat < 1:
+        ap.error("--duration takes 1 s or more, --repeat a count of 1 or more")
+    if args.master_ms < 0 or args.wheel_ms < 0:
+        ap.error("--master-ms and --wheel-ms take a CPU time of 0 ms or more")
+    master_s, wheel_s = board_floors(args.repeat)
+    prioritise("plant", Mode.REALTIME)  # this process is the plant
+    print(
+        f"machine: {os.cpu_count()} cores; loopback fallback bus; 200 Hz; {args.duration:g} s "
+        f"of ticks per variant; the chain plant → master → both wheels → plant"
+    )
+    report("bare", 0.0, 0.0, args.duration)
+    report("floor", master_s, wheel_s, args.duration)
+    report("measured", 1e-3 * args.master_ms, 1e-3 * args.wheel_ms, args.duration)
+
+
+if __name__ == "__main__":
+    main()
