@@ -12,17 +12,18 @@ samples with TORQUE_CMD, each wheel answering TORQUE_CMD with its drive at once,
 real-time wheel board does), in three variants run one after the other:
 
 - **bare**: no work at all, only the transport and the wake-ups;
-- **floor**: on the chain, each process spins (CPU time) for the floor of its board's
-  part of it, timed in this run as `scripts/bench_floor.py` times the floor: the master
-  decodes its three samples, runs filterpy's three filters and encodes TORQUE_CMD; a wheel
-  decodes TORQUE_CMD and encodes its drive (compiled codecs, no E2E supervision, no MAC,
-  no routing, no control law);
-- **measured**: the same with each board's CPU per tick as `escooter run --mode lockstep`
+- **floor spun**: on the chain, each process spins (CPU time) for as long as the floor of
+  its board's part of it takes in a warm loop: the master decodes its three samples, runs
+  filterpy's three filters and encodes TORQUE_CMD; a wheel decodes TORQUE_CMD and encodes
+  its drive (compiled codecs, no E2E supervision, no MAC, no routing, no control law);
+- **floor run**: that same code run in the chain's processes, where it pays for the cold
+  caches of five processes taking turns on the cores;
+- **measured**: spun for each board's CPU per tick as `escooter run --mode lockstep`
   measured it (--master-ms, --wheel-ms; bench_bus.py prints them), all of which a
   real-time board does in the period but not all on the chain; an upper reference.
 
 The latency's p50 and p99 of each, against the 1.5 ms target. No design of the boards can
-bring the real system's p99 below the floor variant's, on this transport and host.
+bring the real system's p99 below the floor run's, on this transport and host.
 
     .venv/bin/python scripts/bench_chain.py [--duration 20] [--master-ms 0.72] [--wheel-ms 0.42]
 """
@@ -35,10 +36,10 @@ import statistics
 import subprocess
 import sys
 import time
-from functools import partial
+from collections.abc import Callable
 
 from bench_bus import GROUP, PLANT_FRAMES, WHEEL_FRAMES, _frames
-from bench_floor import _encode, cpu_per_call, filters_floor, frames_of
+from bench_floor import _encode, cpu_per_call, filters_period
 
 import can_db
 from can_db.codec import Codec
@@ -60,9 +61,18 @@ def spin(cpu_s: float) -> None:
         pass
 
 
-def chain_node(role: str, port: int, work_s: float) -> None:
-    """One process of the chain: answers as the real-time board of `role` does."""
+def chain_node(role: str, port: int, work_s: float, run_floor: bool) -> None:
+    """One process of the chain: answers as the real-time board of `role` does, after
+    `work_s` of CPU spun, or the floor's own code run (`run_floor`)."""
     frames = _frames()
+    floor = floor_work(role)
+
+    def work() -> None:
+        if run_floor:
+            floor()
+        else:
+            spin(work_s)
+
     bus = LoopbackMulticastBus(channel=GROUP, port=port)
     # As `escooter run` runs the board of `role`, from the normal class (not the plant's).
     os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
@@ -83,17 +93,19 @@ def chain_node(role: str, port: int, work_s: float) -> None:
         if msg.arbitration_id == stop_id:
             break
         if role == "master" and msg.arbitration_id == last_sample:
-            spin(work_s)
+            work()
             bus.send(command)
         elif wheel is not None and msg.arbitration_id == encoder_id:
             bus.send_burst(status)
         elif wheel is not None and msg.arbitration_id == command.arbitration_id:
-            spin(work_s)
+            work()
             bus.send(drive)
     bus.shutdown()
 
 
-def chain_latencies(seconds: float, master_s: float, wheel_s: float) -> tuple[list[float], int]:
+def chain_latencies(
+    seconds: float, master_s: float, wheel_s: float, run_floor: bool
+) -> tuple[list[float], int]:
     """Latencies [ms] of `seconds` of ticks at 200 Hz, and the ticks whose drives were not
     both back by the next tick (a deadline miss)."""
     port = free_ports()[0]
@@ -159,39 +171,63 @@ def chain_latencies(seconds: float, master_s: float, wheel_s: float) -> tuple[li
     return latencies, misses
 
 
-def board_floors(repeat: int) -> tuple[float, float]:
-    """CPU seconds of the floor of the master's and a wheel's part of the chain."""
-    _, payloads, _, _ = frames_of("ride")
+def _compiled(codec: Codec, name: str) -> tuple[Callable[[], object], Callable[[], object]]:
+    """(decode, encode) of one frame of `name` at its DBC defaults, on its compiled codec."""
+    plan = codec.plan(name)
+    if plan is None or plan.encode_checked is None or plan.decode_checked is None:
+        raise SystemExit(f"bench_chain: {name} has no compiled codec")
+    payload = bytes(codec.encode(name, codec.defaults(name)).data)
+    values, fault = plan.decode_checked(payload)
+    if fault is not None:
+        raise SystemExit(f"bench_chain: {name} at its defaults does not decode: {fault}")
+    signals = {k: v for k, v in values.items() if not k.endswith((CRC_SUFFIX, MAC_SUFFIX))}
+    frame_id = codec.message(name).frame_id
+    decode, encode = plan.decode_checked, plan.encode_checked
+    return (lambda: decode(payload)), (lambda: _encode(frame_id, encode, signals))
+
+
+def floor_work(role: str) -> Callable[[], None]:
+    """The floor of `role`'s part of the chain as code: the master decodes its three samples,
+    runs filterpy's three filters (`bench_floor.filters_period`) and encodes TORQUE_CMD; a
+    wheel decodes TORQUE_CMD and encodes its drive; the HMI does nothing."""
     vehicle, io = Codec(can_db.load_vehicle()), Codec(can_db.load_io())
+    if role == "master":
+        decodes = [_compiled(io, name)[0] for name in MASTER_SAMPLES]
+        period, encode = filters_period(), _compiled(vehicle, "TORQUE_CMD")[1]
 
-    def timed(codec: Codec, name: str) -> tuple[float, float]:
-        plan = codec.plan(name)
-        if plan is None or plan.encode_checked is None or plan.decode_checked is None:
-            raise SystemExit(f"bench_chain: {name} has no compiled codec to time")
-        values, fault = plan.decode_checked(payloads[name])
-        if fault is not None:
-            raise SystemExit(f"bench_chain: the recorded {name} does not decode: {fault}")
-        signals = {k: v for k, v in values.items() if not k.endswith((CRC_SUFFIX, MAC_SUFFIX))}
-        frame_id = codec.message(name).frame_id
-        encode = cpu_per_call(
-            partial(_encode, frame_id, plan.encode_checked, signals), 2000, repeat
-        )
-        decode = cpu_per_call(partial(plan.decode_checked, payloads[name]), 2000, repeat)
-        return encode, decode
+        def master() -> None:
+            for decode in decodes:
+                decode()
+            period()
+            encode()
 
-    master = sum(timed(io, name)[1] for name in MASTER_SAMPLES) + filters_floor(repeat)
-    master += timed(vehicle, "TORQUE_CMD")[0]
-    wheel = timed(vehicle, "TORQUE_CMD")[1] + timed(io, "MOTOR_DRIVE_L")[0]
-    return master, wheel
+        return master
+    if role in WHEEL_FRAMES:
+        decode = _compiled(vehicle, "TORQUE_CMD")[0]
+        encode = _compiled(io, WHEEL_FRAMES[role][2])[1]
+
+        def wheel() -> None:
+            decode()
+            encode()
+
+        return wheel
+    return lambda: None
 
 
-def report(name: str, master_s: float, wheel_s: float, seconds: float) -> None:
-    latencies, misses = chain_latencies(seconds, master_s, wheel_s)
+def report(
+    name: str, master_s: float, wheel_s: float, seconds: float, run_floor: bool = False
+) -> None:
+    latencies, misses = chain_latencies(seconds, master_s, wheel_s, run_floor)
     if len(latencies) < 100:
         raise SystemExit(f"bench_chain: only {len(latencies)} ticks came back; run it again")
     cuts = statistics.quantiles(latencies, n=100)
+    work = (
+        "the floor's code"
+        if run_floor
+        else f"master {1e3 * master_s:.3f} ms, wheel {1e3 * wheel_s:.3f} ms"
+    )
     print(
-        f"  {name:9s} master {1e3 * master_s:.3f} ms, wheel {1e3 * wheel_s:.3f} ms on the chain: "
+        f"  {name:11s} {work} on the chain: "
         f"latency p50 {statistics.median(latencies):.2f} ms, p99 {cuts[98]:.2f} ms, "
         f"max {max(latencies):.2f} ms; {misses} of {len(latencies) + misses} ticks late "
         f"(target p99 {LATENCY_TARGET_MS:g} ms)",
@@ -208,22 +244,25 @@ def main() -> None:
     ap.add_argument("--node", help=argparse.SUPPRESS)
     ap.add_argument("--port", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--work", type=float, default=0.0, help=argparse.SUPPRESS)
+    ap.add_argument("--run-floor", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.node:
-        chain_node(args.node, args.port, args.work)
+        chain_node(args.node, args.port, args.work, args.run_floor)
         return
     if args.duration < 1.0 or args.repeat < 1:
         ap.error("--duration takes 1 s or more, --repeat a count of 1 or more")
     if args.master_ms < 0 or args.wheel_ms < 0:
         ap.error("--master-ms and --wheel-ms take a CPU time of 0 ms or more")
-    master_s, wheel_s = board_floors(args.repeat)
+    master_s = cpu_per_call(floor_work("master"), 2000, args.repeat)
+    wheel_s = cpu_per_call(floor_work("wheel_left"), 2000, args.repeat)
     prioritise("plant", Mode.REALTIME)  # this process is the plant
     print(
         f"machine: {os.cpu_count()} cores; loopback fallback bus; 200 Hz; {args.duration:g} s "
         f"of ticks per variant; the chain plant → master → both wheels → plant"
     )
     report("bare", 0.0, 0.0, args.duration)
-    report("floor", master_s, wheel_s, args.duration)
+    report("floor spun", master_s, wheel_s, args.duration)
+    report("floor run", master_s, wheel_s, args.duration, run_floor=True)
     report("measured", 1e-3 * args.master_ms, 1e-3 * args.wheel_ms, args.duration)
 
 

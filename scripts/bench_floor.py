@@ -130,8 +130,13 @@ def codec_floor(
 
 
 def filters_floor(repeat: int) -> float:
-    """CPU seconds of one control period's filterpy calls: the master's pitch, yaw and
-    handlebar filters, `predict` then `update`, as the master calls them."""
+    """CPU seconds of one control period's filterpy calls (`filters_period`)."""
+    return cpu_per_call(filters_period(), 2000, repeat)
+
+
+def filters_period() -> Callable[[], None]:
+    """One control period's filterpy calls: the master's pitch, yaw and handlebar filters,
+    `predict` then `update`, as the master calls them."""
     master = MasterController(MasterConfig())
     pitch = master.pitch_filter._kf  # noqa: SLF001 - filterpy's own object, timed bare
     yaw = master.yaw_filter._kf  # noqa: SLF001
@@ -146,7 +151,7 @@ def filters_floor(repeat: int) -> float:
         bar.predict()
         bar.update(z)
 
-    return cpu_per_call(period, 2000, repeat)
+    return period
 
 
 def physics_floor(repeat: int) -> float:
