@@ -25,6 +25,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import statistics
@@ -32,6 +33,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
 import can
@@ -131,22 +133,42 @@ def ring_node(role: str, port: int) -> None:
     bus.shutdown()
 
 
-def bare_ring(ticks: int, period_s: float) -> float:
-    """Real-time factor of the bare ring: ticks × period / wall seconds."""
+@contextlib.contextmanager
+def ring(
+    script: str, roles: Sequence[str], node_args: Callable[[str], list[str]]
+) -> Iterator[tuple[LoopbackMulticastBus, dict[str, can.Message]]]:
+    """The ring's processes, one per role (`script` with `node_args(role)` and the port),
+    up and ready; the plant's bus and the frames by name. Stopped on the way out."""
     port = free_ports()[0]
     frames = _frames()
     bus = LoopbackMulticastBus(channel=GROUP, port=port)
     procs = [
-        subprocess.Popen([sys.executable, __file__, "--ring-node", role, "--port", str(port)])
-        for role in RING_ROLES
+        subprocess.Popen([sys.executable, script, *node_args(role), "--port", str(port)])
+        for role in roles
     ]
     try:
         ready_id = frames["HEARTBEAT_HMI"].arbitration_id
         seen = 0
         deadline = time.monotonic() + 30.0
-        while seen < len(RING_ROLES) and time.monotonic() < deadline:
+        while seen < len(roles) and time.monotonic() < deadline:
             msg = bus.recv(0.5)
             seen += msg is not None and msg.arbitration_id == ready_id
+        if seen < len(roles):
+            raise SystemExit(f"{Path(script).name}: the ring's processes did not come up in 30 s")
+        yield bus, frames
+        bus.send(frames["EMCY_MASTER"])
+    finally:
+        for p in procs:
+            try:
+                p.wait(5)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        bus.shutdown()
+
+
+def bare_ring(ticks: int, period_s: float) -> float:
+    """Real-time factor of the bare ring: ticks × period / wall seconds."""
+    with ring(__file__, RING_ROLES, lambda role: ["--ring-node", role]) as (bus, frames):
         drives = {frames["MOTOR_DRIVE_L"].arbitration_id, frames["MOTOR_DRIVE_R"].arbitration_id}
         start = time.perf_counter()
         burst = [frames[name] for name in PLANT_FRAMES]
@@ -160,14 +182,6 @@ def bare_ring(ticks: int, period_s: float) -> float:
                 if msg.arbitration_id in drives:
                     got.add(msg.arbitration_id)
         wall = time.perf_counter() - start
-        bus.send(frames["EMCY_MASTER"])
-    finally:
-        for p in procs:
-            try:
-                p.wait(5)
-            except subprocess.TimeoutExpired:
-                p.kill()
-        bus.shutdown()
     return ticks * period_s / wall
 
 

@@ -22,8 +22,10 @@ real-time wheel board does), in three variants run one after the other:
   measured it (--master-ms, --wheel-ms; bench_bus.py prints them), all of which a
   real-time board does in the period but not all on the chain; an upper reference.
 
-The latency's p50 and p99 of each, against the 1.5 ms target. No design of the boards can
-bring the real system's p99 below the floor run's, on this transport and host.
+The latency's p50 and p99 of each against the 1.5 ms target, and TORQUE_CMD's period jitter
+p99 (its intervals on the wire, as `escooter run` measures it) against 0.5 ms. No design of
+the boards brings the real system's figures below the floor run's, on this transport and
+host.
 
     .venv/bin/python scripts/bench_chain.py [--duration 20] [--master-ms 0.72] [--wheel-ms 0.42]
 """
@@ -33,12 +35,11 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
-import subprocess
-import sys
 import time
 from collections.abc import Callable
+from itertools import pairwise
 
-from bench_bus import GROUP, PLANT_FRAMES, WHEEL_FRAMES, _frames
+from bench_bus import GROUP, PLANT_FRAMES, WHEEL_FRAMES, _frames, ring
 from bench_floor import _encode, cpu_per_call, filters_period
 
 import can_db
@@ -46,10 +47,12 @@ from can_db.codec import Codec
 from can_db.e2e import CRC_SUFFIX, MAC_SUFFIX
 from escooter.process_priority import prioritise
 from firmware.runtime.clock import Mode
-from firmware.runtime.loopback import LoopbackMulticastBus, free_ports
+from firmware.runtime.loopback import LoopbackMulticastBus
+from firmware.runtime.stats import percentile
 
 PERIOD_S = 0.005  # 200 Hz, the boards' control and sample rate
 LATENCY_TARGET_MS = 1.5
+JITTER_TARGET_MS = 0.5
 ROLES = ("master", *WHEEL_FRAMES, "hmi")
 MASTER_SAMPLES = ("IMU_ACCEL", "IMU_GYRO", "POT_SAMPLE")
 
@@ -105,41 +108,21 @@ def chain_node(role: str, port: int, work_s: float, run_floor: bool) -> None:
 
 def chain_latencies(
     seconds: float, master_s: float, wheel_s: float, run_floor: bool
-) -> tuple[list[float], int]:
-    """Latencies [ms] of `seconds` of ticks at 200 Hz, and the ticks whose drives were not
-    both back by the next tick (a deadline miss)."""
-    port = free_ports()[0]
-    frames = _frames()
-    bus = LoopbackMulticastBus(channel=GROUP, port=port)
+) -> tuple[list[float], int, list[float]]:
+    """Latencies [ms] of `seconds` of ticks at 200 Hz, the ticks whose drives were not
+    both back by the next tick (a deadline miss), and TORQUE_CMD's wire times [s]."""
     work = {"master": master_s, "wheel_left": wheel_s, "wheel_right": wheel_s, "hmi": 0.0}
-    procs = [
-        subprocess.Popen(
-            [
-                sys.executable,
-                __file__,
-                "--node",
-                role,
-                "--port",
-                str(port),
-                "--work",
-                f"{work[role]!r}",
-            ]
-        )
-        for role in ROLES
-    ]
+
+    def node_args(role: str) -> list[str]:
+        return ["--node", role, "--work", repr(work[role]), *(["--run-floor"] * run_floor)]
+
     latencies: list[float] = []
+    commands: list[float] = []
     misses = 0
-    try:
-        ready_id = frames["HEARTBEAT_HMI"].arbitration_id
-        seen = 0
-        deadline = time.monotonic() + 30.0
-        while seen < len(ROLES) and time.monotonic() < deadline:
-            msg = bus.recv(0.5)
-            seen += msg is not None and msg.arbitration_id == ready_id
-        if seen < len(ROLES):
-            raise SystemExit("bench_chain: the chain's processes did not come up in 30 s")
+    with ring(__file__, ROLES, node_args) as (bus, frames):
         drives = {frames["MOTOR_DRIVE_L"].arbitration_id, frames["MOTOR_DRIVE_R"].arbitration_id}
         burst = [frames[name] for name in PLANT_FRAMES]
+        command_id = frames["TORQUE_CMD"].arbitration_id
         ticks = round(seconds / PERIOD_S)
         next_tick = time.perf_counter() + PERIOD_S
         for _ in range(ticks):
@@ -154,21 +137,15 @@ def chain_latencies(
                     break
                 if msg.arbitration_id in drives:
                     got.add(msg.arbitration_id)
+                elif msg.arbitration_id == command_id:
+                    commands.append(msg.timestamp)
             if got == drives:
                 latencies.append(1e3 * (time.perf_counter() - sent))
             else:
                 misses += 1
                 while bus.recv(0.0) is not None:  # the late drives: not the next tick's
                     pass
-        bus.send(frames["EMCY_MASTER"])
-    finally:
-        for p in procs:
-            try:
-                p.wait(5)
-            except subprocess.TimeoutExpired:
-                p.kill()
-        bus.shutdown()
-    return latencies, misses
+    return latencies, misses, commands
 
 
 def _compiled(codec: Codec, name: str) -> tuple[Callable[[], object], Callable[[], object]]:
@@ -217,7 +194,9 @@ def floor_work(role: str) -> Callable[[], None]:
 def report(
     name: str, master_s: float, wheel_s: float, seconds: float, run_floor: bool = False
 ) -> None:
-    latencies, misses = chain_latencies(seconds, master_s, wheel_s, run_floor)
+    latencies, misses, commands = chain_latencies(seconds, master_s, wheel_s, run_floor)
+    # As `escooter run` measures it: TORQUE_CMD's intervals on the wire against the period.
+    jitter = percentile([abs(b - a - PERIOD_S) for a, b in pairwise(commands)], 0.99)
     if len(latencies) < 100:
         raise SystemExit(f"bench_chain: only {len(latencies)} ticks came back; run it again")
     cuts = statistics.quantiles(latencies, n=100)
@@ -229,8 +208,8 @@ def report(
     print(
         f"  {name:11s} {work} on the chain: "
         f"latency p50 {statistics.median(latencies):.2f} ms, p99 {cuts[98]:.2f} ms, "
-        f"max {max(latencies):.2f} ms; {misses} of {len(latencies) + misses} ticks late "
-        f"(target p99 {LATENCY_TARGET_MS:g} ms)",
+        f"max {max(latencies):.2f} ms; TORQUE_CMD jitter p99 {1e3 * (jitter or 0.0):.2f} ms; "
+        f"{misses} of {len(latencies) + misses} ticks late",
         flush=True,
     )
 
@@ -258,7 +237,8 @@ def main() -> None:
     prioritise("plant", Mode.REALTIME)  # this process is the plant
     print(
         f"machine: {os.cpu_count()} cores; loopback fallback bus; 200 Hz; {args.duration:g} s "
-        f"of ticks per variant; the chain plant → master → both wheels → plant"
+        f"of ticks per variant; the chain plant → master → both wheels → plant; targets: "
+        f"latency p99 {LATENCY_TARGET_MS:g} ms, TORQUE_CMD jitter p99 {JITTER_TARGET_MS:g} ms"
     )
     report("bare", 0.0, 0.0, args.duration)
     report("floor spun", master_s, wheel_s, args.duration)
