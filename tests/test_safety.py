@@ -18,6 +18,7 @@ from conftest import wait_for
 
 import can_db
 from can_db.codec import Codec
+from escooter.host_steal import StealMonitor, stalls_past_watchdog
 from firmware.boards.master import MasterBoard, MasterBoardConfig
 from firmware.boards.wheel import WheelBoard, WheelBoardConfig
 from firmware.master import MasterConfig, MasterState
@@ -64,6 +65,7 @@ class Rig:
         self._done = threading.Event()
         self.t0 = time.monotonic()
         self.wall_t0 = time.time()  # the time base of the frames' time stamps
+        self.steal = StealMonitor()  # what the host took meanwhile (escooter/host_steal.py)
 
     def _plant(self) -> None:
         if self._done.wait(self.plant_delay_s):
@@ -94,6 +96,7 @@ class Rig:
                 self.seen.append((msg.timestamp - self.wall_t0, *decoded))
 
     def __enter__(self) -> Rig:
+        self.steal.start()
         self.threads = [threading.Thread(target=self._plant), threading.Thread(target=self._record)]
         for node in self.nodes:
             node.start()
@@ -134,6 +137,13 @@ class Rig:
         self._done.set()
         for t in self.threads:
             t.join(5.0)
+        self.steal.stop()
+
+    def host_stalled(self) -> bool:
+        """The host stopped a CPU of this VM for the wheels' command timeout or longer
+        while the rig ran: every board in it stood still that long, whatever it does."""
+        stalls = [[s.at, s.cpu, s.ms] for s in self.steal.reported()]
+        return bool(stalls_past_watchdog({"host_stalls": stalls}))
 
     def first(self, name: str, after: float, **match: object) -> float | None:
         for t, n, signals in list(self.seen):
@@ -280,12 +290,9 @@ def detail_name(rig: Rig, signals: dict) -> str:
     return str(choices[int(signals["FAULT_DETAIL"])])
 
 
-@pytest.mark.slow
-def test_an_interleaved_second_torque_sender_makes_the_command_invalid():
-    """Issue 12 §1: a rogue TORQUE_CMD stream (60 N·m, CRC right, its own counter) beside
-    the master's: the wheels' E2E supervision sees wrong sequences, TORQUE_CMD goes
-    INVALID, each wheel goes safe (zero torque) with EMCY BAD_FRAME naming the cause and
-    FAULT_CMD_BAD in its status; the rogue's torque is never what the wheel holds."""
+def _rogue_beside_the_master() -> tuple[Rig, float]:
+    """A rig balancing, then a rogue TORQUE_CMD stream (60 N·m, CRC right, its own counter)
+    until both wheels are safe: the rig, stopped, and when the rogue's first frame went out."""
     with Rig() as rig:
         assert wait_for(lambda: rig.master.output is not None)
         assert wait_for(lambda: rig.master.output.state is MasterState.BALANCING)
@@ -295,16 +302,34 @@ def test_an_interleaved_second_torque_sender_makes_the_command_invalid():
             assert wait_for(lambda: all(w.safe for w in rig.wheels), timeout=2.0)
             start = sender.sent[0]
             time.sleep(0.1)
-        for side in ("L", "R"):
-            emcy = rig.first(f"EMCY_WHEEL_{side}", start)
-            assert emcy is not None and emcy - start < 0.1
-            assert rig.codes(f"EMCY_WHEEL_{side}") == ["BAD_FRAME"]
-            signals = next(s for t, n, s in rig.seen if n == f"EMCY_WHEEL_{side}")
-            assert detail_name(rig, signals) in {"WRONG_SEQUENCE", "COUNTER_REPEATED", "AUTH"}
-            assert rig.first(f"WHEEL_STATUS_{side}", emcy, FAULT_CMD_BAD=1) is not None
-        for wheel in rig.wheels:
-            assert wheel.driver.command(0.0) == 0.0 and wheel._command == 0.0
-            assert "CMD_BAD" in wheel.active_faults()
+    return rig, start
+
+
+@pytest.mark.slow
+def test_an_interleaved_second_torque_sender_makes_the_command_invalid():
+    """Issue 12 §1: a rogue TORQUE_CMD stream beside the master's: the wheels' E2E
+    supervision sees wrong sequences, TORQUE_CMD goes INVALID, each wheel goes safe (zero
+    torque) with EMCY BAD_FRAME naming the cause and FAULT_CMD_BAD in its status; the
+    rogue's torque is never what the wheel holds.
+
+    Once more if, and only if, a wheel went safe before the rogue began while the host
+    stopped a CPU of this VM past the command timeout (a master silent for 16 periods sends
+    its next command with the same counter: "repeated"); the second run counts."""
+    for _attempt in ("first", "again"):
+        rig, start = _rogue_beside_the_master()
+        early = [rig.first(f"EMCY_WHEEL_{side}", float("-inf")) for side in ("L", "R")]
+        if all(t >= start for t in early if t is not None) or not rig.host_stalled():
+            break
+    for side in ("L", "R"):
+        emcy = rig.first(f"EMCY_WHEEL_{side}", start)
+        assert emcy is not None and emcy - start < 0.1
+        assert rig.codes(f"EMCY_WHEEL_{side}") == ["BAD_FRAME"]
+        signals = next(s for t, n, s in rig.seen if n == f"EMCY_WHEEL_{side}")
+        assert detail_name(rig, signals) in {"WRONG_SEQUENCE", "COUNTER_REPEATED", "AUTH"}
+        assert rig.first(f"WHEEL_STATUS_{side}", emcy, FAULT_CMD_BAD=1) is not None
+    for wheel in rig.wheels:
+        assert wheel.driver.command(0.0) == 0.0 and wheel._command == 0.0
+        assert "CMD_BAD" in wheel.active_faults()
 
 
 @pytest.mark.slow
