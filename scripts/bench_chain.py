@@ -34,21 +34,19 @@ from __future__ import annotations
 
 import argparse
 import os
-import statistics
 import time
 from collections.abc import Callable
 from itertools import pairwise
 
 from bench_bus import GROUP, PLANT_FRAMES, WHEEL_FRAMES, _frames, ring
-from bench_floor import _encode, cpu_per_call, filters_period
+from bench_floor import compiled_calls, cpu_per_call, filters_period
 
 import can_db
 from can_db.codec import Codec
-from can_db.e2e import CRC_SUFFIX, MAC_SUFFIX
 from escooter.process_priority import prioritise
 from firmware.runtime.clock import Mode
 from firmware.runtime.loopback import LoopbackMulticastBus
-from firmware.runtime.stats import percentile
+from firmware.runtime.stats import percentile, percentiles_ms
 
 PERIOD_S = 0.005  # 200 Hz, the boards' control and sample rate
 LATENCY_TARGET_MS = 1.5
@@ -68,10 +66,10 @@ def chain_node(role: str, port: int, work_s: float, run_floor: bool) -> None:
     """One process of the chain: answers as the real-time board of `role` does, after
     `work_s` of CPU spun, or the floor's own code run (`run_floor`)."""
     frames = _frames()
-    floor = floor_work(role)
+    floor = floor_work(role) if run_floor else None
 
     def work() -> None:
-        if run_floor:
+        if floor is not None:
             floor()
         else:
             spin(work_s)
@@ -109,7 +107,7 @@ def chain_node(role: str, port: int, work_s: float, run_floor: bool) -> None:
 def chain_latencies(
     seconds: float, master_s: float, wheel_s: float, run_floor: bool
 ) -> tuple[list[float], int, list[float]]:
-    """Latencies [ms] of `seconds` of ticks at 200 Hz, the ticks whose drives were not
+    """Latencies [s] of `seconds` of ticks at 200 Hz, the ticks whose drives were not
     both back by the next tick (a deadline miss), and TORQUE_CMD's wire times [s]."""
     work = {"master": master_s, "wheel_left": wheel_s, "wheel_right": wheel_s, "hmi": 0.0}
 
@@ -140,7 +138,7 @@ def chain_latencies(
                 elif msg.arbitration_id == command_id:
                     commands.append(msg.timestamp)
             if got == drives:
-                latencies.append(1e3 * (time.perf_counter() - sent))
+                latencies.append(time.perf_counter() - sent)
             else:
                 misses += 1
                 while bus.recv(0.0) is not None:  # the late drives: not the next tick's
@@ -150,17 +148,7 @@ def chain_latencies(
 
 def _compiled(codec: Codec, name: str) -> tuple[Callable[[], object], Callable[[], object]]:
     """(decode, encode) of one frame of `name` at its DBC defaults, on its compiled codec."""
-    plan = codec.plan(name)
-    if plan is None or plan.encode_checked is None or plan.decode_checked is None:
-        raise SystemExit(f"bench_chain: {name} has no compiled codec")
-    payload = bytes(codec.encode(name, codec.defaults(name)).data)
-    values, fault = plan.decode_checked(payload)
-    if fault is not None:
-        raise SystemExit(f"bench_chain: {name} at its defaults does not decode: {fault}")
-    signals = {k: v for k, v in values.items() if not k.endswith((CRC_SUFFIX, MAC_SUFFIX))}
-    frame_id = codec.message(name).frame_id
-    decode, encode = plan.decode_checked, plan.encode_checked
-    return (lambda: decode(payload)), (lambda: _encode(frame_id, encode, signals))
+    return compiled_calls(codec, name, bytes(codec.encode(name, codec.defaults(name)).data))
 
 
 def floor_work(role: str) -> Callable[[], None]:
@@ -199,16 +187,16 @@ def report(
     jitter = percentile([abs(b - a - PERIOD_S) for a, b in pairwise(commands)], 0.99)
     if len(latencies) < 100:
         raise SystemExit(f"bench_chain: only {len(latencies)} ticks came back; run it again")
-    cuts = statistics.quantiles(latencies, n=100)
     work = (
         "the floor's code"
         if run_floor
         else f"master {1e3 * master_s:.3f} ms, wheel {1e3 * wheel_s:.3f} ms"
     )
+    latency = percentiles_ms(latencies)  # as `escooter run` reports its ticks' latency
     print(
         f"  {name:11s} {work} on the chain: "
-        f"latency p50 {statistics.median(latencies):.2f} ms, p99 {cuts[98]:.2f} ms, "
-        f"max {max(latencies):.2f} ms; TORQUE_CMD jitter p99 {1e3 * (jitter or 0.0):.2f} ms; "
+        f"latency p50 {latency['p50']:.2f} ms, p99 {latency['p99']:.2f} ms, "
+        f"max {latency['max']:.2f} ms; TORQUE_CMD jitter p99 {1e3 * (jitter or 0.0):.2f} ms; "
         f"{misses} of {len(latencies) + misses} ticks late",
         flush=True,
     )

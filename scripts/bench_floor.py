@@ -98,34 +98,39 @@ def _encode(
     return EncodedMessage.standard(frame_id, data)
 
 
+def compiled_calls(
+    codec: Codec, name: str, payload: bytes
+) -> tuple[Callable[[], object], Callable[[], object]]:
+    """(decode, encode) of `name`'s frame `payload` on its compiled codec: `decode_checked`
+    of the bytes, and `encode_checked` of their values + the `can.Message` the bus takes."""
+    plan = codec.plan(name)
+    if plan is None or plan.encode_checked is None or plan.decode_checked is None:
+        raise SystemExit(f"{name} has no compiled codec to time")
+    values, fault = plan.decode_checked(payload)
+    if fault is not None:
+        raise SystemExit(f"{name}'s payload {payload.hex()} does not decode: {fault}")
+    signals = {k: v for k, v in values.items() if not k.endswith((CRC_SUFFIX, MAC_SUFFIX))}
+    checked, decode = plan.encode_checked, plan.decode_checked
+    if checked(signals) is None:
+        raise SystemExit(f"{name}'s values leave the compiled path")
+    frame_id = codec.message(name).frame_id
+    return partial(decode, payload), partial(_encode, frame_id, checked, signals)
+
+
 def codec_floor(
     sent: dict[str, int], payloads: dict[str, bytes], repeat: int
 ) -> tuple[float, float]:
     """CPU seconds of encoding and decoding every frame sent once with the compiled codec
-    (`encode_checked` + the `can.Message` the bus takes, `decode_checked`): (encode, decode)
-    over the run."""
+    (`compiled_calls`): (encode, decode) over the run."""
     encode_s = decode_s = 0.0
     for db in (can_db.load_vehicle(), can_db.load_io()):
         codec = Codec(db)
         for name in codec.names:
             if name not in sent or name not in payloads:
                 continue
-            plan = codec.plan(name)
-            if plan is None or plan.encode_checked is None or plan.decode_checked is None:
-                raise SystemExit(f"bench_floor: {name} has no compiled codec to time")
-            data = payloads[name]
-            values, fault = plan.decode_checked(data)
-            if fault is not None:
-                raise SystemExit(f"bench_floor: the recorded {name} does not decode: {fault}")
-            signals = {k: v for k, v in values.items() if not k.endswith((CRC_SUFFIX, MAC_SUFFIX))}
-            checked, decode = plan.encode_checked, plan.decode_checked
-            if checked(signals) is None:
-                raise SystemExit(f"bench_floor: {name}'s values leave the compiled path")
-            frame_id = codec.message(name).frame_id
-            encode_s += sent[name] * cpu_per_call(
-                partial(_encode, frame_id, checked, signals), 2000, repeat
-            )
-            decode_s += sent[name] * cpu_per_call(partial(decode, data), 2000, repeat)
+            decode, encode = compiled_calls(codec, name, payloads[name])
+            encode_s += sent[name] * cpu_per_call(encode, 2000, repeat)
+            decode_s += sent[name] * cpu_per_call(decode, 2000, repeat)
     return encode_s, decode_s
 
 
