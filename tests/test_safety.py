@@ -273,8 +273,11 @@ class Sender:
             if codec.counter_signal(self.name):
                 signals[codec.counter_signal(self.name)] = counter % 16
                 counter += 1
+            # Stamped before the send, as the bus stamps the frame: a wheel's answer can then
+            # never look older than the frame it answers.
+            sent = time.time() - self.rig.wall_t0
             self.bus.send(codec.encode(self.name, signals))
-            self.sent.append(time.time() - self.rig.wall_t0)
+            self.sent.append(sent)
 
     def __enter__(self) -> Sender:
         self._thread.start()
