@@ -34,8 +34,11 @@ RIG_E2E = {"tolerance_periods": 20.0}
 class Rig:
     """Master and both wheel drivers in real time, a scripted plant, a vehicle-bus recorder."""
 
-    def __init__(self, plant_delay_s: float = 0.0) -> None:
+    def __init__(self, plant_delay_s: float = 0.0, watch_host: bool = False) -> None:
         self.plant_delay_s = plant_delay_s  # the plant starts late, as the launcher's does
+        # What the host took meanwhile (escooter/host_steal.py), for a test that asks: one
+        # more thread taking the GIL every 20 ms, which the rig's timing feels.
+        self.steal = StealMonitor() if watch_host else None
         self.buses = virtual_buses()
         # Threads of one process hold no 15 ms deadline (the GIL hands the core round in
         # slices of 5 ms and more): the timeouts on statuses and the E2E arrival
@@ -65,7 +68,6 @@ class Rig:
         self._done = threading.Event()
         self.t0 = time.monotonic()
         self.wall_t0 = time.time()  # the time base of the frames' time stamps
-        self.steal = StealMonitor()  # what the host took meanwhile (escooter/host_steal.py)
 
     def _plant(self) -> None:
         if self._done.wait(self.plant_delay_s):
@@ -96,7 +98,8 @@ class Rig:
                 self.seen.append((msg.timestamp - self.wall_t0, *decoded))
 
     def __enter__(self) -> Rig:
-        self.steal.start()
+        if self.steal is not None:
+            self.steal.start()
         self.threads = [threading.Thread(target=self._plant), threading.Thread(target=self._record)]
         for node in self.nodes:
             node.start()
@@ -137,11 +140,13 @@ class Rig:
         self._done.set()
         for t in self.threads:
             t.join(5.0)
-        self.steal.stop()
+        if self.steal is not None:
+            self.steal.stop()
 
     def host_stalled(self) -> bool:
         """The host stopped a CPU of this VM for the wheels' command timeout or longer
         while the rig ran: every board in it stood still that long, whatever it does."""
+        assert self.steal is not None, "Rig(watch_host=True) measures the host"
         stalls = [[s.at, s.cpu, s.ms] for s in self.steal.reported()]
         return bool(stalls_past_watchdog({"host_stalls": stalls}))
 
@@ -296,7 +301,7 @@ def detail_name(rig: Rig, signals: dict) -> str:
 def _rogue_beside_the_master() -> tuple[Rig, float]:
     """A rig balancing, then a rogue TORQUE_CMD stream (60 N·m, CRC right, its own counter)
     until both wheels are safe: the rig, stopped, and when the rogue's first frame went out."""
-    with Rig() as rig:
+    with Rig(watch_host=True) as rig:
         assert wait_for(lambda: rig.master.output is not None)
         assert wait_for(lambda: rig.master.output.state is MasterState.BALANCING)
         time.sleep(0.2)
