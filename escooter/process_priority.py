@@ -17,11 +17,15 @@ log = logging.getLogger(__name__)
 # under SCHED_FIFO, as a HIL rig runs its real-time tasks: a display, a recorder or any other
 # program then never delays a frame on its way (they get the rest, and the kernel's RT
 # throttling keeps 5 % of each second for them whatever happens). The master, one step
-# above: the plant's samples wake it and both wheels at once (one burst of frames), and the
-# tick's chain goes through the master first. In lock-step the chain is
-# plant → wheels → plant, the master runs beside it and the display reads in batches: plain
-# priorities, so that the recorder and the display keep up. Both need root; without it the
-# nodes run as they are.
+# above the wheels: the plant's samples wake it and both wheels at once (one burst of
+# frames), and the tick's chain goes through the master first. The plant above every board:
+# the hardware it emulates never waits for a board's processor, so its tick goes out on time
+# and a drive is taken in as it comes, not after the master's reading of the wheels'
+# statuses (which follow the drives) or a wheel's sending of them (docs/performance.md,
+# stop 20: latency p99 1.55–1.93 ms against 1.85–2.15 at the wheels' step, alternating).
+# In lock-step the chain is plant → wheels → plant, the master runs beside it and the
+# display reads in batches: plain priorities, so that the recorder and the display keep up.
+# Both need root; without it the nodes run as they are.
 # The hot-standby master one step below the chain until it takes over (then the master's:
 # `_run_standby`): it must never delay the primary's chain on a 2-core host (at the
 # master's priority both masters took both cores while the wheels waited, and the primary
@@ -30,7 +34,7 @@ log = logging.getLogger(__name__)
 # not (5 s behind its bus). A real standby has a processor of its own; here it shares the
 # kernel's RT budget (95 % of each second) with the chain.
 REALTIME_FIFO_PRIORITY = {
-    "plant": 10,
+    "plant": 12,
     "master": 11,
     "wheel_left": 10,
     "wheel_right": 10,

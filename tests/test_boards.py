@@ -113,8 +113,11 @@ def test_wheel_ramps_to_zero_after_the_command_watchdog():
     w.on_frame(encoder(0), 0.0)
     drive = w.on_frame(command(0, 60.0), 0.0)  # real time: straight to the motor
     assert drive[0].signals == {"DRIVE_TORQUE": 60.0, "TICK_LOW": 0}
-    assert names(w.on_frame(encoder(1), 0.005)) == ["WHEEL_STATUS_L", "WHEEL_POS_L"]
-    for k in range(2, 11):  # the drive loop runs on, without commands, to 50 ms
+    assert w.on_frame(encoder(1), 0.005) == []  # its status waits for command 1...
+    late = w.on_frame(encoder(2), 0.01)  # ...which never comes: it goes with the next sample
+    assert names(late) == ["WHEEL_STATUS_L", "WHEEL_POS_L"]
+    assert late[0].signals["WHEEL_STATUS_COUNTER"] == 1
+    for k in range(3, 11):  # the drive loop runs on, without commands, to 50 ms
         w.on_frame(encoder(k), 0.005 * k)
     emcy = w.on_timeout("TORQUE_CMD", 0.05)
     assert emcy[0].name == "EMCY_WHEEL_L"
@@ -124,8 +127,35 @@ def test_wheel_ramps_to_zero_after_the_command_watchdog():
     assert all(a >= b for a, b in zip(torques, torques[1:], strict=False))  # a ramp...
     assert torques[0] > 0.0
     assert torques[19] == 0.0  # ...to zero within 0.1 s
-    status = w.on_frame(encoder(50), 0.25)[0]
-    assert status.signals["FAULT_CMD_TIMEOUT"] == 1
+    timed_out = w.on_frame(encoder(50), 0.25)  # no command followed: status at the sample
+    assert names(timed_out) == ["WHEEL_STATUS_L", "WHEEL_POS_L", "MOTOR_DRIVE_L"]
+    assert timed_out[0].signals["WHEEL_STATUS_COUNTER"] == 50 % 16
+    assert timed_out[0].signals["FAULT_CMD_TIMEOUT"] == 1
+
+
+def test_wheel_status_goes_out_behind_the_drive_of_its_tick():
+    """Real time: the master runs tick k + 1 with the statuses of k, so they leave after the
+    drive answering k's command, not at k's sample when the master needs the core."""
+    w = wheel(Mode.REALTIME)
+    w.on_frame(master_heartbeat(), 0.0)
+    # No command yet (power-up): the status goes out at the sample.
+    assert names(w.on_frame(encoder(0, 40), 0.0)) == ["WHEEL_STATUS_L", "WHEEL_POS_L"]
+    assert names(w.on_frame(command(0, 5.0), 0.001)) == ["MOTOR_DRIVE_L"]
+    assert w.on_frame(encoder(1, 80), 0.005) == []  # commands come: it waits for the drive
+    out = w.on_frame(command(1, 6.0), 0.006)
+    assert names(out) == ["MOTOR_DRIVE_L", "WHEEL_STATUS_L", "WHEEL_POS_L"]
+    assert out[0].signals == {"DRIVE_TORQUE": 6.0, "TICK_LOW": 1}
+    assert out[1].signals["WHEEL_STATUS_COUNTER"] == out[2].signals["WHEEL_POS_COUNTER"] == 1
+    assert w.on_frame(command(1, 6.0, fault="repeated"), 0.007) == []  # sent once only
+    assert w.on_frame(encoder(2, 120), 0.01) == []
+    again = w.on_frame(encoder(2, 120), 0.011)  # the plant re-sent tick 2: answered at once
+    assert names(again) == ["WHEEL_STATUS_L", "WHEEL_POS_L"]
+    assert names(w.on_frame(command(2, 6.0), 0.012)) == ["MOTOR_DRIVE_L"]  # not twice
+    # Commands stop: held one period at most, then at the sample again.
+    assert w.on_frame(encoder(3), 0.015) == []
+    assert names(w.on_frame(encoder(4), 0.02)) == ["WHEEL_STATUS_L", "WHEEL_POS_L"]  # 3's
+    four, five = w.on_frame(encoder(5), 0.025)[::2]
+    assert [four.signals["WHEEL_STATUS_COUNTER"], five.signals["WHEEL_STATUS_COUNTER"]] == [4, 5]
 
 
 def master() -> MasterBoard:
@@ -235,7 +265,9 @@ def test_wheel_drives_zero_at_once_when_a_bus_is_lost_and_follows_again_after():
     back = w.on_bus_back(VEHICLE, 0.5)
     assert back[0].signals["ERROR_CODE"] == "BUS_OFF_RECOVERED"
     assert w.on_frame(command(5, 3.0), 0.51)[0].signals["DRIVE_TORQUE"] == 3.0
-    assert w.on_frame(encoder(6), 0.515)[0].signals["FAULT_BUS_ERROR"] == 1  # latched
+    assert w.on_frame(encoder(6), 0.515) == []  # following again: the status waits...
+    status = w.on_frame(command(6, 3.0), 0.516)[1]  # ...for the drive of its tick
+    assert status.name == "WHEEL_STATUS_L" and status.signals["FAULT_BUS_ERROR"] == 1  # latched
 
 
 def test_master_faults_to_zero_torque_on_a_lost_bus_and_stays_there():

@@ -94,9 +94,21 @@ class Wheel:
         return out
 
     def status(self) -> dict[str, float]:
+        """The next sample's status: at the sample, or (commands coming) behind the drive
+        of that sample's command, which is sent then."""
         self.tick += 1
         out = self.frame(rx(IO, "ENCODER_L", ENCODER_COUNT=0, TICK_LOW=self.tick))
-        return dict(out[0].signals)
+        if not self._status_of_tick(out):
+            out = self.frame(command(self.tick))
+        (status,) = self._status_of_tick(out)
+        return dict(status.signals)
+
+    def _status_of_tick(self, frames: list[Frame]) -> list[Frame]:
+        return [
+            f
+            for f in frames
+            if f.name == "WHEEL_STATUS_L" and f.signals["WHEEL_STATUS_COUNTER"] == self.tick % 16
+        ]
 
     def emergencies(self) -> list[str]:
         return [str(f.signals["ERROR_CODE"]) for f in self.sent if f.name == "EMCY_WHEEL_L"]

@@ -368,7 +368,10 @@ def test_real_time_chain_runs_fifo_or_else_at_a_raised_priority(monkeypatch) -> 
     )
     refuse = False
     process_priority.prioritise("master", Mode.REALTIME)
-    assert calls == [("fifo", os.SCHED_FIFO, 11)]  # the chain's first link, above the rest
+    assert calls == [("fifo", os.SCHED_FIFO, 11)]  # the chain's first link, above the wheels
+    calls.clear()
+    process_priority.prioritise("plant", Mode.REALTIME)
+    assert calls == [("fifo", os.SCHED_FIFO, 12)]  # the hardware waits for no board
     calls.clear()
     refuse = True
     process_priority.prioritise("wheel_left", Mode.REALTIME)

@@ -3,10 +3,16 @@ WHEEL_STATUS and WHEEL_POS out. Wraps `firmware.wheel_driver.WheelDriver`.
 
 Each encoder sample ENCODER_x(k) is answered with WHEEL_STATUS_x and WHEEL_POS_x (rolling
 counter k mod 16). A valid TORQUE_CMD goes to the motor at once (MOTOR_DRIVE_x, tagged with
-the tick whose samples it answers, so the plant measures the chain's latency); a repeated
-tick is answered from the cache. This is the board as a dsPIC runs it; the lock-step clock
-runs it as `firmware.runtime.lockstep.wheel.LockstepWheel`, which drives each encoder
-sample with the command of a fixed number of ticks before.
+the tick whose samples it answers, so the plant measures the chain's latency), and the
+status of tick k goes out behind the drive answering k's command: the master runs tick
+k + 1 with it (the statuses of the tick before, as in lock-step), and sent at the sample it
+would take a core from the master's control period at the moment k's samples wake both
+boards, on the chain. A status whose command does not come goes out with the next sample;
+while no command comes (none applied for two periods, timed out, safe, the vehicle bus
+lost) it goes out at the sample. A repeated tick is answered from the cache. This is the
+board as a dsPIC runs it; the lock-step clock runs it as
+`firmware.runtime.lockstep.wheel.LockstepWheel`, which drives each encoder sample with the
+command of a fixed number of ticks before, and sends the status with it.
 
 Safety (the fault model, docs/faults.md): the command watchdog is armed by the first valid
 TORQUE_CMD in MODE BALANCE after the master's heartbeat said OPERATIONAL, as CANopen's
@@ -114,6 +120,7 @@ class WheelBoard(Board):
         self.node = f"WHEEL_{self.suffix}"
         self._tick: int | None = None  # tick of the last encoder sample
         self._status: list[Frame] = []
+        self._status_unsent = False  # self._status waits for the drive of its tick
         self._drive: Frame | None = None  # MOTOR_DRIVE of self._tick, once sent
         self._command = 0.0  # latest valid command [N·m]
         self._timed_out = False
@@ -196,6 +203,7 @@ class WheelBoard(Board):
         tick = int(signals["TICK_LOW"])
         if tick == self._tick:  # the plant re-sent a tick: answer it again, change nothing
             return self._repeat()
+        late = self._unsent_status()  # the last tick's: its command never came
         self._tick = tick
         status = self.driver.read_encoder(int(signals["ENCODER_COUNT"]))
         counter = tick % COUNTER_MODULO
@@ -226,13 +234,33 @@ class WheelBoard(Board):
         ]
         self.driver.fault &= ~Fault.BAD_COMMAND  # the DBC: "since the last status frame"
         self._drive = None
-        out = list(self._status)
+        self._status_unsent = True
+        out = late + ([] if self._holds_status() else self._unsent_status())
         if self._attack.over(self._last_sample_at) and not self.active_faults():
             out.append(self._emergency("NO_ERROR", register=0))
         return out + self._drive_for_sample(tick)
 
+    def _holds_status(self) -> bool:
+        """The sample's status waits for the drive answering its tick's command (the
+        module docstring) while commands come: one was applied within the last two
+        periods, and none is refused."""
+        if self._applied_at is None or self._last_sample_at is None:
+            return False
+        if self._timed_out or self._cannot_follow():
+            return False
+        period = 1.0 / self.config.driver.rate_hz
+        return self._last_sample_at - self._applied_at <= DRIVE_LOOP_ALIVE_PERIODS * period + 1e-9
+
+    def _unsent_status(self) -> list[Frame]:
+        """The last sample's status if it has not gone out yet, once."""
+        if not self._status_unsent:
+            return []
+        self._status_unsent = False
+        return list(self._status)
+
     def _repeat(self) -> list[Frame]:
         """A re-sent tick's answer: the same frames again."""
+        self._status_unsent = False
         return self._status + ([self._drive] if self._drive else [])
 
     def _drive_for_sample(self, tick: int) -> list[Frame]:
@@ -284,7 +312,7 @@ class WheelBoard(Board):
         self._command = command
         self._timed_out = False
         self._applied_at = now
-        return [self._drive_frame(command, self._tick_of(counter)), *valid]
+        return [self._drive_frame(command, self._tick_of(counter)), *valid, *self._unsent_status()]
 
     def _command_valid(self, mode: int) -> list[Frame]:
         """A good TORQUE_CMD came: arm or disarm the watchdog, clear its fault."""

@@ -2,10 +2,11 @@
 
 Board handlers never send: what one returns goes into the node's `Outbox` as one batch,
 and the node hands the outbox to `Transmitter.send` once the step that called the
-handlers is over (see `firmware.runtime.node`). A batch is encoded frame by frame, the
-rolling counter filled where the board left it out; its frames for one bus go out
-together, in one `send_burst` where the bus has one (the loopback fallback), else one
-`send` each, the buses in the order of their first frame.
+handlers is over (see `firmware.runtime.node`). A batch goes out bus by bus, the buses in
+the order of their first frame: a bus's frames are encoded frame by frame, the rolling
+counter filled where the board left it out, and sent together, in one `send_burst` where
+the bus has one (the loopback fallback), else one `send` each, before the next bus's are
+encoded.
 
 A send that raises is counted (``send_errors``) and logged once until a send on that bus
 succeeds again; sends failing without one success for `SEND_FAILURE_LOST_S` (and at least
@@ -95,15 +96,21 @@ class Transmitter:
     def send(self, frames: list[Frame]) -> list[Frame]:
         """Encode one batch and send it, the frames of each bus together (module
         docstring). Returns the frames that could be encoded, sent or not."""
-        by_bus: dict[str, list[tuple[str, can.Message]]] = {}
-        encoded = []
+        by_bus: dict[str, list[Frame]] = {}
         for frame in frames:
-            msg = self._encode(frame)
-            if msg is not None:
-                by_bus.setdefault(frame.bus, []).append((frame.name, msg))
-                encoded.append(frame)
-        for role, batch in by_bus.items():
-            self._transmit(role, batch)
+            by_bus.setdefault(frame.bus, []).append(frame)
+        encoded = []
+        # A bus's frames leave before the next bus's are encoded: a wheel's drive is not
+        # held back by the status frames it returns behind it.
+        for role, on_bus in by_bus.items():
+            batch = []
+            for frame in on_bus:
+                msg = self._encode(frame)
+                if msg is not None:
+                    batch.append((frame.name, msg))
+                    encoded.append(frame)
+            if batch:
+                self._transmit(role, batch)
         return encoded
 
     # -- encoding -------------------------------------------------------------------------

@@ -47,6 +47,9 @@ class LockstepWheel(WheelBoard):
         torque = self._delay.sample(tick)
         return [] if torque is None else [self._drive_frame(torque)]
 
+    def _holds_status(self) -> bool:
+        return False  # the drive goes with the sample: the status with it, before it
+
     def _stale(self, rx: Received) -> bool:
         return False
 
