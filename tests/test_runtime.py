@@ -1023,15 +1023,37 @@ def test_a_background_bus_never_wakes_poll_and_is_read_first(channel: str, raw: 
         processed, waited = poll_while_sending(node, lambda: inject(raw, VEH, "WHEEL_POS_L"), 0.5)
         assert processed == 1  # read once the wait was over...
         assert waited >= 0.45  # ...which the frame did not cut short
-        # Both queued: the background bus is read before the io bus.
+        # Both queued: the background bus is read before the io bus (drain: the lock-step
+        # scheduler's, and a lock-step poll's).
         inject(io_sender, IOC, "IMU_GYRO")
         inject(raw, VEH, "WHEEL_POS_R")
         time.sleep(0.05)
-        assert node.poll(0) == 2
+        assert node.drain() == 2
         assert [rx.frame.name for rx in board.received] == [
             "WHEEL_POS_L",
             "WHEEL_POS_R",
             "IMU_GYRO",
+        ]
+
+
+def test_a_real_time_poll_reads_the_background_bus_after_the_others_and_the_deadlines(
+    channel: str, raw: VirtualBus
+) -> None:
+    """What a board only records never delays a frame it acts on or a deadline (the
+    plant's tick waited behind the master's reports)."""
+    board = Recorder(node="MASTER", task_periods={"TICK": 0.05})
+    with mixed_node(board, channel) as (node, io_sender):
+        deadline = node.next_deadline()
+        assert deadline is not None
+        time.sleep(max(0.0, deadline - node.now) + 0.01)  # the tick is due...
+        inject(raw, VEH, "WHEEL_POS_R")  # ...and both buses hold a frame
+        inject(io_sender, IOC, "IMU_GYRO")
+        time.sleep(0.05)
+        assert node.poll(0) == 2
+        assert [(kind, name) for kind, name, _ in board.calls[1:]] == [
+            ("frame", "IMU_GYRO"),
+            ("task", "TICK"),
+            ("frame", "WHEEL_POS_R"),
         ]
     bad = Recorder(node="MASTER", background=frozenset({"can9"}))
     with pytest.raises(ValueError, match="unknown role"):

@@ -107,11 +107,13 @@ class Board:
     def background_buses(self) -> frozenset[str]:
         """Bus roles whose frames do not wake this board by themselves: a board that only
         records them, or one that needs them only when a frame of another bus comes (a
-        lock-step wheel's command, read when its encoder sample comes). They are read,
-        before the other buses, whenever something else wakes it (a frame, a timer), so
-        that the board does not take a core from the boards acting on the same frame at
-        the moment they need it, and what it sees of tick k is what came before k's frames
-        on the other bus. A board with every bus in the background (it only
+        lock-step wheel's command, read when its encoder sample comes), so that the board
+        does not take a core from the boards acting on the same frame at the moment they
+        need it. They are read whenever something else wakes it (a frame, a timer): in
+        lock-step before the other buses, so that what it sees of tick k is what came
+        before k's frames on the other bus; in real time after them and after the timers
+        due, so that they never delay a frame acted on or a deadline. A board with every
+        bus in the background (it only
         watches, as a display in lock-step) reads them all in batches, every 20 ms, in the
         order of the frames' time stamps."""
         return frozenset()

@@ -31,7 +31,9 @@ The poll
        clock (which runs the timers due by it), the timers fed (watchdogs, heartbeat
        consumer), then `Board.on_frame`;
     2. timers, in real time: heartbeat-consumer checks, watchdogs, tasks by name,
-       heartbeat producer, each due one at ``now`` and each a step of its own;
+       heartbeat producer, each due one at ``now`` and each a step of its own; then,
+       after a wait, the background buses, which in real time step 1 leaves until now:
+       what a board only records never delays a deadline;
     3. supervision, while a bus is lost: reopen when due, give up past the grace.
 
     `drain` (the lock-step scheduler's turn) is step 1 without the wait; `start`,
@@ -387,6 +389,17 @@ class Node:
         # A copy: a bus that fails here leaves the list.
         return sum(self._drain_route(route, limit_per_bus) for route in list(self._routing.live))
 
+    def _read(self, background_later: bool) -> int:
+        """Step 1's drain: every bus, or (`background_later`) the buses that wake it."""
+        if not background_later:
+            return self.drain(MAX_FRAMES_PER_POLL)
+        self._backlog = False
+        return self._drain_routes(self._routing.waking)
+
+    def _drain_routes(self, routes: list[Route]) -> int:
+        # A copy: a bus that fails here leaves the list.
+        return sum(self._drain_route(route, MAX_FRAMES_PER_POLL) for route in list(routes))
+
     def _drain_merged(self, limit: int | None) -> int:
         """A batch off several buses, processed in time-stamp order: read one bus after
         the other, a lock-step tick on the io bus would otherwise run the timers before
@@ -418,7 +431,11 @@ class Node:
         self._require_running("poll")
         # Each poll ends with every bus read empty: the wait's select sees anything new, so
         # a first look (one empty receive per bus) is needed only after a capped drain.
-        processed = self.drain(MAX_FRAMES_PER_POLL) if self._backlog else 0
+        # In real time what a board only records never delays a deadline: its background
+        # buses are read once the timers due have run (the plant's tick waited behind the
+        # master's reports, its jitter p99 0.22–0.29 ms, 0.06–0.09 ms after).
+        background_later = self.mode is Mode.REALTIME and bool(self._routing.waking)
+        processed = self._read(background_later) if self._backlog else 0
         supervisor = self._supervisor
         if processed == 0:
             wait = timeout
@@ -433,11 +450,13 @@ class Node:
                     wait = until if wait is None else min(wait, until)
             processed = self._waiter.wait(wait)
             self._flush()  # a bus lost in the wait: the board's safe-state frames
-            processed += self.drain(MAX_FRAMES_PER_POLL)
+            processed += self._read(background_later)
         if self.mode is Mode.REALTIME:
             # Each timer is a step of its own here: a task's frames leave when it returns,
             # not behind the tasks after it (a TORQUE_CMD must not wait for a status task).
             self._timers.run_due(self.now, each=self._flush)
+        if background_later:
+            processed += self._drain_routes(self._routing.background)
         if supervisor.losses:
             supervisor.check()
             self._flush()

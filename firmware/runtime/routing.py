@@ -307,6 +307,7 @@ class Routing:
         self.live.sort(key=self._drain_rank)
         # The buses whose frames wake the node; where none do, they are read in batches.
         self.waking = [r for r in self.live if not self._in_background(r)]
+        self.background = [r for r in self.live if self._in_background(r)]
         self.all_background = len(self.live) > 1 and not self.waking
 
     def _drain_rank(self, route: Route) -> tuple[bool, int]:
