@@ -113,9 +113,8 @@ class Board:
         lock-step before the other buses, so that what it sees of tick k is what came
         before k's frames on the other bus; in real time after them and after the timers
         due, so that they never delay a frame acted on or a deadline. A board with every
-        bus in the background (it only
-        watches, as a display in lock-step) reads them all in batches, every 20 ms, in the
-        order of the frames' time stamps."""
+        bus in the background (it only watches, as a display in lock-step) reads them all
+        in batches, every 20 ms, in the order of the frames' time stamps."""
         return frozenset()
 
     def wake_on_background(self) -> bool:

@@ -242,8 +242,8 @@ class WheelBoard(Board):
 
     def _holds_status(self) -> bool:
         """The sample's status waits for the drive answering its tick's command (the
-        module docstring) while commands come: one was applied within the last two
-        periods, and none is refused."""
+        module docstring) while commands come and are followed: one was applied within
+        the last two periods, and the board neither timed out nor is safe."""
         if self._applied_at is None or self._last_sample_at is None:
             return False
         if self._timed_out or self._cannot_follow():

@@ -25,15 +25,15 @@ The poll
     1. receive: wait (`waiting`) for a frame, the next deadline (real time), the next
        reopen or grace of a lost bus, or the timeout, whichever comes first, unless the
        last drain stopped at its cap; then drain every bus, the board's background buses
-       first, then io, then vehicle (a tick must advance time before the vehicle frames
-       queued with it are handled), each frame one step: supervision (a bus-off bus heard
-       again is back), receive (decode and check), for a good lock-step PLANT_TICK the
-       clock (which runs the timers due by it), the timers fed (watchdogs, heartbeat
-       consumer), then `Board.on_frame`;
+       first (in real time last, after step 2), then io, then vehicle (a tick must advance
+       time before the vehicle frames queued with it are handled), each frame one step:
+       supervision (a bus-off bus heard again is back), receive (decode and check), for a
+       good lock-step PLANT_TICK the clock (which runs the timers due by it), the timers
+       fed (watchdogs, heartbeat consumer), then `Board.on_frame`;
     2. timers, in real time: heartbeat-consumer checks, watchdogs, tasks by name,
-       heartbeat producer, each due one at ``now`` and each a step of its own; then,
-       after a wait, the background buses, which in real time step 1 leaves until now:
-       what a board only records never delays a deadline;
+       heartbeat producer, each due one at ``now`` and each a step of its own; then, in
+       real time, the background buses step 1 left: what a board only records never
+       delays a frame it acts on or a deadline;
     3. supervision, while a bus is lost: reopen when due, give up past the grace.
 
     `drain` (the lock-step scheduler's turn) is step 1 without the wait; `start`,
