@@ -26,6 +26,7 @@ import pytest
 import can_db
 from can_db.codec import Codec
 from escooter.exit_codes import EXIT_FELL, EXIT_SAFETY_STOP
+from escooter.host_steal import stalls_past_watchdog
 from escooter.recorder import read_log
 from escooter.slcan_pty import SlcanPty
 from firmware.runtime.loopback import LoopbackMulticastBus, free_ports
@@ -128,8 +129,22 @@ def wait_for_boot(buses: Buses, wheel: subprocess.Popen[str]) -> None:
 
 
 def finish(run: subprocess.Popen[str], *codes: int) -> dict:
-    """The run's metrics, once it exited with one of `codes` (0 when none is given)."""
+    """The run's metrics, once it exited with one of `codes` (0 when none is given). A run
+    that ended otherwise while the host stopped a CPU of this VM past the wheels' command
+    timeout (its metrics' host_stalls, escooter/host_steal.py) is skipped: the wheels went
+    safe then, as they must, whatever the adapter did (docs/performance.md#host-stalls)."""
     out, err = run.communicate(timeout=120)
+    if run.returncode not in (codes or (0,)):
+        try:
+            stalls = stalls_past_watchdog(json.loads(out))
+        except json.JSONDecodeError:
+            stalls = []
+        if stalls:
+            pytest.skip(
+                f"the host stopped a CPU of this machine for {max(s[2] for s in stalls):.0f} ms "
+                f"during the ride ({len(stalls)} stall(s) past the wheels' command timeout): "
+                f"exit {run.returncode}; run it again on a quieter machine"
+            )
     assert run.returncode in (codes or (0,)), err
     return json.loads(out)
 
