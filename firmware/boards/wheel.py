@@ -163,6 +163,11 @@ class WheelBoard(Board):
         return []
 
     @property
+    def _period_s(self) -> float:
+        """The drive loop's period: one encoder sample."""
+        return 1.0 / self.config.driver.rate_hz
+
+    @property
     def armed(self) -> bool:
         """The command watchdog is armed: a lapse now is a fault."""
         return self._armed
@@ -248,8 +253,10 @@ class WheelBoard(Board):
             return False
         if self._timed_out or self._cannot_follow():
             return False
-        period = 1.0 / self.config.driver.rate_hz
-        return self._last_sample_at - self._applied_at <= DRIVE_LOOP_ALIVE_PERIODS * period + 1e-9
+        return (
+            self._last_sample_at - self._applied_at
+            <= DRIVE_LOOP_ALIVE_PERIODS * self._period_s + 1e-9
+        )
 
     def _unsent_status(self) -> list[Frame]:
         """The last sample's status if it has not gone out yet, once."""
@@ -277,7 +284,7 @@ class WheelBoard(Board):
 
     def _ramp_drive(self) -> Frame:
         """The drive of one step of the ramp to zero, paced by the encoder's samples."""
-        self._ramp_to_zero(1.0 / self.config.driver.rate_hz)
+        self._ramp_to_zero(self._period_s)
         return self._drive_frame(self._command)
 
     def _on_command(self, rx: Received, now: float) -> list[Frame]:
@@ -359,10 +366,10 @@ class WheelBoard(Board):
         """Real time, in the drive loop: no command *applied* for the watchdog's time and two
         periods more is a timeout too. The runtime's watchdog (first, at its deadline) is fed
         by every good frame, a stale one as well; this one only by what reached the motor."""
-        period = 1.0 / self.config.driver.rate_hz
         if (
             self._applied_at is not None
-            and now - self._applied_at > COMMAND_TIMEOUT_S + DRIVE_LOOP_ALIVE_PERIODS * period
+            and now - self._applied_at
+            > COMMAND_TIMEOUT_S + DRIVE_LOOP_ALIVE_PERIODS * self._period_s
         ):
             return self.on_timeout("TORQUE_CMD", now)
         return []
@@ -378,8 +385,7 @@ class WheelBoard(Board):
     def _drive_loop_runs(self, now: float) -> bool:
         if self._last_sample_at is None:
             return False
-        period = 1.0 / self.config.driver.rate_hz
-        return now - self._last_sample_at <= DRIVE_LOOP_ALIVE_PERIODS * period + 1e-9
+        return now - self._last_sample_at <= DRIVE_LOOP_ALIVE_PERIODS * self._period_s + 1e-9
 
     def _ramp_to_zero(self, dt: float) -> None:
         """Walk the held command toward zero by one period's worth of ramp."""

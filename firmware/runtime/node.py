@@ -386,19 +386,18 @@ class Node:
         self._backlog = False
         if self._routing.all_background:
             return self._drain_merged(limit_per_bus)
-        # A copy: a bus that fails here leaves the list.
-        return sum(self._drain_route(route, limit_per_bus) for route in list(self._routing.live))
+        return self._drain_routes(self._routing.live, limit_per_bus)
 
     def _read(self, background_later: bool) -> int:
         """Step 1's drain: every bus, or (`background_later`) the buses that wake it."""
         if not background_later:
             return self.drain(MAX_FRAMES_PER_POLL)
         self._backlog = False
-        return self._drain_routes(self._routing.waking)
+        return self._drain_routes(self._routing.waking, MAX_FRAMES_PER_POLL)
 
-    def _drain_routes(self, routes: list[Route]) -> int:
+    def _drain_routes(self, routes: list[Route], limit: int | None) -> int:
         # A copy: a bus that fails here leaves the list.
-        return sum(self._drain_route(route, MAX_FRAMES_PER_POLL) for route in list(routes))
+        return sum(self._drain_route(route, limit) for route in list(routes))
 
     def _drain_merged(self, limit: int | None) -> int:
         """A batch off several buses, processed in time-stamp order: read one bus after
@@ -456,7 +455,7 @@ class Node:
             # not behind the tasks after it (a TORQUE_CMD must not wait for a status task).
             self._timers.run_due(self.now, each=self._flush)
         if background_later:
-            processed += self._drain_routes(self._routing.background)
+            processed += self._drain_routes(self._routing.background, MAX_FRAMES_PER_POLL)
         if supervisor.losses:
             supervisor.check()
             self._flush()
