@@ -290,7 +290,7 @@ class PlantBoard(Board):
             **truth,
             theta_est=m("MASTER_STATUS.PITCH", 0.0),
             theta_dot_est=m("MASTER_STATUS.PITCH_RATE", 0.0),
-            delta_est=self._unwrap("delta_est", m("MASTER_STATUS.YAW", 0.0)),
+            delta_est=self._unwrap("delta_est", m("MASTER_YAW.YAW", 0.0)),
             delta_dot_est=m("MASTER_YAW.YAW_RATE", 0.0),
             delta_ref=self._unwrap("delta_ref", m("MASTER_YAW.YAW_REF", 0.0)),
             delta_dot_ref=m("MASTER_YAW.YAW_RATE_REF", 0.0),

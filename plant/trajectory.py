@@ -20,7 +20,7 @@ COLUMNS: dict[str, str] = {
     "theta_dot": "rad/s",
     "theta_dot_est": "rad/s",
     "delta": "rad",  # true yaw, eq. (6)
-    "delta_est": "rad",  # master's yaw filter (MASTER_STATUS.YAW, unwrapped)
+    "delta_est": "rad",  # master's yaw filter (MASTER_YAW.YAW, unwrapped)
     "delta_ref": "rad",  # the yaw the master's PD tracks (MASTER_YAW.YAW_REF, unwrapped)
     "delta_dot": "rad/s",
     "delta_dot_est": "rad/s",

@@ -360,10 +360,9 @@ class MasterBoard(Board):
         out = self.output
         if out is None:  # no sample yet: say so, with the faults a lost wheel already set
             state = MasterState.FAULT if self.faults else MasterState.INIT
-            return [self._status_frame(state, 0.0, 0.0, 0.0, saturated=False)]
+            return [self._status_frame(state, 0.0, 0.0, saturated=False)]
         state = MasterState.FAULT if self.faults else out.state
-        yaw = math.remainder(out.delta, 2.0 * math.pi)
-        return [self._status_frame(state, out.theta, out.theta_dot, yaw, out.saturated)]
+        return [self._status_frame(state, out.theta, out.theta_dot, out.saturated)]
 
     def _adapt_frames(self) -> list[Frame]:
         out = self.output
@@ -382,14 +381,15 @@ class MasterBoard(Board):
                 {
                     "YAW_RATE": out.delta_dot,
                     "YAW_RATE_REF": out.delta_dot_ref,
-                    # Wrapped as MASTER_STATUS.YAW: δ_ref stays within 0.35 rad of δ̂.
+                    # Both wrapped: δ_ref stays within 0.35 rad of δ̂.
                     "YAW_REF": math.remainder(out.delta_ref, 2.0 * math.pi),
+                    "YAW": math.remainder(out.delta, 2.0 * math.pi),
                 },
             )
         ]
 
     def _status_frame(
-        self, state: MasterState, pitch: float, pitch_rate: float, yaw: float, saturated: bool
+        self, state: MasterState, pitch: float, pitch_rate: float, saturated: bool
     ) -> Frame:
         return Frame(
             VEHICLE,
@@ -397,7 +397,6 @@ class MasterBoard(Board):
             {
                 "PITCH": pitch,
                 "PITCH_RATE": pitch_rate,
-                "YAW": yaw,
                 "STATE": int(state),
                 "FAULT_TILT_CUTOFF": int("TILT_CUTOFF" in self.faults),
                 "FAULT_IMU_TIMEOUT": int(IMU_TIMEOUT in self.faults),
