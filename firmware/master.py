@@ -54,6 +54,7 @@ class MasterState(IntEnum):
     CALIBRATING = 1  # scooter held still: averaging the gyro's bias and the tilt
     BALANCING = 2
     FAULT = 3
+    STOPPED = 4  # stopped in order (SIGTERM, NMT STOP at rest): the board's last report
 
 
 @dataclass(frozen=True)

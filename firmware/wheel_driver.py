@@ -21,7 +21,7 @@ SIDES = ("left", "right")
 
 class Fault(IntFlag):
     NONE = 0
-    COMMAND_TIMEOUT = 1  # no valid torque command in time: torque ramped to zero
+    COMMAND_TIMEOUT = 1  # no valid torque command in time: zero torque
     BAD_COMMAND = 2  # a command failed its counter, CRC or range check
     OVER_RANGE = 4  # a command beyond the motor's limit was clipped
 

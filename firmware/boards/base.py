@@ -55,6 +55,12 @@ class Received:
     # Real time: seconds between the frame's bus time stamp and its handling (a board that
     # stalled reads a backlog of old frames); 0 in lock-step.
     age: float = 0.0
+    # True for a frame of a secured message whose MAC verified (with authentication off,
+    # whose CRC checked); False for heartbeats, NMT, unsecured messages and bad frames.
+    authenticated: bool = False
+    # The node whose SecOC data ID verified it (MASTER or MASTER_B for MASTER's messages);
+    # None where no MAC told.
+    source: str | None = None
 
 
 class Board:

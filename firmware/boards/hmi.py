@@ -5,10 +5,14 @@ its push button on the io bus, and every HMI_STATUS cycle reports what it shows.
 no actuator: nothing it does can move the scooter, so it never needs to fail safe, only to
 show honestly what it knows, and "no data" (None) where it knows nothing.
 
+What it shows of the boards' state comes from authenticated frames only: MASTER_STATUS,
+WHEEL_STATUS_* and the EMCY frames carry a MAC (`can_db.secoc`); a heartbeat carries none.
+A frame that fails its MAC is never shown: the screen says ``<NODE>:NOT_VERIFIED`` instead,
+for `NOT_VERIFIED_S` after the last one, and counts it (`HmiView.unverified`).
+
 It shows the **active** faults, what is wrong now (docs/faults.md), as ``"<NODE>:<WHAT>"``
 strings, in node order then DBC order:
 
-- ``MASTER:LOST``: the node's heartbeat lapsed (`on_node_lost`);
 - ``MASTER:STATUS_TIMEOUT`` / ``WHEEL_L:STATUS_TIMEOUT``: no good status frame for a while
   (the board's watchdogs), so the values it carried are no longer shown;
 - ``MASTER:TILT_CUTOFF``, ``WHEEL_L:CMD_TIMEOUT`` …: the ``FAULT_*`` bits of the latest
@@ -18,33 +22,40 @@ strings, in node order then DBC order:
 - ``MASTER:STATUS_INVALID`` / ``WHEEL_L:STATUS_INVALID``: the E2E supervision of that
   status frame says INVALID (two senders, a frozen counter, corrupt frames): its values
   are not shown until it is VALID again;
-- ``MASTER:DUPLICATE`` …: a second node with that id (two producers of its heartbeat, or
-  a frame of the HMI's own id from another sender: ``HMI:DUPLICATE``); latched;
-- ``MASTER_B:TAKEOVER``: the hot-standby master's EMCY TAKEOVER came (the primary's commands
-  stopped, `firmware.boards.standby`): it commands the wheels, its heartbeat stands for the
-  master's (state and FAULT_MASTER_LOST follow it), and nothing backs it up any more; latched.
+- ``MASTER:LOST``: the heartbeat of a node that has sent authenticated frames lapsed
+  (shown, never acted on: a heartbeat proves nothing either way);
+- ``MASTER:DUPLICATE`` …: a second node with that id, proven by authenticated frames
+  (``HMI:DUPLICATE``: a frame of the HMI's own id from another sender); latched;
+- ``WHEEL_L:INTRUSION`` / ``MASTER:NMT_REFUSED``: that board's latest (authenticated)
+  emergency says frames failing their MAC came at an intrusion's rate, or an NMT command
+  was refused while balancing; until its NO_ERROR;
+- ``MASTER:NOT_VERIFIED`` …: frames claiming to be that node's failed their MAC (above);
+- ``MASTER_B:TAKEOVER``: the hot-standby master's authenticated EMCY TAKEOVER came, or
+  MASTER_STATUS under its data ID (the primary's commands stopped,
+  `firmware.boards.standby`): it commands the wheels and nothing backs it up any more;
+  latched.
 
-A node is watched (heartbeat and status) once it has been heard, as a CANopen heartbeat
-consumer starts monitoring a node with its first heartbeat: at power-up nothing is a
-fault yet, only "no data". A node whose heartbeat says STOPPED stopped in order: its
-silence afterwards is no fault (it shows as STOPPED beside the node, not in the list).
-On the bench the plant's PLANT_TICK is the emulated hardware's clock, and the boards'
-status frames answer its samples: a status is stale only if the plant ticked after it
-came, so the end of the plant's run (no more samples, nothing to report) is no
-STATUS_TIMEOUT, just as in lock-step, where time stops with the plant. Where no tick is
-ever heard (the real scooter) every lapse counts.
+A node is watched once it has been heard: at power-up nothing is a fault yet, only
+"no data". The master's last authenticated MASTER_STATUS saying STOPPED is an orderly stop:
+its silence afterwards is no fault. On the bench the plant's PLANT_TICK is the emulated
+hardware's clock, and the boards' status frames answer its samples: a status is stale only
+if the plant ticked after it came, so the end of the plant's run (no more samples, nothing
+to report) is no STATUS_TIMEOUT, just as in lock-step, where time stops with the plant.
+Where no tick is ever heard (the real scooter) every lapse counts. Heartbeats are shown as
+each node's NMT state (`HmiView.nmt`), as what the node says of itself, unverified.
 
-The **history** is the emergency frames: `HmiView.last_emcy` (the latest code per node)
-and `HmiView.emcy_counts` (how many error frames per node since power-up).
+The **history** is the authenticated emergency frames: `HmiView.last_emcy` (the latest
+code per node) and `HmiView.emcy_counts` (how many error frames per node since power-up);
+a forged NO_ERROR fails its MAC and clears nothing.
 
 The button is also the rider's way to clear a latched fault (issue 12 §5, docs/faults.md):
 held for `LONG_PRESS_S` (2 s) it makes the HMI, as NMT master, send CiA 301's NMT command
 RESET_NODE to all nodes (NMT_NODE_CONTROL, ID 0, `000#8100`), once per press. The wheels
-act on it only while the master heartbeats OPERATIONAL (`firmware.boards.wheel`).
+act on it only at rest (`firmware.boards.nmt_control`).
 
-The state shown follows the master: the STATE of its latest fresh MASTER_STATUS, STOPPED
-when its heartbeat says so, and no state ("no data", with MASTER_LOST) once its heartbeat
-or status is missing, never the last state it was heard in.
+The state shown follows the master: the STATE of its latest fresh, authenticated
+MASTER_STATUS, and no state ("no data", with MASTER_LOST) once its status is missing,
+never the last state it was heard in.
 """
 
 from __future__ import annotations
@@ -56,6 +67,7 @@ from dataclasses import dataclass, field
 
 import can_db
 from can_db.codec import Codec
+from can_db.spec import REASON_AUTH
 from firmware.boards.base import IO, VEHICLE, Board, Frame, NmtState, Received
 from firmware.boards.nmt_control import NMT_ALL_NODES, NMT_COMMAND
 from firmware.boards.redundancy import PRIMARY, STANDBY, takeover_code
@@ -70,8 +82,12 @@ MASTER_STATUS = "MASTER_STATUS"
 WHEEL_STATUS = {"WHEEL_L": "WHEEL_STATUS_L", "WHEEL_R": "WHEEL_STATUS_R"}
 WATCHED_NODES = ("MASTER", "WHEEL_L", "WHEEL_R")  # every vehicle-bus node but the HMI
 # ... and the optional hot-standby master (firmware/boards/standby.py), shown once heard:
-# after its EMCY TAKEOVER its heartbeat stands for the master's, and MASTER_B:TAKEOVER shows.
+# after its EMCY TAKEOVER, MASTER_B:TAKEOVER shows.
 HEARD_NODES = (*WATCHED_NODES, STANDBY)
+# A frame failing its MAC shows NOT_VERIFIED beside its node for this long.
+NOT_VERIFIED_S = 0.5
+# A board's emergencies that stay on the screen until its NO_ERROR: reports of an attack.
+REPORTED = ("INTRUSION", "NMT_REFUSED")
 FAULT_PREFIX = "FAULT_"
 
 # CANopen practice: a consumer waits a few producer periods before calling a node lost,
@@ -104,9 +120,10 @@ class HmiView:
     button_presses: int = 0  # since power-up (not wrapped; HMI_STATUS sends it mod 16)
     frames_seen: int = 0  # every frame handed to the board, good or bad
     button_pressed: bool = False  # the button's level now
-    master_lost: bool = False  # HMI_STATUS.FAULT_MASTER_LOST: heartbeat or status missing
-    nmt: dict[str, str] = field(default_factory=dict)  # node → NMT state of its heartbeat
+    master_lost: bool = False  # HMI_STATUS.FAULT_MASTER_LOST: its status missing
+    nmt: dict[str, str] = field(default_factory=dict)  # node → its heartbeat's (unverified)
     bad_frames: int = 0  # frames the runtime flagged (CRC, range, repeated counter …)
+    unverified: dict[str, int] = field(default_factory=dict)  # node → frames failing MAC
 
 
 def _choices(codec: Codec, message: str, signal: str) -> dict[int, str]:
@@ -215,13 +232,18 @@ class HmiBoard(Board):
         self._alive = dict.fromkeys(WATCHED_NODES, False)
         self._lost = dict.fromkeys(HEARD_NODES, False)
         self._took_over = False  # MASTER_B's EMCY TAKEOVER came: it is the master now
+        self._verified: set[str] = set()  # nodes an authenticated frame came from
+        self._unverified: dict[str, int] = {}  # node → frames claiming it that failed MAC
+        self._unverified_at: dict[str, float] = {}  # node → the latest of them
         self._nmt: dict[str, str] = {}
         self._last_emcy: dict[str, str] = {}
         self._emcy_counts: dict[str, int] = {}
         self._no_error = {
             n: _choice_value(v, can_db.emcy_name(n), "ERROR_CODE", "NO_ERROR") for n in HEARD_NODES
         }
-        self._stopped_name = self._nmt_names["MASTER"].get(int(NmtState.STOPPED), "STOPPED")
+        self._stopped_name = "STOPPED"  # MASTER_STATUS.STATE's, and the screen's
+        self._now = 0.0  # the latest time handed to the board
+        self._status_by_frame = {MASTER_STATUS: "MASTER", **self._wheel_by_frame}
         self._ticks: int | None = None  # PLANT_TICKs heard; None: no plant on this bus
         self._button = False
         self._pressed_at: float | None = None  # when the button went down, this press
@@ -278,7 +300,7 @@ class HmiBoard(Board):
         return []
 
     def heartbeats(self) -> Mapping[str, float]:
-        return dict(self._heartbeat_timeout)
+        return dict(self._heartbeat_timeout)  # shown only, never acted on
 
     def start(self, now: float) -> list[Frame]:
         self.nmt = NmtState.OPERATIONAL
@@ -286,13 +308,22 @@ class HmiBoard(Board):
 
     def on_frame(self, rx: Received, now: float) -> list[Frame]:
         self._frames_seen += 1
+        self._now = now
         if rx.fault is not None or not rx.usable:
             # A bad frame's values may be garbage (or absent): count it, show nothing of it.
             self._bad_frames += 1
             log.debug("HMI: ignoring bad %s (%s)", rx.frame.name, rx.fault)
+            if rx.fault == REASON_AUTH:
+                self._not_verified(rx.frame.name, now)
             return []
         frame = rx.frame
         name, signals = frame.name, frame.signals
+        node = self._status_by_frame.get(name) or self._emcy_by_frame.get(name)
+        if node is not None:
+            if name == MASTER_STATUS and rx.source == STANDBY:
+                self._took_over = True  # its MASTER_STATUS, under its own data ID
+                node = STANDBY
+            self._verified.add(node)
         if frame.bus == IO:
             if name == TICK_FRAME:
                 self._ticks = (self._ticks or 0) + 1
@@ -306,7 +337,7 @@ class HmiBoard(Board):
         elif name in self._heartbeat_by_frame:
             node = self._heartbeat_by_frame[name]
             # The runtime calls on_node_back only after a lapse; the first heartbeat of a
-            # node seen in time shows up here only.
+            # node seen in time shows up here only. What it says is shown, unverified.
             self._alive[node], self._lost[node] = True, False
             state = int(signals["NMT_STATE"])
             self._nmt[node] = self._nmt_names[node].get(state, str(state))
@@ -319,6 +350,17 @@ class HmiBoard(Board):
             if node == STANDBY and code == takeover_code():
                 self._took_over = True
         return []
+
+    def _not_verified(self, name: str, now: float) -> None:
+        """A frame claiming a node's status or emergency failed its MAC: say so, show none
+        of it."""
+        node = self._status_by_frame.get(name) or self._emcy_by_frame.get(name)
+        if node is None:
+            return
+        if node not in self._unverified_at or now - self._unverified_at[node] > NOT_VERIFIED_S:
+            log.warning("HMI: %s failed its MAC: not shown (a sender without the key?)", name)
+        self._unverified[node] = self._unverified.get(node, 0) + 1
+        self._unverified_at[node] = now
 
     def _heard(self, feed: _StatusFeed, signals: Mapping[str, float]) -> None:
         feed.signals, feed.stale, feed.ticks_at = dict(signals), False, self._ticks or 0
@@ -345,22 +387,28 @@ class HmiBoard(Board):
         return []
 
     def on_node_lost(self, node: str, now: float) -> list[Frame]:
-        if node in self._alive:
-            # Lost only if it was heard and did not say it stopped (CiA 301's consumer).
+        if node in self._lost:
+            # Shown as lost only if it was heard and did not stop in order.
             heard = node in self._nmt
-            self._alive[node] = False
+            if node in self._alive:
+                self._alive[node] = False
             self._lost[node] = heard and not self._stopped(node)
         return []
 
     def _stopped(self, node: str) -> bool:
-        return self._nmt.get(node) == self._stopped_name
+        """The master stopped in order: its last authenticated status said so."""
+        if node not in (PRIMARY, STANDBY) or self._master.signals is None:
+            return False
+        return self._state_names.get(int(self._master.signals["STATE"])) == self._stopped_name
 
     def on_node_back(self, node: str, now: float) -> list[Frame]:
         if node in self._alive:
-            self._alive[node], self._lost[node] = True, False
+            self._alive[node] = True
+        self._lost[node] = False
         return []
 
     def on_task(self, task: str, now: float) -> list[Frame]:
+        self._now = now
         # CANopen: process data only in OPERATIONAL (not before start, not after stop).
         if task != STATUS or self.nmt is not NmtState.OPERATIONAL:
             return []
@@ -391,24 +439,23 @@ class HmiBoard(Board):
         if self._stopped(active):
             return self._stopped_name
         status = self._master.fresh()
-        if status is None or self._lost[active]:
+        if status is None:
             return None  # missing: what it was last heard in is no longer its state
         state = int(status["STATE"])
         return self._state_names.get(state, str(state))
 
     def _master_lost(self) -> bool:
-        # The DBC: "The master's heartbeat or status is missing"; not after an orderly stop.
-        active = self._active_master()
-        if self._stopped(active):
+        # Its authenticated status is missing; not after an orderly stop.
+        if self._stopped(self._active_master()):
             return False
-        return self._lost[active] or self._master.stale
+        return self._master.stale
 
     def _faults(self) -> list[str]:
         faults: list[str] = []
         feeds = {"MASTER": self._master, **self._wheels}
         bits = {"MASTER": self._master_fault_bits, **self._wheel_fault_bits}
         for node in WATCHED_NODES:
-            if self._lost[node]:
+            if self._lost[node] and node in self._verified:
                 faults.append(f"{node}:LOST")
             if node in self._duplicates:
                 faults.append(f"{node}:DUPLICATE")
@@ -424,15 +471,26 @@ class HmiBoard(Board):
                     for bit in bits[node]
                     if int(signals.get(bit, 0))
                 )
-        if self._lost[STANDBY]:
+            faults += self._reported(node)
+        if self._lost[STANDBY] and STANDBY in self._verified:
             faults.append(f"{STANDBY}:LOST")
         if STANDBY in self._duplicates:
             faults.append(f"{STANDBY}:DUPLICATE")
         if self._took_over:
             faults.append(f"{STANDBY}:TAKEOVER")  # the primary is gone: no redundancy left
+        faults += self._reported(STANDBY)
         if self.node in self._duplicates:
             faults.append(f"{self.node}:DUPLICATE")
         return faults
+
+    def _reported(self, node: str) -> list[str]:
+        """What a board reports of an attack (its last emergency), and the frames claiming
+        to be it that failed their MAC."""
+        out = [f"{node}:{code}" for code in REPORTED if self._last_emcy.get(node) == code]
+        at = self._unverified_at.get(node)
+        if at is not None and self._now - at <= NOT_VERIFIED_S:
+            out.append(f"{node}:NOT_VERIFIED")
+        return out
 
     def view(self) -> HmiView:
         """A snapshot of the screen; its dicts and list are copies, free to keep."""
@@ -450,6 +508,7 @@ class HmiBoard(Board):
             master_lost=self._master_lost(),
             nmt=dict(self._nmt),
             bad_frames=self._bad_frames,
+            unverified=dict(self._unverified),
         )
 
     def status_frame(self) -> Frame:

@@ -11,24 +11,24 @@ board as a dsPIC runs it; the lock-step clock runs it as
 `firmware.runtime.lockstep.master.LockstepMaster`, which holds samples until the statuses
 they pair with are in and sends the reports with the control periods.
 
-Safety: a wheel's heartbeat missing for 300 ms, a tilt beyond 45°, or a bus lost
-(`on_bus_lost`: no samples, or no way to command the wheels), and the master goes to FAULT:
-zero torque, MODE FAULT_STOP, an emergency frame. FAULT latches once the master has run a
-control period: a wheel or a bus that comes back is announced (a bus with an emergency
-BUS_OFF_RECOVERED) but does not re-arm the balance loop, which would put torque on the
-wheels of a scooter left to fall. Before its first sample nothing has been commanded, so a
-wheel that boots more than 300 ms after the master is taken back when its heartbeat comes,
-with no emergency (a board not up yet is no fault: boards power up in any order); a wheel
-still missing when the first control period runs is announced then (HEARTBEAT_LOST).
+Safety: a wheel's authenticated status missing for 3 periods, a tilt beyond 45°, or a bus
+lost (`on_bus_lost`: no samples, or no way to command the wheels), and the master goes to
+FAULT: zero torque, MODE FAULT_STOP, an emergency frame. FAULT latches once the master has
+run a control period: a wheel or a bus that comes back is announced (a bus with an
+emergency BUS_OFF_RECOVERED) but does not re-arm the balance loop, which would put torque
+on the wheels of a scooter left to fall. Heartbeats carry no MAC, so the master consumes
+none: a wheel is present while its authenticated statuses come, whatever any heartbeat
+says (docs/security.md).
 
-Issue 12: WHEEL_STATUS_L/R and the IMU sample are E2E supervised (INVALID → FAULT,
-FAULT_BAD_FRAME, an emergency BAD_FRAME) and timed out at 3 periods while the rest of the
-plant runs (WHEEL_STATUS_TIMEOUT naming the wheel, IMU_TIMEOUT): a heartbeat alone never
-keeps a wheel alive. In real time a sample older than two periods is skipped and counted
-(`stale_periods`), not run late: a master back from a stall sends no burst of old
-commands, and one stalled past the wheels' 300 ms timeout of its heartbeat goes to FAULT
+WHEEL_STATUS_L/R and the IMU sample are E2E supervised (INVALID → FAULT, FAULT_BAD_FRAME,
+an emergency BAD_FRAME) and timed out at 3 periods while the rest of the plant runs
+(WHEEL_STATUS_TIMEOUT naming the wheel, IMU_TIMEOUT). In real time a sample older than two
+periods is skipped and counted (`stale_periods`), not run late: a master back from a stall
+sends no burst of old commands, and one stalled past `STALL_FAULT_S` goes to FAULT
 (CONTROL_STALL). Another sender of its own id, or a wheel heartbeating twice, is a duplicate
-node id (DUPLICATE_NODE_ID; its own id taken: PRE_OPERATIONAL).
+node id (DUPLICATE_NODE_ID; its own id taken: PRE_OPERATIONAL). Statuses failing their MAC
+at an intrusion's rate: an emergency INTRUSION naming the wheel, nothing else. NMT commands
+(no MAC) are refused while it balances, acted on at rest (`firmware.boards.nmt_control`).
 """
 
 from __future__ import annotations
@@ -38,10 +38,11 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 
-from can_db import NODE_IDS, counter_modulo, emcy_name
+from can_db import NODE_IDS, counter_modulo, emcy_name, heartbeat_name
+from can_db.spec import REASON_AUTH
 from firmware.boards.attack_report import AttackReport
 from firmware.boards.base import VEHICLE, Board, Frame, NmtState, Received
-from firmware.boards.master_watch import MASTER_HEARTBEAT_TIMEOUT_S as PEER_TIMEOUT_S
+from firmware.boards.nmt_control import NMT_COMMAND, NmtGate
 from firmware.boards.sample_watch import IMU_WATCHED, STATUS_TIMEOUT_PERIODS, SampleWatch
 from firmware.master import MasterConfig, MasterController, MasterOutput, MasterState
 from firmware.samples import STANDSTILL, ImuSample, WheelStatus
@@ -51,7 +52,9 @@ log = logging.getLogger(__name__)
 # TORQUE_CMD's and the wheels' status counters, one width in the DBC (test_can_db): a
 # status and the command of one tick carry the same count.
 COUNTER_MODULO = counter_modulo("TORQUE_CMD")
-WHEEL_HEARTBEAT_TIMEOUT_S = 0.3
+# A control stall this long (its samples skipped as stale) leaves a scooter that was
+# unbalanced all along: the balance loop does not pick it up again.
+STALL_FAULT_S = 0.3
 STATUS_PERIOD_S = 0.02  # MASTER_STATUS and MASTER_YAW (their GenMsgCycleTime)
 ADAPT_PERIOD_S = 0.04  # MASTER_ADAPT: ĝ and τ̂ move slowly, and the bus has little room left
 HEARD_KEPT = 6  # ticks of wheel status kept, below half the counter's 16
@@ -103,17 +106,12 @@ class MasterBoard(Board):
         self._done_tick: int | None = None
         self._command: Frame | None = None
         self.faults: set[str] = set()
-        # Wheels whose heartbeat lapsed before the first control period: not up yet, no
-        # fault until that period runs without them.
-        self._missing: set[str] = set()
+        self._nmt = NmtGate(self.node)  # NMT: refused while balancing, acted on at rest
         # The timeouts of §3 and, in real time, the stale samples of §5.
         self._watch = SampleWatch(SIDES)
         self._last_frame_at: float | None = None  # when this board last heard anything
         self.duplicates: set[str] = set()
         self._attack = AttackReport()  # impostors: unauthenticated frames with a node's id
-
-    def heartbeats(self) -> Mapping[str, float]:
-        return {"WHEEL_L": WHEEL_HEARTBEAT_TIMEOUT_S, "WHEEL_R": WHEEL_HEARTBEAT_TIMEOUT_S}
 
     @property
     def _period_s(self) -> float:
@@ -137,8 +135,10 @@ class MasterBoard(Board):
         frame = rx.frame
         name = frame.name
         self._last_frame_at = now
+        if name == NMT_COMMAND:
+            return self._on_nmt(rx, now)
         if rx.fault not in (None, "repeated") or not rx.usable:
-            return []
+            return self._failed(rx, now)
         if name in SAMPLES:
             if name == IMU_WATCHED:
                 self._watch.imu_heard(int(frame.signals["TICK_LOW"]))  # late or not
@@ -165,6 +165,60 @@ class MasterBoard(Board):
             s = frame.signals
             self._hear(name[-1], int(s["WHEEL_POS_COUNTER"]), angle=s["WHEEL_ANGLE"])
         return self._maybe_control()
+
+    def _failed(self, rx: Received, now: float) -> list[Frame]:
+        """A rejected frame: a wheel's failing its MAC at an intrusion's rate is said."""
+        name = rx.frame.name
+        if rx.fault != REASON_AUTH or not name.startswith(("WHEEL_STATUS_", "WHEEL_POS_")):
+            return []
+        if not self._attack.failed(name, now):
+            return []
+        log.warning("MASTER: %s failing its MAC at an intrusion's rate", name)
+        return [self._emergency("INTRUSION", register=0, about=WHEELS[name[-1]], detail="AUTH")]
+
+    # -- NMT (no MAC: refused while balancing) ---------------------------------------------
+
+    @property
+    def balancing(self) -> bool:
+        """Commanding BALANCE now: what an NMT command from the bus may not interrupt."""
+        return self.output is not None and not self.faults and self.nmt is NmtState.OPERATIONAL
+
+    def _on_nmt(self, rx: Received, now: float) -> list[Frame]:
+        command = self._nmt.command(rx)
+        if command is None:
+            return []
+        if self.balancing:
+            if not self._nmt.refuse(command, now):
+                return []
+            return [self._emergency("NMT_REFUSED", register=0, detail="AUTH")]
+        self._nmt.accept(command)
+        if command in NmtGate.RESETS:
+            return self._reset(command)
+        was = self.nmt
+        self.nmt = NmtGate.state_after(command)
+        if was is NmtState.OPERATIONAL and self._nmt.halted:
+            return self._stopped_frames()  # no process data from here: say so, switch off
+        return []
+
+    def _reset(self, command: str) -> list[Frame]:
+        """At rest: the latched faults cleared, the controller as at power-up (calibrating
+        again with its first sample), a boot-up heartbeat, then OPERATIONAL."""
+        faulty = bool(self.faults)
+        self.controller = MasterController(self.config.controller)
+        self.output = None
+        self.faults.clear()
+        self.duplicates.clear()
+        self._tilt_reported = False
+        self._done_tick = self._sample_tick = None
+        self._samples = {}
+        self._command = None
+        self._watch = SampleWatch(SIDES)
+        log.warning("MASTER: NMT %s at rest: latched faults cleared, restarting", command)
+        self.nmt = NmtState.OPERATIONAL
+        out = [Frame(VEHICLE, heartbeat_name(self.node), {"NMT_STATE": int(NmtState.BOOT)})]
+        if faulty:
+            out.append(self._emergency("NO_ERROR", register=0))
+        return out
 
     # -- the timeouts on what the controller uses (issue 12 §3) ---------------------------
 
@@ -230,9 +284,9 @@ class MasterBoard(Board):
     def _stale(self, name: str, age: float) -> list[Frame]:
         """A sample read after its freshness window (this board stalled): the period is
         skipped, not run late and sent in a burst; a stall beyond the wheels' timeout of
-        this board's heartbeat (they have gone safe, latched) makes the master go safe."""
+        `STALL_FAULT_S` makes the master go safe."""
         self._watch.stale(name == SAMPLES[0], age)
-        if age <= PEER_TIMEOUT_S or STALL in self.faults or self.output is None:
+        if age <= STALL_FAULT_S or STALL in self.faults or self.output is None:
             return []
         return self._fault(STALL) + [self._emergency("CONTROL_STALL")]
 
@@ -301,6 +355,8 @@ class MasterBoard(Board):
         tick = self._sample_tick
         if tick is None or tick == self._done_tick or len(self._samples) < len(SAMPLES):
             return []
+        if self._nmt.halted:
+            return []  # CiA 301: no process data while stopped or pre-operational
         return self._control(tick)
 
     def _control(
@@ -320,8 +376,6 @@ class MasterBoard(Board):
         out = self.controller.step(
             imu, int(pot["POT_COUNTS"]), left or self._status["L"], right or self._status["R"]
         )
-        missing = self._missing if self.output is None else set()
-        self.faults |= missing
         self.output = out
         if out.state is MasterState.FAULT and "TILT_CUTOFF" not in self.faults:
             self.faults.add("TILT_CUTOFF")
@@ -337,8 +391,6 @@ class MasterBoard(Board):
         self._command = Frame(VEHICLE, "TORQUE_CMD", signals)
         self._done_tick = tick
         out_frames = self._with_reports(tick, self._command)
-        if missing:
-            out_frames.append(self._emergency("HEARTBEAT_LOST"))  # missing since boot
         if "TILT_CUTOFF" in self.faults and not self._tilt_reported:
             self._tilt_reported = True
             out_frames.append(self._emergency("TILT_CUTOFF"))
@@ -349,6 +401,8 @@ class MasterBoard(Board):
         return [command]
 
     def on_task(self, task: str, now: float) -> list[Frame]:
+        if self._nmt.halted:
+            return []
         if task == "MASTER_ADAPT":
             return self._adapt_frames()
         out = self._check_lapsed(now) + self._status_frames() + self._yaw_frames()
@@ -409,18 +463,6 @@ class MasterBoard(Board):
             },
         )
 
-    def on_node_lost(self, node: str, now: float) -> list[Frame]:
-        """A wheel driver silent for 300 ms: the scooter cannot balance on one motor."""
-        if self.output is None:
-            self._missing.add(node)  # nothing commanded yet: see _control
-            return []
-        return self._fault(node) + [self._emergency("HEARTBEAT_LOST", about=node)]
-
-    def on_node_back(self, node: str, now: float) -> list[Frame]:
-        """A wheel late at boot is taken back; after the first control period, not."""
-        self._missing.discard(node)  # never announced: nothing to clear on the bus
-        return []
-
     def on_bus_lost(self, bus: str, now: float) -> list[Frame]:
         """No samples (io) or no wheels to command (vehicle): FAULT, zero torque."""
         return self._fault(BUS_FAULT + bus.upper()) + [self._emergency("BUS_ERROR")]
@@ -429,8 +471,20 @@ class MasterBoard(Board):
         return [self._emergency("BUS_OFF_RECOVERED")]
 
     def stop(self, now: float) -> list[Frame]:
+        was = self.nmt
         super().stop(now)
-        return [_zero_torque(MODE_OFF)]
+        return self._stopped_frames() if was is NmtState.OPERATIONAL else []
+
+    def _stopped_frames(self) -> list[Frame]:
+        """Stopped in order: the wheels switched off (an authenticated MODE OFF disarms
+        their watchdog) and a last MASTER_STATUS saying STOPPED, authenticated, for the
+        HMI (a heartbeat saying so carries no MAC)."""
+        out = self.output
+        pitch, rate = (out.theta, out.theta_dot) if out is not None else (0.0, 0.0)
+        return [
+            _zero_torque(MODE_OFF),
+            self._status_frame(MasterState.STOPPED, pitch, rate, saturated=False),
+        ]
 
     def _emergency(
         self, code: str, register: int = 1, about: str | None = None, detail: str = "NONE"

@@ -1,14 +1,24 @@
 """CiA 301's NMT node control as the DBC has it: NMT_NODE_CONTROL, ID 0, a command
 specifier and the node id it is for (0 = all nodes). The HMI sends RESET_NODE to all nodes
 on a 2 s press of its button (`firmware.boards.hmi`), a host tool as
-`cansend vcan0 000#8100` (`escooter nmt reset`); a wheel acts on the resets
-(RESET_NODE, RESET_COMMUNICATION) addressed to it, `firmware.boards.wheel`."""
+`cansend vcan0 000#8100` (`escooter nmt reset`).
+
+An NMT frame carries no MAC: anyone on the bus can send one. So a board that moves the
+scooter (the master, a wheel) refuses every NMT command while the scooter balances and
+reports it (EMCY NMT_REFUSED, once per flood, the refusals counted and logged with their
+count); at rest it acts on them as CiA 301 says (`NmtGate`): START → OPERATIONAL, STOP →
+STOPPED, ENTER_PRE_OPERATIONAL → PRE_OPERATIONAL (no process data in either), the resets →
+a boot-up message, then OPERATIONAL."""
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Mapping
 
 from can_db import NODE_IDS, load_vehicle
+from firmware.boards.base import NmtState, Received
+
+log = logging.getLogger(__name__)
 
 NMT_COMMAND = "NMT_NODE_CONTROL"
 # Command specifiers by name (the DBC's), and the resets.
@@ -21,6 +31,14 @@ NMT_COMMANDS: Mapping[int, str] = {
 }
 NMT_RESETS = frozenset({"RESET_NODE", "RESET_COMMUNICATION"})
 NMT_ALL_NODES = 0
+# A refusal is said again (EMCY) only after this long without one: once per flood.
+REFUSAL_QUIET_S = 0.5
+REFUSAL_LOG_EVERY_S = 1.0  # refusals after the first are logged as counts
+_STATE_AFTER = {
+    "START": NmtState.OPERATIONAL,
+    "STOP": NmtState.STOPPED,
+    "ENTER_PRE_OPERATIONAL": NmtState.PRE_OPERATIONAL,
+}
 
 
 def command_for(signals: Mapping[str, float], node: str) -> str | None:
@@ -29,3 +47,62 @@ def command_for(signals: Mapping[str, float], node: str) -> str | None:
     if int(signals["NODE_ID"]) not in (NMT_ALL_NODES, NODE_IDS[node]):
         return None
     return NMT_COMMANDS.get(int(signals["COMMAND"]), str(signals["COMMAND"]))
+
+
+class NmtGate:
+    """One board's NMT commands: which are for it, the refusals while it balances (said
+    once per flood, logged with their count), what it acted on."""
+
+    RESETS = NMT_RESETS
+
+    def __init__(self, node: str) -> None:
+        self.node = node
+        self.acted = 0  # commands acted on (at rest)
+        # Stopped or pre-operational by an NMT command: no process data until START or a
+        # reset (CiA 301).
+        self.halted = False
+        self.refused = 0  # commands refused (balancing)
+        self._last_refusal: float | None = None
+        self._logged_at: float | None = None
+        self._unlogged = 0  # refusals since the last line
+
+    def command(self, rx: Received) -> str | None:
+        """The command of an NMT frame for this node; None for a bad frame or another
+        node's."""
+        if rx.fault is not None:
+            log.warning("%s: NMT command ignored: bad frame (%s)", self.node, rx.fault)
+            return None
+        command = command_for(rx.frame.signals, self.node)
+        if command is not None and command not in NMT_RESETS and command not in _STATE_AFTER:
+            log.warning("%s: NMT command %s ignored: not a CiA 301 command", self.node, command)
+            return None
+        return command
+
+    def refuse(self, command: str, now: float) -> bool:
+        """Refuse `command` (the scooter balances). True: say it on the bus (the first of
+        a flood)."""
+        self.refused += 1
+        first = self._last_refusal is None or now - self._last_refusal >= REFUSAL_QUIET_S
+        self._last_refusal = now
+        self._unlogged += 1
+        if first or self._logged_at is None or now - self._logged_at >= REFUSAL_LOG_EVERY_S:
+            repeated = self._unlogged - 1
+            log.warning(
+                "%s: NMT %s refused: the scooter is balancing and an NMT frame carries no MAC"
+                "%s",
+                self.node,
+                command,
+                f" ({repeated} more refused since the last line)" if repeated else "",
+            )
+            self._logged_at, self._unlogged = now, 0
+        return first
+
+    def accept(self, command: str) -> None:
+        self.acted += 1
+        self.halted = command in ("STOP", "ENTER_PRE_OPERATIONAL")
+        log.info("%s: NMT %s at rest", self.node, command)
+
+    @staticmethod
+    def state_after(command: str) -> NmtState:
+        """The NMT state a START, STOP or ENTER_PRE_OPERATIONAL leads to."""
+        return _STATE_AFTER[command]

@@ -8,39 +8,41 @@ controller on them, warm, every period, so that at a takeover its state is the p
 nothing of MASTER's (TORQUE_CMD, MASTER_STATUS, MASTER_ADAPT, MASTER_YAW, EMCY_MASTER)
 leaves it; only its own heartbeat does, so the wheels and the HMI know it is there.
 
-Takeover: the standby listens to the primary's TORQUE_CMD (authenticated: a forged or
-replayed one fails its MAC and is no sign of life) and heartbeat. At each of its own
-control periods it counts one period of silence if no good TORQUE_CMD came since its
-previous period; a command resets the count. On the `TAKEOVER_SILENT_PERIODS`-th (3) it
-takes over: that period's TORQUE_CMD goes out, then EMCY_MASTER_B TAKEOVER with
-FAULT_NODE MASTER (who took over from whom), and from then on everything the wrapped
-master sends goes out (its emergencies as EMCY_MASTER_B). So the primary's last command
-answered tick j and the standby's first answers tick j + 4: the wheels, which never apply a
-command older than two periods, drive the primary's last one for three periods, well
-inside their 50 ms watchdog. The TORQUE_CMD counter is the tick mod 16 in either master,
-so the standby's continues the primary's sequence: the wheels' E2E supervision sees a
-short gap (a sender that skipped periods), not a second stream; MASTER_STATUS's counter is
-continued from the primary's last one. SecOC freshness is time based (both masters share
-the key and the host's clock): the standby's first FV is later than the primary's last.
+Takeover, on authenticated evidence only: the standby listens to the primary's TORQUE_CMD
+(authenticated: a forged or replayed one fails its MAC and is no sign of life; heartbeats,
+EMCY and NMT carry no proof of the primary's state and are not read for it). At each of its
+own control periods it counts one period of silence if no good TORQUE_CMD came since its
+previous period; a command resets the count. On the `TAKEOVER_SILENT_PERIODS`-th (2) it
+takes over: that period's TORQUE_CMD goes out, then EMCY_MASTER_B TAKEOVER with FAULT_NODE
+MASTER (who took over from whom), and from then on everything the wrapped master sends goes
+out (its emergencies as EMCY_MASTER_B). So the primary's last command answered tick j and
+the standby's first answers tick j + 3, inside the wheels' 3-period command timeout
+measured from the primary's last command's arrival. The TORQUE_CMD counter is the tick mod
+16 in either master, so the standby's continues the primary's sequence: the wheels' E2E
+supervision sees a short gap (a sender that skipped periods), not a second stream;
+MASTER_STATUS's counter is continued from the primary's last one. The standby's frames of
+MASTER's messages carry a MAC under its own SecOC data ID (`can_db.secoc`), so every
+receiver, and a log read with the key, can tell which master sent a command.
 
-It takes over only while the primary was commanding BALANCE (not before its first command,
-not after it switched the wheels OFF or to FAULT_STOP, not once its heartbeat said it
-stopped: the end of a ride is no master loss), only if its own master has no fault (else a
-takeover would only command zero torque, as the wheels' watchdog does anyway), and counts
-only periods whose samples it read in time (age below one period): a standby that stalled
-reads its io backlog before the vehicle frames queued with it, and the primary's commands
-among those are not read yet; counting such periods would be a takeover by its own stall.
+It takes over only while the primary was commanding BALANCE (its last authenticated
+command; not before its first, not after it switched the wheels OFF or to FAULT_STOP: the
+end of a ride is no master loss), only if its own master has no fault (else a takeover
+would only command zero torque, as the wheels' watchdog does anyway), and counts only
+periods whose samples it read in time (age below one period): a standby that stalled reads
+its io backlog before the vehicle frames queued with it, and the primary's commands among
+those are not read yet; counting such periods would be a takeover by its own stall.
 
 After a takeover it ignores TORQUE_CMD (on the loopback fallback it hears its own). A
 primary that only stalled (a loaded host stops a process for tens of ms) comes back to a
 standby in command: run with a standby beside it, the primary is a `PrimaryMasterBoard`,
-which yields at the standby's EMCY TAKEOVER or at the first frame of its own id from
-another sender (the standby's TORQUE_CMD), whichever it reads first: it sends nothing of
-MASTER's any more and its heartbeat says PRE_OPERATIONAL. Between its return and that
-moment it may send a command or two (it reads its io samples before the vehicle frames
-queued with them); the wheels' E2E supervision takes them as one repeated or out-of-order
-frame in a VALID stream. A plain MasterBoard (no standby configured) would instead go to
-FAULT on the duplicate and command zero torque, against the standby's stream.
+which yields at the first authenticated TORQUE_CMD of the standby's data ID or at its
+authenticated EMCY TAKEOVER, whichever it reads first: it sends nothing of MASTER's any
+more and its heartbeat says PRE_OPERATIONAL. So that two masters never command at once, a
+primary back from a silence as long as the standby's takeover holds its commands for one
+period, reading what the standby sent meanwhile, before it commands again. A forged
+TAKEOVER, heartbeat or NMT frame fails its MAC or proves nothing, and changes neither
+board. A plain MasterBoard (no standby configured) would instead go to FAULT on the
+duplicate and command zero torque, against the standby's stream.
 
 Real time only: in lock-step time is the plant's tick, and the plant waits for the drives,
 which wait for the master's command: a master that stops stops the clock, so there is no
@@ -57,11 +59,15 @@ import can_db
 from can_db import NODE_IDS, emcy_name, heartbeat_name
 from firmware.boards.base import VEHICLE, Board, Frame, NmtState, Received
 from firmware.boards.master import SAMPLES, MasterBoard
+from firmware.boards.nmt_control import NMT_COMMAND, NmtGate
 from firmware.boards.redundancy import PRIMARY, STANDBY, TAKEOVER, takeover_code
 
 log = logging.getLogger(__name__)
 
-TAKEOVER_SILENT_PERIODS = 3
+TAKEOVER_SILENT_PERIODS = 2
+# A primary silent this many periods or more may have been replaced: it holds its
+# command for one period (the module docstring).
+YIELD_CHECK_PERIODS = TAKEOVER_SILENT_PERIODS + 0.5
 # A period counts toward the silence only if its sample was read within this many periods
 # of being sent (see the module docstring).
 IN_TIME_PERIODS = 1.0
@@ -74,7 +80,6 @@ STATUS_COUNTER = "MASTER_STATUS_COUNTER"
 COUNTER_MODULO = can_db.counter_modulo("WHEEL_STATUS_L")
 MODE_BALANCE = 1
 PRIMARY_EMCY, STANDBY_EMCY = emcy_name(PRIMARY), emcy_name(STANDBY)
-PRIMARY_HEARTBEAT = heartbeat_name(PRIMARY)
 
 
 @functools.cache
@@ -104,6 +109,7 @@ class StandbyMasterBoard(Board):
         self._sample_age = 0.0  # of the latest IMU sample handed to the master
         self._status_counter: int | None = None  # the primary's last MASTER_STATUS counter
         self._refused = False  # a takeover was due but its own master had a fault
+        self._nmt = NmtGate(self.node)
 
     @property
     def took_over(self) -> bool:
@@ -117,14 +123,11 @@ class StandbyMasterBoard(Board):
     def watches(self) -> Mapping[str, float]:
         return self.master.watches()
 
-    def heartbeats(self) -> Mapping[str, float]:
-        return self.master.heartbeats()
-
     def supervised(self) -> frozenset[str]:
         return self.master.supervised()
 
     def listens(self) -> frozenset[str]:
-        return primary_inputs() | {COMMAND, STATUS, PRIMARY_HEARTBEAT}
+        return primary_inputs() | {COMMAND, STATUS}
 
     def background_buses(self) -> frozenset[str]:
         return self.master.background_buses()
@@ -145,13 +148,11 @@ class StandbyMasterBoard(Board):
             self._primary_command(rx)
             return []
         if name == STATUS:
-            if rx.fault is None and not self.took_over:
+            if rx.fault is None and rx.source != STANDBY and not self.took_over:
                 self._status_counter = int(rx.frame.signals[STATUS_COUNTER])
             return []
-        if name == PRIMARY_HEARTBEAT:
-            if rx.fault is None and int(rx.frame.signals["NMT_STATE"]) != NmtState.OPERATIONAL:
-                self._armed = False  # stopped in order (or not running): no takeover
-            return []
+        if name == NMT_COMMAND:
+            return self._on_nmt(rx, now)
         if name == SAMPLES[0]:
             self._sample_age = rx.age
         return self._after(self.master.on_frame(rx, now), now)
@@ -161,12 +162,6 @@ class StandbyMasterBoard(Board):
 
     def on_timeout(self, watched: str, now: float) -> list[Frame]:
         return self._pass(self.master.on_timeout(watched, now))
-
-    def on_node_lost(self, node: str, now: float) -> list[Frame]:
-        return self._pass(self.master.on_node_lost(node, now))
-
-    def on_node_back(self, node: str, now: float) -> list[Frame]:
-        return self._pass(self.master.on_node_back(node, now))
 
     def on_e2e_invalid(self, name: str, cause: str, now: float) -> list[Frame]:
         return self._pass(self.master.on_e2e_invalid(name, cause, now))
@@ -194,12 +189,47 @@ class StandbyMasterBoard(Board):
         self.nmt = NmtState.STOPPED
         return self._pass(out)
 
+    # -- NMT (no MAC: refused while balancing) ---------------------------------------------
+
+    @property
+    def balancing(self) -> bool:
+        """The scooter balances: the primary commands BALANCE, or this board does."""
+        return self.master.balancing if self.took_over else self._armed
+
+    def _on_nmt(self, rx: Received, now: float) -> list[Frame]:
+        command = self._nmt.command(rx)
+        if command is None:
+            return []
+        if self.balancing:
+            if not self._nmt.refuse(command, now):
+                return []
+            return [
+                Frame(
+                    VEHICLE,
+                    STANDBY_EMCY,
+                    {
+                        "ERROR_CODE": "NMT_REFUSED",
+                        "ERROR_REGISTER": 0,
+                        "FAULT_NODE": 0,
+                        "FAULT_DETAIL": "AUTH",
+                    },
+                )
+            ]
+        self._nmt.accept(command)
+        if command in NmtGate.RESETS:
+            self._refused = False
+            self.nmt = NmtState.OPERATIONAL
+            return [Frame(VEHICLE, heartbeat_name(self.node), {"NMT_STATE": int(NmtState.BOOT)})]
+        self.nmt = NmtGate.state_after(command)
+        return []
+
     # -- the takeover ---------------------------------------------------------------------
 
     def _primary_command(self, rx: Received) -> None:
-        if self.took_over or rx.fault is not None:
+        if self.took_over or rx.fault is not None or rx.source == STANDBY:
             return  # its own echo, a repeat, or a frame that failed its MAC: no sign of life
         self._heard = True
+        # Only the primary's authenticated command arms or disarms the takeover.
         self._armed = int(rx.frame.signals["MODE"]) == MODE_BALANCE
 
     def _after(self, out: list[Frame], now: float) -> list[Frame]:
@@ -215,7 +245,7 @@ class StandbyMasterBoard(Board):
         if self._heard:
             self._heard, self.silent_periods = False, 0
             return []
-        if not self._armed:
+        if not self._armed or self.nmt is not NmtState.OPERATIONAL:
             self.silent_periods = 0
             return []
         self.silent_periods += 1
@@ -277,7 +307,10 @@ class PrimaryMasterBoard(Board):
     def __init__(self, master: MasterBoard) -> None:
         super().__init__()
         self.master = master
+        self._period_s = 1.0 / master.config.controller.rate_hz
         self.yielded_at: float | None = None
+        self._commanded_at: float | None = None  # its latest control period's command
+        self.held_periods = 0  # periods held back after a silence (the module docstring)
 
     @property
     def yielded(self) -> bool:
@@ -289,14 +322,11 @@ class PrimaryMasterBoard(Board):
     def watches(self) -> Mapping[str, float]:
         return self.master.watches()
 
-    def heartbeats(self) -> Mapping[str, float]:
-        return self.master.heartbeats()
-
     def supervised(self) -> frozenset[str]:
         return self.master.supervised()
 
     def listens(self) -> frozenset[str]:
-        return self.master.listens() | {STANDBY_EMCY}
+        return self.master.listens() | {STANDBY_EMCY, COMMAND}
 
     def background_buses(self) -> frozenset[str]:
         return self.master.background_buses()
@@ -307,22 +337,28 @@ class PrimaryMasterBoard(Board):
     def start(self, now: float) -> list[Frame]:
         out = self.master.start(now)
         self.nmt = self.master.nmt
-        return self._pass(out)
+        return self._pass(out, now)
 
     def on_frame(self, rx: Received, now: float) -> list[Frame]:
-        if rx.frame.name == STANDBY_EMCY:
+        name = rx.frame.name
+        if name == STANDBY_EMCY:
+            # EMCY frames carry a MAC: a forged TAKEOVER fails it (rx.fault "auth").
             code = rx.frame.signals.get("ERROR_CODE") if rx.fault is None else None
             if code is not None and int(code) == takeover_code():
                 self._yield(now, "its EMCY TAKEOVER")
             return []
-        return self._pass(self.master.on_frame(rx, now))
+        if name == COMMAND:
+            if rx.fault in (None, "repeated") and rx.source == STANDBY:
+                self._yield(now, "its TORQUE_CMD")
+            return []
+        return self._pass(self.master.on_frame(rx, now), now)
 
     def on_duplicate(self, name: str, node: str, now: float, proven: bool = True) -> list[Frame]:
         if node == self.node and name in MASTER_FRAMES:
             if proven:  # the standby commands: MASTER's frames are its
                 self._yield(now, f"its {name}")
             return []  # unauthenticated: its TORQUE_CMD, authenticated, will tell
-        return self._pass(self.master.on_duplicate(name, node, now, proven))
+        return self._pass(self.master.on_duplicate(name, node, now, proven), now)
 
     def _yield(self, now: float, seen: str) -> None:
         if self.yielded:
@@ -333,38 +369,50 @@ class PrimaryMasterBoard(Board):
             "%s: %s has taken over (%s seen): this board no longer commands", PRIMARY, STANDBY, seen
         )
 
-    def _pass(self, out: list[Frame]) -> list[Frame]:
+    def _pass(self, out: list[Frame], now: float) -> list[Frame]:
         if self.yielded:
             return []
         self.nmt = self.master.nmt
-        return out
+        if not any(f.name == COMMAND and COMMAND_COUNTER in f.signals for f in out):
+            return out
+        silent = self._commanded_at is not None and (
+            now - self._commanded_at > YIELD_CHECK_PERIODS * self._period_s
+        )
+        self._commanded_at = now
+        if not silent:
+            return out
+        # Back from a silence the standby takes over in: this period's frames are held,
+        # while what the standby sent meanwhile is read.
+        self.held_periods += 1
+        log.warning(
+            "%s: silent for more than %.0f control periods: holding one period to see "
+            "whether %s took over",
+            PRIMARY,
+            YIELD_CHECK_PERIODS,
+            STANDBY,
+        )
+        return [f for f in out if f.name not in MASTER_FRAMES]
 
     def on_task(self, task: str, now: float) -> list[Frame]:
-        return self._pass(self.master.on_task(task, now))
+        return self._pass(self.master.on_task(task, now), now)
 
     def on_timeout(self, watched: str, now: float) -> list[Frame]:
-        return self._pass(self.master.on_timeout(watched, now))
-
-    def on_node_lost(self, node: str, now: float) -> list[Frame]:
-        return self._pass(self.master.on_node_lost(node, now))
-
-    def on_node_back(self, node: str, now: float) -> list[Frame]:
-        return self._pass(self.master.on_node_back(node, now))
+        return self._pass(self.master.on_timeout(watched, now), now)
 
     def on_e2e_invalid(self, name: str, cause: str, now: float) -> list[Frame]:
-        return self._pass(self.master.on_e2e_invalid(name, cause, now))
+        return self._pass(self.master.on_e2e_invalid(name, cause, now), now)
 
     def on_e2e_valid(self, name: str, now: float) -> list[Frame]:
-        return self._pass(self.master.on_e2e_valid(name, now))
+        return self._pass(self.master.on_e2e_valid(name, now), now)
 
     def on_bus_lost(self, bus: str, now: float) -> list[Frame]:
-        return self._pass(self.master.on_bus_lost(bus, now))
+        return self._pass(self.master.on_bus_lost(bus, now), now)
 
     def on_bus_back(self, bus: str, now: float) -> list[Frame]:
-        return self._pass(self.master.on_bus_back(bus, now))
+        return self._pass(self.master.on_bus_back(bus, now), now)
 
     def stop(self, now: float) -> list[Frame]:
         """Zero torque, MODE OFF, unless the standby commands (it switches them off)."""
-        out = self._pass(self.master.stop(now))
+        out = self._pass(self.master.stop(now), now)
         self.nmt = NmtState.STOPPED
         return out

@@ -73,15 +73,19 @@ from can_db.frames import tick_low
 from can_db.spec import REASON_AUTH
 from firmware.boards.attack_report import AttackReport
 from firmware.boards.base import IO, VEHICLE, Board, Frame, NmtState, Received
-from firmware.boards.master_watch import MasterWatch
-from firmware.boards.nmt_control import NMT_COMMAND, NMT_RESETS, command_for
+from firmware.boards.nmt_control import NMT_COMMAND, NmtGate
 from firmware.boards.redundancy import PRIMARY
 from firmware.wheel_driver import Fault, WheelDriver, WheelDriverConfig
 
 log = logging.getLogger(__name__)
 
 COUNTER_MODULO = counter_modulo("TORQUE_CMD")  # and WHEEL_STATUS/POS's (test_can_db)
-COMMAND_TIMEOUT_S = 0.05
+# The master is judged by its authenticated command stream alone: this many control
+# periods without a valid TORQUE_CMD is a master lost (zero torque at once, an emergency),
+# whatever any heartbeat says. The hot standby's first command comes within two.
+COMMAND_TIMEOUT_PERIODS = 3
+# ... at the default control rate, for the host tools that judge a run's stalls.
+COMMAND_TIMEOUT_S = COMMAND_TIMEOUT_PERIODS / WheelDriverConfig().rate_hz
 # The drive loop runs while its last encoder sample is at most this many periods old; a
 # command watchdog lapsing while it does not (the plant stopped: no motor to drive) is no
 # fault, as a watchdog checked in the control loop is not checked when the loop stops.
@@ -97,7 +101,6 @@ E2E_DETAIL = {
     "no_new_data": "NO_NEW_DATA",
     "repeated": "COUNTER_REPEATED",
 }
-RAMP_NM_PER_S = 800.0  # zero from the full 80 N·m in 0.1 s
 MODE_OFF, MODE_BALANCE = 0, 1
 # Active faults, by the WHEEL_STATUS bit that shows them (without FAULT_).
 CMD_TIMEOUT, CMD_BAD, MASTER_LOST, BUS_ERROR = "CMD_TIMEOUT", "CMD_BAD", "MASTER_LOST", "BUS_ERROR"
@@ -127,10 +130,9 @@ class WheelBoard(Board):
         # The command watchdog: armed by a valid BALANCE command while the master is
         # OPERATIONAL (see the module docstring); a lapse while disarmed is no fault.
         self._armed = False
-        # Which node is the master, what its heartbeat said, lost (latched) or back.
-        self._master = MasterWatch()
-        self.resets = 0  # NMT resets acted on
-        self.refused_resets = 0  # NMT resets refused: the master not back
+        self._mode = MODE_OFF  # MODE of the last valid command
+        # NMT node control: refused while balancing, acted on at rest.
+        self._nmt = NmtGate(self.node)
         self._last_sample_at: float | None = None  # time of the last encoder sample
         self.buses_lost: set[str] = set()
         self._bus_fault = False  # latched: the DBC's "error passive or recovered from bus-off"
@@ -143,20 +145,33 @@ class WheelBoard(Board):
         self._cmd_invalid = False  # TORQUE_CMD's E2E stream is INVALID: safe, CMD_BAD active
         self._last_bad: str | None = None  # the reason of the last rejected TORQUE_CMD
         # Frames failing their MAC (a rogue sender, a replay) never reach the E2E window,
-        # nor do impostors' (unauthenticated frames with a node's id): said once an attack.
+        # nor do impostors' (unauthenticated frames with a node's id): said once an attack,
+        # failures once they come at an intrusion's rate.
         self._attack = AttackReport()
         # Nodes whose id another sender uses (this board's own, or a second MASTER):
         # latched, safe, not operational with its own id taken.
         self.duplicates: set[str] = set()
 
     def watches(self) -> Mapping[str, float]:
-        return {"TORQUE_CMD": COMMAND_TIMEOUT_S}
+        return {"TORQUE_CMD": self.command_timeout_s}
 
     def supervised(self) -> frozenset[str]:
         return frozenset({"TORQUE_CMD"})
 
-    def heartbeats(self) -> Mapping[str, float]:
-        return self._master.heartbeats()
+    @property
+    def command_timeout_s(self) -> float:
+        """No valid command for this long: the master is lost."""
+        return COMMAND_TIMEOUT_PERIODS * self._period_s
+
+    @property
+    def resets(self) -> int:
+        """NMT resets acted on."""
+        return self._nmt.acted
+
+    @property
+    def refused_resets(self) -> int:
+        """NMT commands refused: the scooter was balancing."""
+        return self._nmt.refused
 
     def start(self, now: float) -> list[Frame]:
         self.nmt = NmtState.OPERATIONAL
@@ -172,13 +187,19 @@ class WheelBoard(Board):
         """The command watchdog is armed: a lapse now is a fault."""
         return self._armed
 
+    @property
+    def balancing(self) -> bool:
+        """Following the master's BALANCE commands now (not at rest): what an NMT
+        command from the bus, which carries no MAC, may not interrupt."""
+        return self._armed and not self._timed_out and self._mode == MODE_BALANCE
+
     def active_faults(self) -> list[str]:
         """What is wrong now, by WHEEL_STATUS bit name (without FAULT_), in DBC order."""
         fault = self.driver.fault
         active = {
             CMD_TIMEOUT: bool(fault & Fault.COMMAND_TIMEOUT),
             CMD_BAD: bool(fault & Fault.BAD_COMMAND) or self._cmd_invalid,
-            MASTER_LOST: self._master.lost or PRIMARY in self.duplicates,
+            MASTER_LOST: PRIMARY in self.duplicates,
             BUS_ERROR: self._bus_fault,
         }
         return [name for name, on in active.items() if on] + (
@@ -188,8 +209,8 @@ class WheelBoard(Board):
     @property
     def safe(self) -> bool:
         """Held at zero torque whatever comes: no command it could trust (the TORQUE_CMD
-        stream INVALID, the master lost, a second node with an id it depends on)."""
-        return self._cmd_invalid or self._master.lost or bool(self.duplicates)
+        stream INVALID, a second node with an id it depends on)."""
+        return self._cmd_invalid or bool(self.duplicates)
 
     def on_frame(self, rx: Received, now: float) -> list[Frame]:
         name = rx.frame.name
@@ -199,9 +220,7 @@ class WheelBoard(Board):
         if name == "TORQUE_CMD":
             return self._on_command(rx, now)
         if name == NMT_COMMAND:
-            return self._on_nmt(rx)
-        if self._master.on_frame(rx, self.safe):
-            self._armed = False  # stopped (or not yet running): its silence is no fault
+            return self._on_nmt(rx, now)
         return []
 
     def _on_encoder(self, signals: Mapping[str, float]) -> list[Frame]:
@@ -222,7 +241,7 @@ class WheelBoard(Board):
                     "WHEEL_TORQUE": status.torque_nm,
                     "FAULT_CMD_TIMEOUT": int(bool(fault & Fault.COMMAND_TIMEOUT)),
                     "FAULT_CMD_BAD": int(bool(fault & Fault.BAD_COMMAND) or self._cmd_invalid),
-                    "FAULT_MASTER_LOST": int(self._master.lost or PRIMARY in self.duplicates),
+                    "FAULT_MASTER_LOST": int(PRIMARY in self.duplicates),
                     "FAULT_ENCODER": 0,
                     "FAULT_OVERSPEED": 0,
                     "FAULT_BUS_ERROR": int(self._bus_fault),
@@ -272,28 +291,25 @@ class WheelBoard(Board):
 
     def _drive_for_sample(self, tick: int) -> list[Frame]:
         """What encoder sample `tick` drives: nothing while commands come (each drives the
-        motor as it comes), the ramp to zero when none does."""
+        motor as it comes), zero when none does: no torque without a fresh command."""
         if self._timed_out or self._cannot_follow():
-            return [self._ramp_drive()]
+            self._command = 0.0
+            return [self._drive_frame(0.0)]
         return []
 
     def _cannot_follow(self) -> bool:
         """No command may steer the motor: the vehicle bus is lost (none can come, nor
-        can this board's status go out) or the board is safe."""
-        return VEHICLE in self.buses_lost or self.safe
-
-    def _ramp_drive(self) -> Frame:
-        """The drive of one step of the ramp to zero, paced by the encoder's samples."""
-        self._ramp_to_zero(self._period_s)
-        return self._drive_frame(self._command)
+        can this board's status go out), the board is safe, or NMT stopped it."""
+        return VEHICLE in self.buses_lost or self.safe or self._nmt.halted
 
     def _on_command(self, rx: Received, now: float) -> list[Frame]:
         if rx.fault not in (None, "repeated") or not rx.usable:
             self.bad_commands += 1
             self.driver.fault |= Fault.BAD_COMMAND
             self._last_bad = rx.fault
-            if rx.fault == REASON_AUTH and self._attack.seen("forged TORQUE_CMD", now):
-                return [self._emergency("BAD_FRAME", detail="AUTH")]
+            if rx.fault == REASON_AUTH and self._attack.failed("TORQUE_CMD", now):
+                log.warning("%s: TORQUE_CMD failing its MAC at an intrusion's rate", self.node)
+                return [self._emergency("INTRUSION", about=PRIMARY, detail="AUTH")]
             return []
         if self._cannot_follow():
             return []
@@ -322,10 +338,12 @@ class WheelBoard(Board):
         return [self._drive_frame(command, self._tick_of(counter)), *valid, *self._unsent_status()]
 
     def _command_valid(self, mode: int) -> list[Frame]:
-        """A good TORQUE_CMD came: arm or disarm the watchdog, clear its fault."""
+        """A good (authenticated) TORQUE_CMD came: arm or disarm the watchdog, clear its
+        fault. Only such a command arms or disarms it: a heartbeat carries no MAC."""
+        self._mode = mode
         if mode == MODE_OFF:
             self._armed = False  # the master switched the bridge off: silence is expected
-        elif mode == MODE_BALANCE and self._master.operational:
+        elif mode == MODE_BALANCE:
             self._armed = True
         if not self.driver.fault & Fault.COMMAND_TIMEOUT:
             return []
@@ -354,7 +372,7 @@ class WheelBoard(Board):
         """Older than the freshness window: it answers samples more than two encoder
         periods before the latest (its counter is their tick mod 16), or it waited on the
         bus longer than the watchdog (a counter that old may alias)."""
-        if rx.age > COMMAND_TIMEOUT_S:
+        if rx.age > self.command_timeout_s:
             return True
         if self._tick is None:
             return False
@@ -369,80 +387,52 @@ class WheelBoard(Board):
         if (
             self._applied_at is not None
             and now - self._applied_at
-            > COMMAND_TIMEOUT_S + DRIVE_LOOP_ALIVE_PERIODS * self._period_s
+            > self.command_timeout_s + DRIVE_LOOP_ALIVE_PERIODS * self._period_s
         ):
             return self.on_timeout("TORQUE_CMD", now)
         return []
 
     def on_timeout(self, watched: str, now: float) -> list[Frame]:
-        """No valid TORQUE_CMD for 50 ms: if armed and driving, ramp to zero and say so."""
+        """No valid TORQUE_CMD for `COMMAND_TIMEOUT_PERIODS`: the master is lost. If armed
+        and driving: zero torque at once, and say so."""
         if self._timed_out or not self._armed or not self._drive_loop_runs(now):
             return []
-        self._timed_out = True
         self.driver.fault |= Fault.COMMAND_TIMEOUT
-        return [self._emergency("TORQUE_CMD_TIMEOUT")]
+        zero = self._go_safe()
+        return zero + [self._emergency("TORQUE_CMD_TIMEOUT", about=PRIMARY)]
 
     def _drive_loop_runs(self, now: float) -> bool:
         if self._last_sample_at is None:
             return False
         return now - self._last_sample_at <= DRIVE_LOOP_ALIVE_PERIODS * self._period_s + 1e-9
 
-    def _ramp_to_zero(self, dt: float) -> None:
-        """Walk the held command toward zero by one period's worth of ramp."""
-        step = RAMP_NM_PER_S * dt
-        self._command -= max(-step, min(step, self._command))
-
-    def on_node_lost(self, node: str, now: float) -> list[Frame]:
-        """A watched heartbeat lapsed: the master lost (`MasterWatch.lapsed`) → zero torque
-        at once and an emergency HEARTBEAT_LOST about it."""
-        if not self._master.lapsed(node):
-            return []
-        return self._go_safe() + [self._emergency("HEARTBEAT_LOST", about=node)]
-
-    def on_node_back(self, node: str, now: float) -> list[Frame]:
-        """The master's heartbeat is back: the fault stays latched until an NMT reset
-        (module docstring)."""
-        return []
-
     # -- NMT node control (CiA 301) -------------------------------------------------------
 
-    def _on_nmt(self, rx: Received) -> list[Frame]:
-        """An NMT command: a reset addressed to this wheel (its node id or 0) is acted on;
-        another node's, or a bad frame, is ignored."""
-        if rx.fault is not None:
-            log.warning("%s: NMT command ignored: bad frame (%s)", self.node, rx.fault)
-            return []
-        command = command_for(rx.frame.signals, self.node)
+    def _on_nmt(self, rx: Received, now: float) -> list[Frame]:
+        """An NMT command for this wheel (its node id or 0): refused while balancing, for
+        it carries no MAC (`firmware.boards.nmt_control`); at rest acted on as CiA 301
+        says."""
+        command = self._nmt.command(rx)
         if command is None:
             return []
-        if command not in NMT_RESETS:
-            log.info("%s: NMT %s ignored: a wheel acts on %s", self.node, command, NMT_RESETS)
-            return []
-        return self.reset(command)
+        if self.balancing:
+            return self._emergency_if(self._nmt.refuse(command, now), "NMT_REFUSED")
+        self._nmt.accept(command)
+        if command in NmtGate.RESETS:
+            return self.reset(command)
+        self.nmt = NmtGate.state_after(command)
+        if self._nmt.halted:
+            self._armed = False  # stopped in order: its silence is no fault
+            return self._go_safe()
+        return []
 
-    @property
-    def master_back(self) -> bool:
-        """The master (or the standby that took over) heartbeats OPERATIONAL, unlapsed."""
-        return self._master.back
+    def _emergency_if(self, say: bool, code: str) -> list[Frame]:
+        return [self._emergency(code, register=0, detail="AUTH")] if say else []
 
     def reset(self, command: str = "RESET_NODE") -> list[Frame]:
-        """NMT RESET_NODE / RESET_COMMUNICATION (the module docstring): with the master back,
-        clear the latched faults and restart; without it, refuse and say so."""
-        if not self.master_back:
-            self.refused_resets += 1
-            log.warning(
-                "%s: NMT %s refused: the master (%s) does not heartbeat OPERATIONAL; "
-                "the wheel stays at zero torque until it does and the reset is sent again",
-                self.node,
-                command,
-                self._master.node,
-            )
-            if self._master.lost:
-                return [self._emergency("HEARTBEAT_LOST", about=self._master.node)]
-            return []
-        self.resets += 1
+        """NMT RESET_NODE / RESET_COMMUNICATION at rest (the module docstring): clear the
+        latched faults and restart as at power-up."""
         faulty = bool(self.active_faults())
-        self._master.clear()
         self.duplicates.clear()  # a second node still there is reported again at its next frame
         if not self.buses_lost:
             self._bus_fault = False
@@ -470,6 +460,7 @@ class WheelBoard(Board):
         self._command = 0.0
         self._drop_queued()
         self._timed_out = True
+        self._mode = MODE_OFF
 
     def _drop_queued(self, restart: bool = False) -> None:
         """Forget the commands held for later drives (`restart`: as at power-up). None are

@@ -43,7 +43,8 @@ class LockstepWheel(WheelBoard):
 
     def _drive_for_sample(self, tick: int) -> list[Frame]:
         if self._cannot_follow():
-            return [self._ramp_drive()]
+            self._command = 0.0
+            return [self._drive_frame(0.0)]
         torque = self._delay.sample(tick)
         return [] if torque is None else [self._drive_frame(torque)]
 
