@@ -36,6 +36,7 @@ from can_db.codec import Codec
 from can_db.frames import FrameError
 from firmware.boards.base import IO, VEHICLE
 from firmware.runtime.bus import BusOpenError, BusSpec, open_bus
+from firmware.runtime.can_errors import candump_id
 from firmware.runtime.node import nonblocking_receiver
 
 log = logging.getLogger(__name__)
@@ -46,9 +47,6 @@ POLL_S = 0.05  # the longest wait for a frame before looking at the stop flag
 # receive buffer (4 MiB on the fallback, ~200 kB or ~250 frames on SocketCAN).
 BATCH_S = 0.005
 CLOSE_DRAIN_S = 5.0  # at most, to read what the recorder had not read yet when it stops
-
-
-CAN_ERR_FLAG = 0x20000000
 
 
 def open_log(path: Path) -> BinaryIO:
@@ -108,10 +106,12 @@ def candump_line(msg: can.Message, channel: str) -> str:
     """One frame as ``candump -L`` writes it: ``(1700000000.123456) vcan0 110#0011223344``.
 
     (python-can's `CanutilsLogWriter` appends a direction flag, `` R``/`` T``, that
-    candump itself never writes; this keeps to candump's own format.)
+    candump itself never writes, and writes every error frame as ``20000080#``, its
+    classes and data gone; this keeps to candump's own format: an error frame is its ID
+    with ``CAN_ERR_FLAG``, ``20000040#...`` for a bus-off, and its data.)
     """
     if msg.is_error_frame:
-        ident = f"{CAN_ERR_FLAG:08X}"
+        ident = f"{candump_id(msg):08X}"
     elif msg.is_extended_id:
         ident = f"{msg.arbitration_id:08X}"
     else:
@@ -139,8 +139,13 @@ class Recording:
     # role → frames the kernel dropped before the recorder read them (a full socket buffer;
     # only where the interface says, as the loopback fallback does)
     dropped: Counter[str] = field(default_factory=Counter)
-    # (time stamp, EMCY message, error code) of every emergency frame, in order.
+    # (time stamp, EMCY message, error code) of every emergency frame, in order, as it
+    # claims; and the frames themselves, whose MACs decide which a board sent
+    # (`escooter.emergencies`, after the ride: a flood of forgeries costs the ride nothing).
     emergencies: list[tuple[float, str, str]] = field(default_factory=list)
+    emergency_frames: list[can.Message] = field(default_factory=list)
+    # role → error frames seen (in the log with their classes, never taken for a message)
+    error_frames: Counter[str] = field(default_factory=Counter)
 
 
 CLEARS = ("NO_ERROR", "BUS_OFF_RECOVERED")  # a board saying its fault is gone
@@ -220,7 +225,7 @@ class Recorder:
             thread.start()
 
     def _role_of(self, msg: can.Message, roles: tuple[str, ...]) -> str:
-        if len(roles) == 1:
+        if len(roles) == 1 or msg.is_error_frame:
             return roles[0]
         for role in roles:
             if msg.arbitration_id in self._by_id[role]:
@@ -253,21 +258,25 @@ class Recorder:
             lines: dict[str, list[str]] = {}
             for msg in msgs:
                 role = self._role_of(msg, roles)
-                message = self._by_id[role].get(msg.arbitration_id)
                 lines.setdefault(role, []).append(candump_line(msg, LOG_CHANNELS[role]))
                 rec.first.setdefault(role, msg.timestamp)
                 rec.last[role] = msg.timestamp
+                if msg.is_error_frame:  # its ID holds error classes, no message's ID
+                    rec.error_frames[role] += 1
+                    continue
+                message = self._by_id[role].get(msg.arbitration_id)
                 if message is None:
                     rec.unknown[role] += 1
                     continue
                 rec.frames[message.name] += 1
-                if role == VEHICLE and not msg.is_error_frame:
+                if role == VEHICLE:
                     rec.vehicle_bits += frame_bits_worst_case(msg.dlc, msg.is_extended_id)
                 if message.name == "TORQUE_CMD":
                     rec.torque_cmd_times.append(msg.timestamp)
                 elif message.name.startswith("EMCY_"):
                     code = self._emergency_code(message, msg)
                     rec.emergencies.append((msg.timestamp, message.name, code))
+                    rec.emergency_frames.append(msg)
             for role, batch in lines.items():
                 self._write(role, batch, msgs[-1].timestamp)
 

@@ -107,9 +107,9 @@ def master_heartbeat(state: int = 5) -> Received:
     return rx(VEHICLE, "HEARTBEAT_MASTER", NMT_STATE=state)
 
 
-def test_wheel_ramps_to_zero_after_the_command_watchdog():
+def test_wheel_drives_zero_at_once_three_periods_after_the_last_command():
     w = wheel(Mode.REALTIME)
-    w.on_frame(master_heartbeat(), 0.0)  # the master is OPERATIONAL: its commands arm
+    assert w.watches() == {"TORQUE_CMD": pytest.approx(0.015)}  # 3 periods at 200 Hz
     w.on_frame(encoder(0), 0.0)
     drive = w.on_frame(command(0, 60.0), 0.0)  # real time: straight to the motor
     assert drive[0].signals == {"DRIVE_TORQUE": 60.0, "TICK_LOW": 0}
@@ -117,20 +117,32 @@ def test_wheel_ramps_to_zero_after_the_command_watchdog():
     late = w.on_frame(encoder(2), 0.01)  # ...which never comes: it goes with the next sample
     assert names(late) == ["WHEEL_STATUS_L", "WHEEL_POS_L"]
     assert late[0].signals["WHEEL_STATUS_COUNTER"] == 1
-    for k in range(3, 11):  # the drive loop runs on, without commands, to 50 ms
-        w.on_frame(encoder(k), 0.005 * k)
-    emcy = w.on_timeout("TORQUE_CMD", 0.05)
-    assert emcy[0].name == "EMCY_WHEEL_L"
-    assert emcy[0].signals["ERROR_CODE"] == "TORQUE_CMD_TIMEOUT"
-    drives = [w.on_frame(encoder(k), 0.005 * k)[-1] for k in range(11, 49)]
-    torques = [d.signals["DRIVE_TORQUE"] for d in drives]
-    assert all(a >= b for a, b in zip(torques, torques[1:], strict=False))  # a ramp...
-    assert torques[0] > 0.0
-    assert torques[19] == 0.0  # ...to zero within 0.1 s
+    # A heartbeat saying the master stopped carries no MAC: it disarms nothing.
+    assert w.on_frame(master_heartbeat(4), 0.012) == []
+    out = w.on_timeout("TORQUE_CMD", 0.015)
+    assert names(out) == ["MOTOR_DRIVE_L", "EMCY_WHEEL_L"]
+    assert out[0].signals["DRIVE_TORQUE"] == 0.0  # zero at once, not a ramp
+    assert out[1].signals["ERROR_CODE"] == "TORQUE_CMD_TIMEOUT"
+    assert out[1].signals["FAULT_NODE"] == 1  # about the master
+    drives = [w.on_frame(encoder(k), 0.005 * k)[-1] for k in range(3, 12)]
+    assert {d.signals["DRIVE_TORQUE"] for d in drives} == {0.0}
     timed_out = w.on_frame(encoder(50), 0.25)  # no command followed: status at the sample
     assert names(timed_out) == ["WHEEL_STATUS_L", "WHEEL_POS_L", "MOTOR_DRIVE_L"]
     assert timed_out[0].signals["WHEEL_STATUS_COUNTER"] == 50 % 16
     assert timed_out[0].signals["FAULT_CMD_TIMEOUT"] == 1
+
+
+def test_only_an_authenticated_mode_off_disarms_the_wheels_watchdog():
+    w = wheel(Mode.REALTIME)
+    w.on_frame(encoder(0), 0.0)
+    w.on_frame(command(0, 10.0), 0.0)
+    assert w.armed and w.balancing
+    w.on_frame(master_heartbeat(4), 0.001)  # STOPPED, from anyone
+    w.on_frame(command(1, 0.0, mode=0, fault="auth"), 0.002)  # a forged MODE OFF
+    assert w.armed
+    w.on_frame(command(1, 0.0, mode=0), 0.003)
+    assert not w.armed and not w.balancing
+    assert w.on_timeout("TORQUE_CMD", 0.02) == []  # switched off in order: no fault
 
 
 def test_wheel_status_goes_out_behind_the_drive_of_its_tick():
@@ -179,18 +191,12 @@ def test_master_commands_once_per_tick_and_balances_after_calibration():
     assert feed_tick(m, 1) == out  # a repeated tick is answered, not re-run
 
 
-def test_master_faults_to_zero_torque_when_a_wheel_goes_silent():
+def test_the_master_consumes_no_heartbeat_a_forged_one_changes_nothing():
     m = master()
+    assert m.heartbeats() == {}  # a wheel is judged by its authenticated statuses
     feed_tick(m, 0)
-    out = m.on_node_lost("WHEEL_L", 0.3)
-    assert names(out) == ["TORQUE_CMD", "EMCY_MASTER"]
-    assert out[0].signals["MODE"] == 2 and out[0].signals["TORQUE_L"] == 0.0
-    assert out[1].signals["ERROR_CODE"] == "HEARTBEAT_LOST"
-    later = feed_tick(m, 1, accel_x=-2000)  # a tilt the balance loop would answer
-    assert later[0].signals["TORQUE_L"] == 0.0 and later[0].signals["MODE"] == 2
-    status = m.on_task("MASTER_STATUS", 0.32)[0]
-    assert status.signals["STATE"] == int(MasterState.FAULT)
-    assert status.signals["FAULT_WHEEL_L"] == 1
+    assert m.on_frame(rx(VEHICLE, "HEARTBEAT_WHEEL_L", NMT_STATE=4), 0.01) == []
+    assert m.faults == set() and feed_tick(m, 1)[0].signals["MODE"] == 1
 
 
 def test_master_switches_the_motors_off_beyond_45_degrees():
@@ -203,11 +209,13 @@ def test_master_switches_the_motors_off_beyond_45_degrees():
     assert out[1].signals["ERROR_CODE"] == "TILT_CUTOFF"
 
 
-def test_master_stop_commands_zero_torque():
+def test_master_stop_commands_zero_torque_and_says_stopped():
     m = master()
     feed_tick(m, 0)
     out = m.stop(1.0)
     assert out[0].signals == {"TORQUE_L": 0.0, "TORQUE_R": 0.0, "MODE": 0}
+    assert out[1].name == "MASTER_STATUS"
+    assert out[1].signals["STATE"] == int(MasterState.STOPPED)
 
 
 @pytest.fixture(scope="module")
@@ -282,30 +290,6 @@ def test_master_faults_to_zero_torque_on_a_lost_bus_and_stays_there():
     assert later[0].signals["TORQUE_L"] == 0.0 and later[0].signals["MODE"] == 2
     status = m.on_task("MASTER_STATUS", 0.52)[0].signals
     assert status["STATE"] == int(MasterState.FAULT) and status["FAULT_BUS_ERROR"] == 1
-
-
-def test_master_takes_back_a_wheel_late_at_boot_but_latches_once_balancing():
-    m = master()
-    # Booted after the master, before any sample: not up yet is no emergency.
-    assert m.on_node_lost("WHEEL_R", 0.3) == []
-    assert m.on_node_back("WHEEL_R", 0.4) == []
-    assert m.faults == set() and names(feed_tick(m, 0)) == ["TORQUE_CMD"]
-    assert m.on_task("MASTER_STATUS", 0.42)[0].signals["STATE"] != int(MasterState.FAULT)
-    m.on_node_lost("WHEEL_R", 0.8)
-    assert m.on_node_back("WHEEL_R", 0.9) == [] and m.faults == {"WHEEL_R"}
-    assert feed_tick(m, 1)[0].signals["MODE"] == 2
-
-
-def test_master_announces_a_wheel_still_missing_at_its_first_control_period():
-    m = master()
-    assert m.on_node_lost("WHEEL_L", 0.3) == []
-    before = m.on_task("MASTER_STATUS", 0.32)[0].signals  # not up yet is no fault yet
-    assert before["STATE"] == int(MasterState.INIT) and before["FAULT_WHEEL_L"] == 0
-    out = feed_tick(m, 0)
-    assert names(out) == ["TORQUE_CMD", "EMCY_MASTER"]
-    assert out[0].signals["MODE"] == 2 and out[0].signals["TORQUE_L"] == 0.0
-    assert out[1].signals["ERROR_CODE"] == "HEARTBEAT_LOST"
-    assert names(feed_tick(m, 1)) == ["TORQUE_CMD"]  # announced once
 
 
 def lockstep_master() -> LockstepMaster:

@@ -119,16 +119,51 @@ def test_master_status_timeout_sets_master_lost(board: HmiBoard, vehicle: Codec)
     assert not board.view().master_lost and board.view().master_state == "BALANCING"
 
 
-def test_master_state_is_not_balancing_after_master_lost(board: HmiBoard, vehicle: Codec) -> None:
+def test_a_heartbeat_lapse_is_shown_the_state_follows_the_status(
+    board: HmiBoard, vehicle: Codec
+) -> None:
     board.on_frame(rx(vehicle, "HEARTBEAT_MASTER", NMT_STATE=5), 0.0)
     board.on_frame(rx(vehicle, "MASTER_STATUS", STATE=2), 0.0)
     assert board.view().master_state == "BALANCING"
-    board.on_node_lost("MASTER", 0.3)  # the status of 0.0 is not stale yet (0.1 s watch)
+    board.on_node_lost("MASTER", 0.3)  # shown, but a heartbeat proves nothing either way
     v = board.view()
-    assert v.faults == ["MASTER:LOST"] and v.master_lost and v.master_state is None
+    assert v.faults == ["MASTER:LOST"] and not v.master_lost and v.master_state == "BALANCING"
+    board.on_timeout("MASTER_STATUS", 0.3)  # its authenticated status missing: lost
+    v = board.view()
+    assert v.master_lost and v.master_state is None
     assert board.status_frame().signals["DISPLAY_STATE"] == 3  # FAULT
     board.on_node_back("MASTER", 0.4)
-    assert board.view().master_state == "BALANCING"
+    board.on_frame(rx(vehicle, "MASTER_STATUS", STATE=2), 0.4)
+    assert board.view().master_state == "BALANCING" and board.view().faults == []
+
+
+def test_a_forged_master_status_is_never_shown(board: HmiBoard, vehicle: Codec) -> None:
+    """A MASTER_STATUS failing its MAC (a keyless sender's BALANCING while the master is in
+    FAULT, or a TILT_CUTOFF on a healthy ride) shows as NOT_VERIFIED, never as a state."""
+    board.on_frame(rx(vehicle, "MASTER_STATUS", STATE=3, FAULT_TILT_CUTOFF=1), 0.0)
+    board.on_frame(rx(vehicle, "MASTER_STATUS", STATE=2, fault="auth"), 0.01)
+    v = board.view()
+    assert v.master_state == "FAULT" and v.unverified == {"MASTER": 1}
+    assert v.faults == ["MASTER:TILT_CUTOFF", "MASTER:NOT_VERIFIED"]
+    board.on_task("HMI_STATUS", 0.6)
+    assert board.view().faults == ["MASTER:TILT_CUTOFF"]
+
+
+def test_a_forged_no_error_clears_nothing(board: HmiBoard, vehicle: Codec) -> None:
+    board.on_frame(rx(vehicle, "EMCY_WHEEL_L", ERROR_CODE="TORQUE_CMD_TIMEOUT"), 0.0)
+    board.on_frame(rx(vehicle, "EMCY_WHEEL_L", ERROR_CODE="NO_ERROR", fault="auth"), 0.1)
+    v = board.view()
+    assert v.last_emcy == {"WHEEL_L": "TORQUE_CMD_TIMEOUT"} and v.emcy_counts == {"WHEEL_L": 1}
+    assert "WHEEL_L:NOT_VERIFIED" in v.faults
+
+
+def test_a_boards_intrusion_report_stays_until_its_no_error(
+    board: HmiBoard, vehicle: Codec
+) -> None:
+    board.on_frame(rx(vehicle, "EMCY_MASTER", ERROR_CODE="INTRUSION", FAULT_NODE=2), 0.0)
+    assert board.view().faults == ["MASTER:INTRUSION"]
+    board.on_frame(rx(vehicle, "EMCY_MASTER", ERROR_CODE="NO_ERROR"), 0.6)
+    assert board.view().faults == []
 
 
 def test_nodes_never_heard_are_not_faults(board: HmiBoard) -> None:
@@ -152,10 +187,12 @@ def test_alive_follows_heartbeats_and_node_lost_back(board: HmiBoard, vehicle: C
     board.on_node_lost("WHEEL_L", 0.3)
     v = board.view()
     assert v.alive == {"MASTER": True, "WHEEL_L": False, "WHEEL_R": True}
-    assert v.faults == ["WHEEL_L:LOST"] and not v.master_lost
+    # Only heartbeats were ever heard of it: nothing authenticated says it exists.
+    assert v.faults == [] and not v.master_lost
+    board.on_frame(rx(vehicle, "WHEEL_STATUS_L", WHEEL_SPEED=1.0), 0.31)
+    assert board.view().faults == ["WHEEL_L:LOST"]
     board.on_node_lost("MASTER", 0.3)
-    assert board.view().master_lost
-    assert board.status_frame().signals["FAULT_MASTER_LOST"] == 1
+    assert not board.view().master_lost  # a heartbeat never decides that
     board.on_node_back("WHEEL_L", 0.4)
     board.on_node_back("MASTER", 0.4)
     v = board.view()
@@ -163,7 +200,9 @@ def test_alive_follows_heartbeats_and_node_lost_back(board: HmiBoard, vehicle: C
 
 
 def test_an_orderly_stop_is_no_fault(board: HmiBoard, vehicle: Codec) -> None:
-    """A node that says STOPPED and then goes silent stopped in order (the end of a ride)."""
+    """The end of a ride: the plant stops ticking, a wheel says STOPPED and goes silent;
+    the master's last authenticated status says STOPPED."""
+    board.on_frame(Received(Frame(IO, "PLANT_TICK", {"TICK_LOW": 1})), 0.0)
     board.on_frame(rx(vehicle, "HEARTBEAT_WHEEL_R", NMT_STATE=5), 0.0)
     board.on_frame(rx(vehicle, "WHEEL_STATUS_R", WHEEL_SPEED=3.0), 0.0)
     board.on_frame(rx(vehicle, "HEARTBEAT_WHEEL_R", NMT_STATE=4), 0.05)
@@ -172,10 +211,13 @@ def test_an_orderly_stop_is_no_fault(board: HmiBoard, vehicle: Codec) -> None:
     board.on_timeout("WHEEL_STATUS_R", 0.1)
     board.on_node_lost("WHEEL_R", 0.35)
     v = board.view()
-    assert v.faults == [] and not v.alive["WHEEL_R"] and v.speed_kmh is None
+    assert v.faults == [] and not v.alive["WHEEL_R"]
     board.on_frame(rx(vehicle, "HEARTBEAT_MASTER", NMT_STATE=5), 0.0)
     board.on_frame(rx(vehicle, "MASTER_STATUS", STATE=2), 0.0)
     board.on_frame(rx(vehicle, "HEARTBEAT_MASTER", NMT_STATE=4), 0.4)
+    assert board.view().master_state == "BALANCING"  # what a heartbeat says is not shown
+    board.on_frame(rx(vehicle, "MASTER_STATUS", STATE=4), 0.4)
+    board.on_timeout("MASTER_STATUS", 0.6)
     v = board.view()
     assert v.master_state == "STOPPED" and not v.master_lost and v.faults == []
     assert board.status_frame().signals["DISPLAY_STATE"] == 4  # STOPPED

@@ -1,5 +1,6 @@
-"""Issue 12 §5: a wheel that declared its master lost stays safe until the master is back
-and an NMT reset (CiA 301's NMT_NODE_CONTROL, ID 0) clears the fault, never silently.
+"""NMT node control (CiA 301's NMT_NODE_CONTROL, ID 0) carries no MAC: while the scooter
+balances a wheel refuses it and says so once per flood; at rest it acts on it (a reset
+clears the latched faults and restarts, STOP/START as CiA 301 says).
 
 Board level: the frames go in as the runtime decodes them; what comes out is checked by
 its DBC name (the NMT command's bytes by the DBC's own encoding)."""
@@ -20,15 +21,10 @@ from firmware.runtime.lockstep.wheel import LockstepWheel
 from firmware.wheel_driver import WheelDriverConfig
 
 T = 0.005  # the control period
-LOST_AT = 0.5  # the master's heartbeat lapses here
 
 
 def rx(bus: str, name: str, **signals) -> Received:
     return Received(Frame(bus, name, signals))
-
-
-def heartbeat(state: NmtState = NmtState.OPERATIONAL) -> Received:
-    return rx(VEHICLE, "HEARTBEAT_MASTER", NMT_STATE=int(state))
 
 
 def nmt(command: str, node_id: int) -> Received:
@@ -40,13 +36,13 @@ def nmt(command: str, node_id: int) -> Received:
     return rx(VEHICLE, NMT_COMMAND, **decoded[1])
 
 
-def command(k: int, torque: float = 5.0) -> Received:
+def command(k: int, torque: float = 5.0, mode: int = 1) -> Received:
     return rx(
         VEHICLE,
         "TORQUE_CMD",
         TORQUE_L=torque,
         TORQUE_R=torque,
-        MODE=1,
+        MODE=mode,
         TORQUE_CMD_COUNTER=k % 16,
     )
 
@@ -69,36 +65,46 @@ def tick(w: WheelBoard, k: int, torque: float = 5.0) -> list[Frame]:
     return w.on_frame(encoder(k), now) + w.on_frame(command(k, torque), now)
 
 
-def latched_wheel() -> WheelBoard:
-    """A real-time left wheel that rode 20 periods, then lost its master's heartbeat."""
+def balancing_wheel() -> WheelBoard:
+    """A real-time left wheel that rode 20 periods on the master's BALANCE commands."""
     w = WheelBoard(WheelBoardConfig(WheelDriverConfig(side="left")))
     w.start(0.0)
-    w.on_frame(heartbeat(), 0.0)
     for k in range(20):
         assert drives(tick(w, k)) == [pytest.approx(5.0)]
-    assert w.armed
-    out = w.on_node_lost("MASTER", LOST_AT)
-    assert emcy(out) == ["HEARTBEAT_LOST"] and drives(out) == [0.0]
-    assert "MASTER_LOST" in w.active_faults() and w.safe
+    assert w.armed and w.balancing
     return w
 
 
-def test_a_wheel_latched_after_master_loss_stays_at_zero_with_valid_commands_back() -> None:
-    w = latched_wheel()
-    w.on_frame(heartbeat(), LOST_AT + 0.1)  # the master back from its stall
-    w.on_node_back("MASTER", LOST_AT + 0.1)
-    for k in range(120, 160):  # 200 ms of valid commands: none reaches the motor
-        out = tick(w, k)
-        assert drives(out) == [0.0], k
-        status = next(f for f in out if f.name == "WHEEL_STATUS_L")
-        assert status.signals["FAULT_MASTER_LOST"] == 1
-    assert w.master_back and w.safe
+def latched_wheel() -> WheelBoard:
+    """A wheel latched safe: another sender proved to use its id (authenticated frames)."""
+    w = balancing_wheel()
+    out = w.on_duplicate("WHEEL_STATUS_L", "WHEEL_L", 20 * T, proven=True)
+    assert emcy(out) == ["DUPLICATE_NODE_ID"] and drives(out) == [0.0]
+    assert w.safe and not w.balancing
+    return w
 
 
-def test_an_nmt_reset_with_the_master_back_clears_the_fault_and_restarts() -> None:
+def test_an_nmt_flood_while_balancing_is_refused_reported_once_and_changes_no_drive() -> None:
+    """An NMT frame carries no MAC: 200 Hz of resets to this wheel for 2 s while it
+    balances are all refused, said once on the bus, and every drive is the command's."""
+    w = balancing_wheel()
+    said = []
+    for k in range(20, 420):
+        out = tick(w, k, torque=4.0 + 0.01 * (k % 7))
+        assert drives(out) == [pytest.approx(4.0 + 0.01 * (k % 7))], k
+        out = w.on_frame(nmt("RESET_NODE" if k % 2 else "STOP", 2), k * T + 0.001)
+        said += emcy(out)
+        assert not [f for f in out if f.name.startswith(("HEARTBEAT", "MOTOR"))]
+    assert said == ["NMT_REFUSED"]
+    assert w.refused_resets == 400 and w.resets == 0 and w.nmt is NmtState.OPERATIONAL
+    assert w.active_faults() == [] and w.balancing
+
+
+def test_at_rest_a_reset_clears_the_latched_faults_and_restarts() -> None:
     w = latched_wheel()
-    w.on_frame(heartbeat(), LOST_AT + 0.1)
-    out = w.on_frame(nmt("RESET_NODE", 0), LOST_AT + 0.2)  # to all nodes: 000#8100
+    for k in range(21, 40):  # latched: commands come, none reaches the motor
+        assert drives(tick(w, k)) == [0.0], k
+    out = w.on_frame(nmt("RESET_NODE", 0), 40 * T)  # to all nodes: 000#8100
     assert [(f.name, f.signals.get("NMT_STATE")) for f in out if "HEARTBEAT" in f.name] == [
         ("HEARTBEAT_WHEEL_L", NmtState.BOOT)  # CiA 301's boot-up message ...
     ]
@@ -109,47 +115,45 @@ def test_an_nmt_reset_with_the_master_back_clears_the_fault_and_restarts() -> No
     first = tick(w, 200, torque=7.0)
     # Zero at the encoder sample (no command since the reset), then the command at once.
     assert drives(first) == [0.0, pytest.approx(7.0)] and w.armed
-    # Armed again: a master that goes silent now is a command timeout, as before the loss.
-    late = 200 * T + 0.06  # the encoder still sampling, no command for 60 ms
-    out = w.on_frame(encoder(212), late) + w.on_timeout("TORQUE_CMD", late)
+    # Armed again: a master that goes silent now is a command timeout.
+    late = 200 * T + w.command_timeout_s
+    out = w.on_frame(encoder(203), late) + w.on_timeout("TORQUE_CMD", late)
     assert emcy(out) == ["TORQUE_CMD_TIMEOUT"]
 
 
-def test_an_nmt_reset_while_the_master_is_missing_is_refused_and_said() -> None:
-    w = latched_wheel()
-    for when, command_name in (
-        (LOST_AT + 0.1, "RESET_NODE"),
-        (LOST_AT + 0.2, "RESET_COMMUNICATION"),
-    ):
-        out = w.on_frame(nmt(command_name, 2), when)
-        assert emcy(out) == ["HEARTBEAT_LOST"]  # said again: the fault is still active
-        assert not [f for f in out if "HEARTBEAT_WHEEL" in f.name]  # no restart
-    assert w.refused_resets == 2 and w.resets == 0
-    assert "MASTER_LOST" in w.active_faults() and drives(tick(w, 300)) == [0.0]
-    # A master that heartbeats but not OPERATIONAL (pre-operational) is not back either.
-    w.on_frame(heartbeat(NmtState.PRE_OPERATIONAL), LOST_AT + 0.3)
-    assert emcy(w.on_frame(nmt("RESET_NODE", 0), LOST_AT + 0.3)) == ["HEARTBEAT_LOST"]
-    # Back and OPERATIONAL: the same command clears it.
-    w.on_frame(heartbeat(), LOST_AT + 0.4)
-    assert emcy(w.on_frame(nmt("RESET_COMMUNICATION", 2), LOST_AT + 0.4)) == ["NO_ERROR"]
-    assert drives(tick(w, 400, torque=3.0)) == [0.0, pytest.approx(3.0)]
+def test_a_wheel_whose_master_went_silent_is_at_rest_and_takes_a_reset() -> None:
+    w = balancing_wheel()
+    out = w.on_frame(encoder(22), 22 * T) + w.on_timeout("TORQUE_CMD", 22 * T)
+    assert emcy(out) == ["TORQUE_CMD_TIMEOUT"] and not w.balancing
+    assert emcy(w.on_frame(nmt("RESET_COMMUNICATION", 2), 23 * T)) == ["NO_ERROR"]
+    assert w.resets == 1 and drives(tick(w, 24, torque=3.0)) == [0.0, pytest.approx(3.0)]
 
 
-def test_an_nmt_reset_for_another_node_or_not_a_reset_is_ignored() -> None:
+def test_at_rest_stop_and_start_work_as_cia_301_says() -> None:
+    w = balancing_wheel()
+    w.on_frame(command(20, 0.0, mode=0), 20 * T)  # the master switches the wheels off
+    assert not w.balancing
+    out = w.on_frame(nmt("STOP", 2), 21 * T)
+    assert w.nmt is NmtState.STOPPED and emcy(out) == []
+    assert drives(tick(w, 22)) == [0.0]  # no process data: commands are not followed
+    w.on_frame(nmt("START", 0), 23 * T)
+    assert w.nmt is NmtState.OPERATIONAL
+    # Zero at the sample (no command since the stop), then the command at once.
+    assert drives(tick(w, 24)) == [0.0, pytest.approx(5.0)]
+
+
+def test_an_nmt_command_for_another_node_or_a_bad_one_is_ignored() -> None:
     w = latched_wheel()
-    w.on_frame(heartbeat(), LOST_AT + 0.1)
     for command_name, node_id in (
         ("RESET_NODE", 3),  # the right wheel's
         ("RESET_NODE", 1),  # the master's
-        ("START", 0),
-        ("ENTER_PRE_OPERATIONAL", 2),
     ):
-        assert w.on_frame(nmt(command_name, node_id), LOST_AT + 0.2) == []
+        assert w.on_frame(nmt(command_name, node_id), 21 * T) == []
     assert w.resets == w.refused_resets == 0 and w.safe
     assert drives(tick(w, 150)) == [0.0]
     # A corrupt NMT frame (a value outside the DBC's choices) is never acted on.
     bad = Received(Frame(VEHICLE, NMT_COMMAND, {}), fault="choice")
-    assert w.on_frame(bad, LOST_AT + 0.3) == [] and w.safe
+    assert w.on_frame(bad, 22 * T) == [] and w.safe
 
 
 def test_a_lockstep_wheel_restarts_as_at_power_up() -> None:
@@ -157,12 +161,10 @@ def test_a_lockstep_wheel_restarts_as_at_power_up() -> None:
     the command of the tick before, and the loop never waits for a command it discarded."""
     w = LockstepWheel(WheelBoardConfig(WheelDriverConfig(side="left")), 1)
     w.start(0.0)
-    w.on_frame(heartbeat(), 0.0)
     for k in range(10):
         w.on_frame(encoder(k), k * T)
         w.on_frame(command(k), k * T)
-    w.on_node_lost("MASTER", 10 * T)
-    w.on_frame(heartbeat(), 11 * T)
+    w.on_duplicate("WHEEL_STATUS_L", "WHEEL_L", 10 * T, proven=True)
     for k in range(10, 14):  # latched: zero, commands ignored
         assert drives(w.on_frame(encoder(k), k * T)) == [0.0]
         w.on_frame(command(k), k * T)
@@ -212,17 +214,16 @@ def test_the_hmi_sends_one_reset_to_all_nodes_on_a_2_s_press() -> None:
     assert hmi.view().button_presses == 3
 
 
-def test_the_hmis_reset_clears_a_latched_wheel_once_the_master_is_back() -> None:
+def test_the_hmis_reset_clears_a_latched_wheel_at_rest() -> None:
     """The whole procedure at board level: the HMI's frame, through the DBC, to the wheel."""
     codec = Codec(load_vehicle())
     hmi = HmiBoard()
     hmi.start(0.0)
     w = latched_wheel()
-    w.on_frame(heartbeat(), LOST_AT + 0.1)
-    (frame,) = hold(hmi, LOST_AT + 0.2, 2.1)
+    (frame,) = hold(hmi, 0.2, 2.1)
     decoded = codec.decode_checked(codec.encode(NMT_COMMAND, dict(frame.signals)))
     assert decoded is not None
-    out = w.on_frame(rx(VEHICLE, NMT_COMMAND, **decoded[1]), LOST_AT + 2.2)
+    out = w.on_frame(rx(VEHICLE, NMT_COMMAND, **decoded[1]), 2.4)
     assert emcy(out) == ["NO_ERROR"] and not w.safe
 
 
@@ -256,10 +257,11 @@ def test_escooter_nmt_reset_puts_cias_frame_on_the_vehicle_bus() -> None:
 
 def test_the_reset_sequence_on_the_bus() -> None:
     """A wheel and the HMI as runtime nodes (real-time logic, a clock the test steps 5 ms at
-    a time), a bench playing the master and the plant: the master goes silent for 400 ms,
-    comes back, the rider holds the button for 2 s. On the vehicle bus, decoded with the
-    DBC: HEARTBEAT_LOST, a reset refused while the master is missing, zero torque with valid
-    commands back, the HMI's NMT frame, the wheel's boot-up heartbeat and NO_ERROR, torque
+    a time), a bench playing the master and the plant: the master goes silent for 400 ms
+    and comes back; a host's reset while it balances; the master switches the wheels off
+    and the rider holds the button for 2 s; the master commands again. On the vehicle bus,
+    decoded with the DBC: TORQUE_CMD_TIMEOUT within 3 periods, torque back with the
+    commands, NMT_REFUSED, the HMI's NMT frame, the wheel's boot-up heartbeat, torque
     again. Prints the timeline."""
     import uuid
 
@@ -285,9 +287,10 @@ def test_the_reset_sequence_on_the_bus() -> None:
         for b in (wheel, hmi)
     ]
     bench_v, bench_io, rec_v, rec_io = bus(vehicle_ch), bus(io_ch), bus(vehicle_ch), bus(io_ch)
-    silent = (0.5, 0.9)  # the master stalls: no heartbeat, no command
+    silent = (0.5, 0.9)  # the master stalls: no command
+    refused_at = 0.95  # a host's `cansend vcan0 000#8100` while the scooter balances
+    off = (1.0, 3.5)  # the master switches the wheels off: the scooter at rest
     press = (1.2, 3.4)  # the rider holds the button
-    refused_at = 0.85  # a host's `cansend vcan0 000#8100` while the master is missing
     timeline: list[tuple[float, str, dict]] = []
     drive_at: list[tuple[float, float]] = []
     for node in nodes:
@@ -295,13 +298,11 @@ def test_the_reset_sequence_on_the_bus() -> None:
     try:
         for k in range(800):  # 4 s
             t = clock.t = k * T
-            master_up = not silent[0] <= t < silent[1]
             bench_io.send(iocodec.encode("ENCODER_L", {"ENCODER_COUNT": 0, "TICK_LOW": k}))
-            if master_up:
-                torque = {"TORQUE_L": 5.0, "TORQUE_R": 5.0, "MODE": 1}
+            if not silent[0] <= t < silent[1]:
+                mode = 0 if off[0] <= t < off[1] else 1
+                torque = {"TORQUE_L": 5.0 * mode, "TORQUE_R": 5.0 * mode, "MODE": mode}
                 bench_v.send(vcodec.encode("TORQUE_CMD", {**torque, "TORQUE_CMD_COUNTER": k % 16}))
-                if k % 20 == 0:
-                    bench_v.send(vcodec.encode("HEARTBEAT_MASTER", {"NMT_STATE": 5}))
             if k % 4 == 0:
                 pressed = int(press[0] <= t < press[1])
                 bench_io.send(iocodec.encode("HMI_BUTTON", {"BUTTON": pressed, "TICK_LOW": k}))
@@ -331,18 +332,22 @@ def test_the_reset_sequence_on_the_bus() -> None:
             if t >= after and n == name and all(s[k] == v for k, v in want.items())
         )
 
-    lost = first("EMCY_WHEEL_L", ERROR_CODE="HEARTBEAT_LOST")
-    assert 0.5 + 0.2 <= lost <= 0.5 + 0.3 + 2 * T  # 300 ms after the last heartbeat (0.4 s)
-    refused = [t for t, n, s in timeline if n == "EMCY_WHEEL_L" and t == refused_at]
-    assert refused, "the refused reset is said again on the bus"
+    lost = first("EMCY_WHEEL_L", ERROR_CODE="TORQUE_CMD_TIMEOUT")
+    last_command = silent[0] - T
+    assert last_command + 3 * T <= lost <= last_command + 4 * T  # 3 periods, whatever else
+    assert all(d == 0.0 for t, d in drive_at if lost <= t < silent[1])  # zero at once
+    # The commands back: zero at the first sample, then followed at once (not latched).
+    back = [d for t, d in drive_at if silent[1] <= t < refused_at]
+    assert back[:2] == [0.0, pytest.approx(5.0)]
+    refused = first("EMCY_WHEEL_L", refused_at, ERROR_CODE="NMT_REFUSED")
+    assert refused == pytest.approx(refused_at)  # at once
+    assert all(d == pytest.approx(5.0) for t, d in drive_at if silent[1] + T <= t < off[0])
     sent = first("NMT_NODE_CONTROL", press[0], COMMAND="RESET_NODE", NODE_ID="ALL")
     assert press[0] + 2.0 <= sent <= press[0] + 2.0 + 0.03  # at 2 s, by the 20 ms samples
     boot = first("HEARTBEAT_WHEEL_L", NMT_STATE="BOOT")
-    cleared = first("EMCY_WHEEL_L", ERROR_CODE="NO_ERROR")
-    assert sent <= boot <= sent + T and sent <= cleared <= sent + T
-    # Zero torque from the loss to the reset, though valid commands came from 0.9 s on.
-    assert all(d == 0.0 for t, d in drive_at if lost + T <= t < sent)
-    assert [d for t, d in drive_at if t >= sent + 2 * T][:1] == [pytest.approx(5.0)]
+    assert sent <= boot <= sent + T  # at rest: acted on
+    assert wheel.resets == 1 and wheel.refused_resets == 1
+    assert [d for t, d in drive_at if t >= off[1] + 2 * T][:1] == [pytest.approx(5.0)]
     operational = [t for t, n, s in timeline if n == "HEARTBEAT_WHEEL_L" and t > boot]
     assert operational and all(
         s["NMT_STATE"] == "OPERATIONAL"
@@ -350,8 +355,7 @@ def test_the_reset_sequence_on_the_bus() -> None:
         if n == "HEARTBEAT_WHEEL_L" and t > boot
     )
     print(
-        f"master silent {silent[0]:.3f}-{silent[1]:.3f} s; HEARTBEAT_LOST {lost:.3f} s; "
-        f"reset refused {refused_at:.3f} s; button down {press[0]:.3f} s; NMT sent {sent:.3f} s; "
-        f"boot-up {boot:.3f} s; NO_ERROR {cleared:.3f} s; "
-        f"torque back {next(t for t, d in drive_at if t > sent and d > 0):.3f} s"
+        f"master silent {silent[0]:.3f}-{silent[1]:.3f} s; TORQUE_CMD_TIMEOUT {lost:.3f} s; "
+        f"reset refused {refused:.3f} s; button down {press[0]:.3f} s; NMT sent {sent:.3f} s; "
+        f"boot-up {boot:.3f} s"
     )

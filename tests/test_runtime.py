@@ -34,6 +34,7 @@ from firmware.runtime.inproc import InProcBus
 from firmware.runtime.loopback import LoopbackMulticastBus, free_ports
 from firmware.runtime.node import BACKGROUND_BATCH_S, Node
 from firmware.runtime.scheduler import LockstepScheduler, SchedulerError, virtual_buses
+from firmware.runtime.supervision import BUS_OFF_GRACE_S
 
 VEH = Codec(can_db.load_vehicle())
 IOC = Codec(can_db.load_io())
@@ -1322,12 +1323,26 @@ def test_a_failed_bus_without_reopen_stops_the_node_at_once(channel: str) -> Non
     node.stop_node()
 
 
+class ControllerBus(VirtualBus):
+    """A virtual bus whose error frames are its own controller's, as a real adapter's
+    driver makes them (SocketCAN on can0): what `raw` sends as an error frame stands for
+    the driver's report (`firmware.runtime.bus.error_frame_is_own` asks this bus)."""
+
+    def own_error_frame(self, msg: can.Message) -> bool:
+        return True
+
+
+def controller_node(board: Board, channel: str, clock: FakeClock, **kw) -> Node:
+    kw.setdefault("heartbeat_period_s", None)
+    return Node(board, {VEHICLE: ControllerBus(channel=channel)}, Mode.REALTIME, clock=clock, **kw)
+
+
 def test_error_frames_are_counted_and_logged_at_a_rate_never_handed_over(
     channel: str, raw: VirtualBus, caplog: pytest.LogCaptureFixture
 ) -> None:
     clock = FakeClock()
     board = Probe(node="WHEEL_L")
-    node = vehicle_node(board, channel, clock)
+    node = controller_node(board, channel, clock)
     node.start()
     error = can.Message(arbitration_id=0x004, is_error_frame=True, data=bytes([0, 0x04] + [0] * 6))
     with caplog.at_level(logging.WARNING, logger="firmware.runtime.node"):
@@ -1336,18 +1351,43 @@ def test_error_frames_are_counted_and_logged_at_a_rate_never_handed_over(
             raw.send(error)
             node.poll(0)
     assert node.stats.error_frames == 4 and board.received == []
+    assert node.stats.remote_error_frames == 0  # the controller's own
     lines = [r.getMessage() for r in caplog.records]
     assert len(lines) == 2, lines
-    assert "error frame on the vehicle bus (ID 0x004" in lines[0] and "1 in all" in lines[0]
+    assert "error frame on the vehicle bus (ID 0x004: controller" in lines[0]
+    assert "1 in all" in lines[0]
     assert "3 in all" in lines[1]
     assert node.lost_buses == {}  # error frames alone are no lost bus
+    node.stop_node()
+
+
+def test_another_senders_error_frames_on_a_virtual_bus_are_not_the_controllers(
+    channel: str, raw: VirtualBus, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A virtual bus has no controller: a bus-off error frame on it is another bus
+    object's frame. Counted and logged with its classes; the board never hears of it."""
+    clock = FakeClock()
+    board = Probe(node="MASTER")
+    node = vehicle_node(board, channel, clock)
+    node.start()
+    bus_off = can.Message(arbitration_id=0x040, is_error_frame=True, data=bytes(8))
+    with caplog.at_level(logging.WARNING, logger="firmware.runtime.node"):
+        for k in range(1, 11):
+            clock.at(0.01 * k)
+            raw.send(bus_off)
+            node.poll(0)
+    assert not board.of("bus_lost") and node.lost_buses == {}
+    assert (node.stats.error_frames, node.stats.remote_error_frames) == (10, 10)
+    lines = [r.getMessage() for r in caplog.records]
+    assert len(lines) == 1, lines
+    assert "error frame from another sender on the vehicle bus (ID 0x040: bus-off" in lines[0]
     node.stop_node()
 
 
 def test_bus_off_loses_the_bus_until_traffic_or_a_restart(channel: str, raw: VirtualBus) -> None:
     clock = FakeClock()
     board = Probe(node="WHEEL_L")
-    node = vehicle_node(board, channel, clock, bus_grace_s=1.0)
+    node = controller_node(board, channel, clock, bus_grace_s=1.0)
     node.start()
     bus_off = can.Message(arbitration_id=0x040, is_error_frame=True, data=bytes(8))
     restarted = can.Message(arbitration_id=0x100, is_error_frame=True, data=bytes(8))
@@ -1359,8 +1399,14 @@ def test_bus_off_loses_the_bus_until_traffic_or_a_restart(channel: str, raw: Vir
         node.poll(0)
 
     at(0.01, bus_off)
-    assert board.of("bus_lost") == [("bus_lost", VEHICLE, pytest.approx(0.01))]
+    assert not board.of("bus_lost")  # within the grace: not yet
     assert node.lost_buses[VEHICLE].startswith("bus-off")
+    at(0.01 + 0.9 * BUS_OFF_GRACE_S)
+    assert not board.of("bus_lost")
+    at(0.01 + 1.1 * BUS_OFF_GRACE_S)  # past the grace: told at this poll
+    assert board.of("bus_lost") == [
+        ("bus_lost", VEHICLE, pytest.approx(0.01 + 1.1 * BUS_OFF_GRACE_S))
+    ]
     at(0.5, bus_off)  # still off: told once
     assert len(board.of("bus_lost")) == 1
     at(0.6, VEH.encode("TORQUE_CMD", VEH.defaults("TORQUE_CMD")))
@@ -1375,6 +1421,29 @@ def test_bus_off_loses_the_bus_until_traffic_or_a_restart(channel: str, raw: Vir
     at(2.01)
     assert node.stop_requested and node.failure is not None
     assert node.failure.kind == "bus-off" and node.stats.bus_losses == {VEHICLE: 3}
+    node.stop_node()
+
+
+def test_a_bus_off_back_within_the_grace_is_never_told_to_the_board(
+    channel: str, raw: VirtualBus
+) -> None:
+    clock = FakeClock()
+    board = Probe(node="MASTER")
+    node = controller_node(board, channel, clock)
+    node.start()
+    bus_off = can.Message(arbitration_id=0x040, is_error_frame=True, data=bytes(8))
+    restarted = can.Message(arbitration_id=0x100, is_error_frame=True, data=bytes(8))
+    clock.at(0.1)
+    raw.send(bus_off)
+    node.poll(0)
+    clock.at(0.1 + 0.9 * BUS_OFF_GRACE_S)
+    raw.send(restarted)
+    node.poll(0)
+    clock.at(0.2)
+    node.poll(0)
+    assert not board.of("bus_lost") and not board.of("bus_back")
+    assert node.lost_buses == {} and node.stats.brief_bus_offs == {VEHICLE: 1}
+    assert node.stats.bus_losses == {}
     node.stop_node()
 
 

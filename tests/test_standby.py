@@ -1,6 +1,7 @@
-"""The hot-standby master (issue 12 §6) as board logic: held back while the primary
-commands, a takeover after exactly three periods of silence with the primary's counter
-continued and an EMCY naming who took over, accepted by the wheels and shown by the HMI."""
+"""The hot-standby master as board logic: held back while the primary commands, a takeover
+after exactly two periods of the primary's authenticated commands missing, with the
+primary's counter continued and an EMCY naming who took over, followed by the wheels and
+shown by the HMI; forged takeovers, heartbeats and NMT change nothing."""
 
 from __future__ import annotations
 
@@ -137,28 +138,29 @@ def test_held_back_while_the_primary_commands_and_warm_with_its_state() -> None:
     assert abs(primary.torque_left_nm) > 0.1  # there was something to command
 
 
-def test_takes_over_after_exactly_three_silent_periods_continuing_the_counter() -> None:
+def test_takes_over_after_exactly_two_silent_periods_continuing_the_counter() -> None:
     pair = Pair()
     for k in range(40):
         pair.tick(k)
     pair.alive = False  # kill -9: the primary's last command answered tick 39
-    silent = [pair.tick(k) for k in (40, 41, 42)]
-    assert silent == [[], [], []]  # 40 still follows the command of 39, then 1 and 2 silent
-    assert pair.standby.silent_periods == TAKEOVER_SILENT_PERIODS - 1
-    out = pair.tick(43)
+    silent = [pair.tick(k) for k in (40, 41)]
+    assert silent == [[], []]  # 40 still follows the command of 39, then 1 silent
+    assert pair.standby.silent_periods == TAKEOVER_SILENT_PERIODS - 1 == 1
+    out = pair.tick(42)
     assert [f.name for f in out] == ["TORQUE_CMD", "EMCY_MASTER_B"]
     command, emcy = out
     # The tick's command, as the primary would have sent it, its counter in sequence.
-    assert command.signals == pair.commands[43].signals
-    assert command.signals["TORQUE_CMD_COUNTER"] == 43 % 16 and command.signals["MODE"] == 1
+    assert command.signals == pair.commands[42].signals
+    assert command.signals["TORQUE_CMD_COUNTER"] == 42 % 16 and command.signals["MODE"] == 1
     assert emcy.signals == {
         "ERROR_CODE": "TAKEOVER",
         "ERROR_REGISTER": 1,
         "FAULT_NODE": NODE_IDS["MASTER"],
         "FAULT_DETAIL": "NONE",
     }
-    assert pair.standby.took_over_at == pytest.approx(43 * T)
+    assert pair.standby.took_over_at == pytest.approx(42 * T)
     # From now on it is the master: every period, the status tasks, its counter continued.
+    assert command_of(pair.tick(43)).signals == pair.commands[43].signals
     assert command_of(pair.tick(44)).signals == pair.commands[44].signals
     status = pair.standby.on_task("MASTER_STATUS", 44 * T)
     assert [f.name for f in status] == ["MASTER_STATUS", "MASTER_YAW"]
@@ -176,7 +178,7 @@ def test_the_takeover_frames_encode_and_decode_with_the_dbc(vehicle: Codec) -> N
     pair.alive = False
     out = [f for k in range(20, 24) for f in pair.tick(k)]
     emcy = next(f for f in out if f.name == "EMCY_MASTER_B")
-    message = vehicle.encode(emcy.name, emcy.signals)
+    message = vehicle.encode(emcy.name, {**emcy.signals, "EMCY_COUNTER": 0})
     assert message.arbitration_id == 0x085
     decoded = vehicle.db.decode_message(message.arbitration_id, message.data)
     assert str(decoded["ERROR_CODE"]) == "TAKEOVER" and str(decoded["FAULT_NODE"]) == "MASTER"
@@ -184,8 +186,7 @@ def test_the_takeover_frames_encode_and_decode_with_the_dbc(vehicle: Codec) -> N
 
 
 @pytest.mark.parametrize(
-    "how",
-    ["primary switched off", "primary heartbeat stopped", "never heard", "late samples", "fault"],
+    "how", ["primary switched off", "never heard", "late samples", "fault", "nmt stop"]
 )
 def test_no_takeover_when_the_silence_is_no_master_loss(how: str) -> None:
     pair = Pair()
@@ -197,10 +198,15 @@ def test_no_takeover_when_the_silence_is_no_master_loss(how: str) -> None:
     if how == "primary switched off":  # the end of a ride: MODE OFF, then silence
         off = Frame(VEHICLE, "TORQUE_CMD", {**pair.commands[29].signals, "MODE": 0})
         s.on_frame(primary_command(off), 29 * T + 0.002)
-    elif how == "primary heartbeat stopped":
-        s.on_frame(rx(VEHICLE, "HEARTBEAT_MASTER", NMT_STATE=int(NmtState.STOPPED)), 29 * T)
     elif how == "fault":
-        s.on_node_lost("WHEEL_L", 29 * T)  # its own master is in FAULT: nothing to save
+        s.on_bus_lost(IO, 29 * T)  # its own master is in FAULT: nothing to save
+    elif how == "nmt stop":  # at rest (the primary switched off), as CiA 301 says
+        off = Frame(VEHICLE, "TORQUE_CMD", {**pair.commands[29].signals, "MODE": 0})
+        s.on_frame(primary_command(off), 29 * T + 0.002)
+        s.on_frame(rx(VEHICLE, "NMT_NODE_CONTROL", COMMAND=2, NODE_ID=5), 29 * T + 0.003)
+        assert s.nmt is NmtState.STOPPED
+        on = Frame(VEHICLE, "TORQUE_CMD", {**pair.commands[29].signals, "MODE": 1})
+        s.on_frame(primary_command(on), 29 * T + 0.004)
     pair.alive = False
     age = 2 * T if how == "late samples" else 0.0  # a stalled standby reading a backlog
     out = [f for k in range(30, 40) for f in feed(s, k, age)]
@@ -216,13 +222,37 @@ def test_a_late_period_neither_counts_nor_resets_the_silence() -> None:
     feed(s, 30)
     feed(s, 31)  # silent 1
     feed(s, 32, age=1.5 * T)  # read late: no evidence either way
-    assert s.silent_periods == 1
-    feed(s, 33)
-    assert not s.took_over
-    assert [f.name for f in feed(s, 34)] == ["TORQUE_CMD", "EMCY_MASTER_B"]
+    assert s.silent_periods == 1 and not s.took_over
+    assert [f.name for f in feed(s, 33)] == ["TORQUE_CMD", "EMCY_MASTER_B"]
 
 
-@pytest.mark.parametrize("seen", ["EMCY TAKEOVER", "its TORQUE_CMD from another sender"])
+@pytest.mark.parametrize(
+    "forged", ["heartbeat STOPPED", "heartbeat PRE_OPERATIONAL", "NMT STOP", "EMCY NO_ERROR"]
+)
+def test_nothing_unauthenticated_blocks_a_takeover(forged: str) -> None:
+    """A keyless sender cannot keep the standby from taking over a dead primary: heartbeats
+    prove nothing, NMT is refused while the scooter balances, a forged EMCY fails its MAC."""
+    pair = Pair()
+    for k in range(30):
+        pair.tick(k)
+    s = pair.standby
+    frame = {
+        "heartbeat STOPPED": rx(VEHICLE, "HEARTBEAT_MASTER", NMT_STATE=int(NmtState.STOPPED)),
+        "heartbeat PRE_OPERATIONAL": rx(VEHICLE, "HEARTBEAT_MASTER", NMT_STATE=127),
+        "NMT STOP": rx(VEHICLE, "NMT_NODE_CONTROL", COMMAND=2, NODE_ID=0),
+        "EMCY NO_ERROR": Received(Frame(VEHICLE, "EMCY_MASTER", {}), fault="auth"),
+    }[forged]
+    out = s.on_frame(frame, 29 * T + 0.003)
+    if forged == "NMT STOP":
+        assert [f.signals["ERROR_CODE"] for f in out] == ["NMT_REFUSED"]
+    pair.alive = False
+    out = [f for k in range(30, 33) for f in pair.tick(k)]
+    assert s.took_over and [f.name for f in out] == ["TORQUE_CMD", "EMCY_MASTER_B"]
+
+
+@pytest.mark.parametrize(
+    "seen", ["EMCY TAKEOVER", "the standby's TORQUE_CMD", "a proven second sender"]
+)
 def test_a_primary_back_from_a_stall_yields_to_the_standby(seen: str) -> None:
     primary = PrimaryMasterBoard(new_master())
     primary.start(0.0)
@@ -231,6 +261,9 @@ def test_a_primary_back_from_a_stall_yields_to_the_standby(seen: str) -> None:
         assert command_of(feed(primary, k)) is not None
     if seen == "EMCY TAKEOVER":
         assert primary.on_frame(takeover_emcy(), 20 * T) == []
+    elif seen == "the standby's TORQUE_CMD":
+        command = Frame(VEHICLE, "TORQUE_CMD", {"TORQUE_L": 1.0, "TORQUE_R": 1.0, "MODE": 1})
+        assert primary.on_frame(Received(command, source="MASTER_B"), 20 * T) == []
     else:
         assert primary.on_duplicate("TORQUE_CMD", "MASTER", 20 * T) == []
     assert primary.yielded and primary.nmt is NmtState.PRE_OPERATIONAL
@@ -239,13 +272,49 @@ def test_a_primary_back_from_a_stall_yields_to_the_standby(seen: str) -> None:
     assert primary.master.faults == set()  # it gave way: no FAULT, no zero-torque command
 
 
+@pytest.mark.parametrize(
+    "forged",
+    ["EMCY TAKEOVER", "its own TORQUE_CMD", "heartbeat PRE_OPERATIONAL", "unproven duplicate"],
+)
+def test_a_primary_never_yields_to_a_forgery(forged: str) -> None:
+    primary = PrimaryMasterBoard(new_master())
+    primary.start(0.0)
+    for k in range(20):
+        feed(primary, k)
+    if forged == "EMCY TAKEOVER":  # without the key it fails its MAC
+        primary.on_frame(Received(takeover_emcy().frame, fault="auth"), 20 * T)
+    elif forged == "its own TORQUE_CMD":  # a replay of its own: MASTER's data ID, stale
+        command = Frame(VEHICLE, "TORQUE_CMD", {"TORQUE_L": 1.0, "TORQUE_R": 1.0, "MODE": 1})
+        primary.on_frame(Received(command, fault="auth"), 20 * T)
+    elif forged == "heartbeat PRE_OPERATIONAL":
+        for _ in range(2):
+            primary.on_frame(rx(VEHICLE, "HEARTBEAT_MASTER", NMT_STATE=127), 20 * T)
+    else:
+        primary.on_duplicate("TORQUE_CMD", "MASTER", 20 * T, proven=False)
+    assert not primary.yielded and primary.nmt is NmtState.OPERATIONAL
+    assert command_of(feed(primary, 21)).signals["MODE"] == 1
+
+
+def test_a_primary_back_from_a_silence_holds_one_period_before_commanding() -> None:
+    """Two masters never command at once: a primary silent as long as the takeover takes
+    sends nothing for one period, in which it reads the standby's commands."""
+    primary = PrimaryMasterBoard(new_master())
+    primary.start(0.0)
+    for k in range(20):
+        feed(primary, k)
+    assert command_of(feed(primary, 23)) is None  # silent 20-22: held, listening
+    assert primary.held_periods == 1 and not primary.yielded
+    assert command_of(feed(primary, 24)) is not None  # nobody took over: it commands
+    assert command_of(feed(primary, 25)) is not None and primary.held_periods == 1
+
+
 def test_a_primary_with_a_standby_still_goes_safe_on_other_faults() -> None:
     primary = PrimaryMasterBoard(new_master())
     primary.start(0.0)
     for k in range(20):
         feed(primary, k)
-    out = primary.on_node_lost("WHEEL_L", 20 * T)
-    assert [f.signals["ERROR_CODE"] for f in out if f.name == "EMCY_MASTER"] == ["HEARTBEAT_LOST"]
+    out = primary.on_bus_lost(IO, 20 * T)
+    assert [f.signals["ERROR_CODE"] for f in out if f.name == "EMCY_MASTER"] == ["BUS_ERROR"]
     assert not primary.yielded and command_of(feed(primary, 21)).signals["MODE"] == 2
 
 
@@ -271,16 +340,13 @@ def test_the_e2e_supervision_sees_a_short_gap_not_a_second_stream() -> None:
 def wheel() -> WheelBoard:
     w = WheelBoard(WheelBoardConfig(WheelDriverConfig(side="left")))
     w.start(0.0)
-    w.on_frame(rx(VEHICLE, "HEARTBEAT_MASTER", NMT_STATE=5), 0.0)
-    w.on_frame(rx(VEHICLE, "HEARTBEAT_MASTER_B", NMT_STATE=5), 0.0)
     return w
 
 
-def drive(w: WheelBoard, k: int, torque: float) -> list[float]:
+def drive(w: WheelBoard, k: int, torque: float, source: str | None = None) -> list[float]:
     w.on_frame(rx(IO, "ENCODER_L", ENCODER_COUNT=0, TICK_LOW=k), k * T)
-    command = rx(
-        VEHICLE, "TORQUE_CMD", TORQUE_L=torque, TORQUE_R=torque, MODE=1, TORQUE_CMD_COUNTER=k % 16
-    )
+    signals = {"TORQUE_L": torque, "TORQUE_R": torque, "MODE": 1, "TORQUE_CMD_COUNTER": k % 16}
+    command = Received(Frame(VEHICLE, "TORQUE_CMD", signals), source=source)
     return [
         f.signals["DRIVE_TORQUE"] for f in w.on_frame(command, k * T) if f.name == "MOTOR_DRIVE_L"
     ]
@@ -297,25 +363,37 @@ def takeover_emcy() -> Received:
     )
 
 
-def test_wheel_follows_the_standby_after_its_takeover() -> None:
+def test_wheel_follows_whichever_master_commands_and_no_heartbeat_matters() -> None:
     w = wheel()
-    assert drive(w, 1, 5.0) == [5.0]
-    assert w.on_node_lost("MASTER_B", 0.3) == []  # a standby's lapse is no fault
-    w.on_frame(takeover_emcy(), 0.4)
-    assert w.on_node_lost("MASTER", 0.6) == []  # replaced, not lost
-    assert not w.safe and drive(w, 2, 6.0) == [6.0]
-    out = w.on_node_lost("MASTER_B", 0.9)  # now the master: its loss is the master's
-    assert [f.signals["FAULT_NODE"] for f in out if f.name == "EMCY_WHEEL_L"] == [5]
-    assert w.safe and drive(w, 3, 7.0) == []
+    assert w.heartbeats() == {}
+    assert drive(w, 1, 5.0, source="MASTER") == [5.0]
+    w.on_frame(takeover_emcy(), 0.006)  # what it says changes nothing for the wheel
+    w.on_frame(rx(VEHICLE, "HEARTBEAT_MASTER", NMT_STATE=int(NmtState.STOPPED)), 0.007)
+    assert drive(w, 2, 6.0, source="MASTER_B") == [6.0]  # the standby's, authenticated
+    assert not w.safe and w.armed
 
 
-def test_wheel_without_a_takeover_still_goes_safe_on_master_loss() -> None:
+def test_wheel_without_a_takeover_goes_to_zero_when_the_commands_stop() -> None:
     w = wheel()
     drive(w, 1, 5.0)
-    out = w.on_node_lost("MASTER", 0.4)
-    assert [f.signals["ERROR_CODE"] for f in out if f.name == "EMCY_WHEEL_L"] == ["HEARTBEAT_LOST"]
-    w.on_frame(takeover_emcy(), 0.5)  # too late: latched safe
-    assert w.safe and drive(w, 2, 6.0) == []
+    w.on_frame(takeover_emcy(), 0.008)  # a TAKEOVER, and then nobody commands
+    w.on_frame(rx(IO, "ENCODER_L", ENCODER_COUNT=0, TICK_LOW=4), 4 * T)
+    out = w.on_timeout("TORQUE_CMD", 4 * T)
+    assert [f.signals["ERROR_CODE"] for f in out if f.name == "EMCY_WHEEL_L"] == [
+        "TORQUE_CMD_TIMEOUT"
+    ]
+    assert [f.signals["DRIVE_TORQUE"] for f in out if f.name == "MOTOR_DRIVE_L"] == [0.0]
+
+
+def master_status(h: HmiBoard, state: int = 2) -> dict[str, float]:
+    return {
+        "PITCH": 0.01,
+        "PITCH_RATE": 0.0,
+        "STATE": state,
+        "MASTER_STATUS_COUNTER": 0,
+        **{bit: 0 for bit in h._master_fault_bits},
+        "TORQUE_SATURATED": 0,
+    }
 
 
 def test_hmi_shows_the_takeover_and_balances_on() -> None:
@@ -323,27 +401,35 @@ def test_hmi_shows_the_takeover_and_balances_on() -> None:
     h.start(0.0)
     for name in ("HEARTBEAT_MASTER", "HEARTBEAT_MASTER_B"):
         h.on_frame(rx(VEHICLE, name, NMT_STATE=5), 0.0)
-    status = {
-        "PITCH": 0.01,
-        "PITCH_RATE": 0.0,
-        "YAW": 0.0,
-        "STATE": 2,
-        "MASTER_STATUS_COUNTER": 0,
-        **{bit: 0 for bit in h._master_fault_bits},
-        "TORQUE_SATURATED": 0,
-    }
+    status = master_status(h)
     h.on_frame(rx(VEHICLE, "MASTER_STATUS", **status), 0.01)
     assert h.view().faults == [] and h.view().alive["MASTER_B"]
     h.on_frame(takeover_emcy(), 0.02)
     h.on_node_lost("MASTER", 0.3)
-    h.on_frame(rx(VEHICLE, "MASTER_STATUS", **status), 0.3)
+    h.on_frame(Received(Frame(VEHICLE, "MASTER_STATUS", status), source="MASTER_B"), 0.3)
     view = h.view()
     assert view.master_state == "BALANCING" and not view.master_lost
     assert view.faults == ["MASTER:LOST", "MASTER_B:TAKEOVER"]
     assert view.last_emcy["MASTER_B"] == "TAKEOVER"
     assert h.status_frame().signals["FAULT_MASTER_LOST"] == 0
-    h.on_node_lost("MASTER_B", 0.6)  # and then the standby too
+    h.on_node_lost("MASTER_B", 0.6)  # a heartbeat lapse is shown, not acted on
+    assert h.view().master_state == "BALANCING"
+    h.on_timeout("MASTER_STATUS", 0.6)  # its authenticated status missing: the master lost
     assert h.view().master_state is None and h.view().master_lost
+
+
+def test_hmi_never_shows_a_forged_takeover_or_a_node_only_heartbeats_claim() -> None:
+    h = HmiBoard()
+    h.start(0.0)
+    h.on_frame(rx(VEHICLE, "MASTER_STATUS", **master_status(h)), 0.01)
+    h.on_frame(rx(VEHICLE, "HEARTBEAT_MASTER_B", NMT_STATE=5), 0.02)  # no standby runs
+    h.on_frame(Received(takeover_emcy().frame, fault="auth"), 0.03)  # keyless: fails its MAC
+    h.on_node_lost("MASTER_B", 0.4)
+    view = h.view()
+    assert view.faults == ["MASTER_B:NOT_VERIFIED"] and "MASTER_B" not in view.last_emcy
+    assert view.master_state == "BALANCING" and view.unverified == {"MASTER_B": 1}
+    h.on_task("HMI_STATUS", 1.0)
+    assert h.view().faults == []  # the forgery is past; a heartbeat alone lists nothing
 
 
 # -- a real-time ride: kill -9 of the primary at t = 8 s ---------------------------------

@@ -58,8 +58,9 @@ class Received:
     # True for a frame of a secured message whose MAC verified (with authentication off,
     # whose CRC checked); False for heartbeats, NMT, unsecured messages and bad frames.
     authenticated: bool = False
-    # The node whose SecOC data ID verified it (MASTER or MASTER_B for MASTER's messages);
-    # None where no MAC told.
+    # The node whose SecOC data ID verified it (MASTER or MASTER_B for MASTER's messages;
+    # with authentication off, where no MAC tells them apart, the DBC sender); None for a
+    # frame not authenticated.
     source: str | None = None
 
 

@@ -392,7 +392,7 @@ class HmiBoard(Board):
             heard = node in self._nmt
             if node in self._alive:
                 self._alive[node] = False
-            self._lost[node] = heard and not self._stopped(node)
+            self._lost[node] = heard and self._nmt[node] != self._stopped_name
         return []
 
     def _stopped(self, node: str) -> bool:

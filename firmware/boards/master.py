@@ -471,9 +471,8 @@ class MasterBoard(Board):
         return [self._emergency("BUS_OFF_RECOVERED")]
 
     def stop(self, now: float) -> list[Frame]:
-        was = self.nmt
         super().stop(now)
-        return self._stopped_frames() if was is NmtState.OPERATIONAL else []
+        return [] if self._nmt.halted else self._stopped_frames()
 
     def _stopped_frames(self) -> list[Frame]:
         """Stopped in order: the wheels switched off (an authenticated MODE OFF disarms

@@ -15,10 +15,16 @@ Where none is given, python-can's configuration for the role (``vehicle`` or ``i
 used, then ``socketcan:vcan0`` / ``socketcan:vcan1`` if SocketCAN and the link exist, then
 the loopback multicast fallback (:mod:`firmware.runtime.loopback`). Nothing here knows
 which buses are virtual beyond choosing that default: a real adapter is just a SPEC.
+
+Error frames are the one place where it matters which: `error_frame_is_own` says whether
+an error frame a bus object hands over describes that bus's own controller (a real
+adapter's driver made it) or is a frame another sender put on an emulated bus (which no
+node may take as its own controller's state).
 """
 
 from __future__ import annotations
 
+import functools
 import logging
 import os
 import re
@@ -28,8 +34,10 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import can
+from can.interfaces.virtual import VirtualBus
 from can.util import cast_from_string, load_environment_config, load_file_config
 
+from firmware.runtime.inproc import InProcBus
 from firmware.runtime.loopback import (
     DEFAULT_PORT,
     DEFAULT_PORTS,
@@ -367,3 +375,41 @@ def sniff_hint(spec: BusSpec) -> str:
         pairs = " ".join(f"{key}={_format_value(value)}" for key, value in options.items())
         command += f" --bus-kwargs {pairs}"
     return command
+
+
+# Buses in this process or between processes of one host, with no CAN controller behind
+# them: an error frame on one is a frame some bus object sent, never a driver's report.
+_CONTROLLERLESS_BUSES: tuple[type[can.BusABC], ...] = (VirtualBus, InProcBus)
+_CONTROLLERLESS_MODULES = ("can.interfaces.udp_multicast",)
+_SYS_NET = "/sys/class/net"
+
+
+@functools.lru_cache(maxsize=16)
+def _socketcan_has_controller(channel: str) -> bool:
+    """A SocketCAN link backed by a device (USB, PCI, SPI: ``/sys/class/net/X/device``)
+    has a controller whose driver makes its error frames; a vcan/vxcan link has none, and
+    an error frame on it is one some process wrote to the link."""
+    return os.path.exists(os.path.join(_SYS_NET, channel, "device"))
+
+
+def error_frame_is_own(bus: can.BusABC, msg: can.Message) -> bool:
+    """Whether the error frame `msg`, received on `bus`, describes `bus`'s own controller.
+
+    The one place that decides it. A bus object that knows (the loopback fallback's
+    `LoopbackMulticastBus.own_error_frame`: only the controller faults injected on that
+    object) answers itself; the in-process, virtual and UDP-multicast buses have no
+    controller, so their error frames are other senders' frames; SocketCAN's are the
+    driver's when the link has a device behind it (not on vcan); any other interface is a
+    real adapter whose driver makes them.
+    """
+    own = getattr(bus, "own_error_frame", None)
+    if callable(own):
+        return bool(own(msg))
+    if isinstance(bus, _CONTROLLERLESS_BUSES):
+        return False
+    module = type(bus).__module__
+    if module.startswith(_CONTROLLERLESS_MODULES):
+        return False
+    if module.startswith("can.interfaces.socketcan"):
+        return _socketcan_has_controller(str(bus.channel))
+    return True

@@ -27,9 +27,11 @@ What it guarantees
       (``receive_own_messages=True``), and its acceptance filters act as a controller's
       do: when the frame is sent, so a frame they reject is never queued (it overrides
       `BusABC._apply_filters`, which tells a node to program them: `Node` then lets
-      through only the frames its board receives). Frames queued before `set_filters`
-      stay queued. No file descriptor (`fileno` raises `NotImplementedError`): a node
-      polls it, as it polls a virtual bus.
+      through only the frames its board receives). Error frames pass every filter, as on
+      SocketCAN. Frames queued before `set_filters` stay queued. No file descriptor
+      (`fileno` raises `NotImplementedError`): a node polls it, as it polls a virtual bus.
+    - No controller: an error frame on it is a frame another bus object sent, never this
+      bus's own state (`firmware.runtime.bus.error_frame_is_own`).
 
 Registered as the python-can interface ``inproc`` (pyproject.toml), so
 ``can.Bus(interface="inproc", channel="bench")`` opens one.
@@ -221,13 +223,18 @@ class InProcBus(can.BusABC):
         channel = self.channel_id
         frame = shared_copy(msg, stamp, channel, True)
         frame_id = msg.arbitration_id
+        # Error frames pass every acceptance filter, as on SocketCAN (its error mask, not
+        # its filters, selects them) and on the loopback fallback: a receiver must see
+        # the error frames another sender puts on the bus to count and log them.
+        filtered = not msg.is_error_frame
         for peer in _channels.get(channel, ()):
-            ids = peer._accept_ids
-            if ids is not None:
-                if frame_id not in ids or msg.is_extended_id:
+            if filtered:
+                ids = peer._accept_ids
+                if ids is not None:
+                    if frame_id not in ids or msg.is_extended_id:
+                        continue
+                elif peer._accepts is not None and not peer._accepts(msg):
                     continue
-            elif peer._accepts is not None and not peer._accepts(msg):
-                continue
             if peer is self:
                 if not self.receive_own_messages:
                     continue

@@ -24,6 +24,14 @@ the LAN, and a sender hears its own frames back. This bus:
   process costs it more than the frames it reads); every frame is still received, filtered
   and timestamped on its own.
 
+Error frames: this bus has no CAN controller, so an error frame that comes over the wire
+is a frame another process sent, not the state of this bus's controller (on a real bus no
+node can send one: a controller's driver makes them for its own host). It is handed over
+as a received frame (``is_error_frame``, its class bits in the ID) that `own_error_frame`
+says is not this bus's own. The controller's own faults are injected on the bus object
+(`set_bus_off`): its error frames come out of this object's receive, and only those are
+its own (`firmware.runtime.bus.error_frame_is_own` asks).
+
 Semantics that still differ from CAN: no arbitration, and frames can be lost when a
 receiver falls behind (counted nowhere but in the gaps). Each group+port pair is one bus;
 give each parallel test run its own port.
@@ -46,6 +54,8 @@ import select
 import socket
 import struct
 import time
+import weakref
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -53,6 +63,7 @@ from typing import Any
 import can
 from can import BusABC, CanProtocol, Message
 
+from firmware.runtime.can_errors import CAN_ERR_BUSOFF, CAN_ERR_RESTARTED, candump_id
 from firmware.runtime.loopback_wire import (
     FLAG_BRS,
     FLAG_ERROR,
@@ -97,6 +108,8 @@ class LoopbackStats:
     dropped_foreign: int = 0  # datagrams from outside 127.0.0.0/8 (should never happen)
     malformed: int = 0  # datagrams on our group+port that are not our frames
     dropped_injected: int = 0  # lost on purpose (`drop_every`)
+    remote_error_frames: int = 0  # error frames other senders put on the bus
+    dropped_bus_off: int = 0  # frames neither sent nor received while `set_bus_off`
 
 
 def free_ports(count: int = 1) -> tuple[int, ...]:
@@ -203,6 +216,11 @@ class LoopbackMulticastBus(BusABC):
         # set_filters' filters as (ID, mask, extended or None), for the frames of a burst.
         self._rx_filters: list[tuple[int, int, bool | None]] | None = None
         self._can_protocol = CanProtocol.CAN_FD
+        self._bus_off = False  # `set_bus_off`: the controller has left the bus
+        # Error frames this object made (`set_bus_off`), to hand out before the wire's, and
+        # the ones handed out, for `own_error_frame` (weak: the node drops them once seen).
+        self._own_errors: deque[Message] = deque()
+        self._own_error_frames: weakref.WeakSet[Message] = weakref.WeakSet()
         super().__init__(channel=self.channel, can_filters=can_filters, **kwargs)
 
     @staticmethod
@@ -265,8 +283,51 @@ class LoopbackMulticastBus(BusABC):
                 f"could not send on {self.channel_info}: {error}"
             ) from error
 
+    # -- the controller's own state (fault injection) --------------------------------------
+
+    @property
+    def bus_off(self) -> bool:
+        """True while this bus's controller is bus-off (`set_bus_off`)."""
+        return self._bus_off
+
+    def set_bus_off(self, off: bool) -> None:
+        """Fault injection: this bus's own controller goes bus-off (True) or is restarted
+        (False), as a CAN controller past 255 transmit errors and its driver's restart.
+
+        Each change queues an error frame (``CAN_ERR_BUSOFF``, then ``CAN_ERR_RESTARTED``)
+        that this object's next receive hands out before anything from the wire, and that
+        `own_error_frame` says is its own. While off, nothing goes out and nothing comes
+        in (counted in ``stats.dropped_bus_off``), as a controller off the bus; sends do
+        not raise, as SocketCAN's queue takes frames for a while. A node waiting in
+        ``select`` sees the frame at its next wake-up (a deadline, a frame, its longest
+        wait): nothing on the socket is readable for it.
+        """
+        off = bool(off)
+        if off == self._bus_off:
+            return
+        self._bus_off = off
+        error = Message(
+            timestamp=time.time(),
+            arbitration_id=CAN_ERR_BUSOFF if off else CAN_ERR_RESTARTED,
+            is_extended_id=False,
+            is_error_frame=True,
+            dlc=8,
+            data=bytes(8),
+            channel=self.channel,
+        )
+        self._own_error_frames.add(error)  # before the reader can see it
+        self._own_errors.append(error)
+
+    def own_error_frame(self, msg: Message) -> bool:
+        """Whether error frame `msg` describes this bus's own controller: only those its
+        `set_bus_off` made. An error frame from the wire is another process's frame."""
+        return msg in self._own_error_frames
+
     def send(self, msg: Message, timeout: float | None = None) -> None:
         """Put one frame on the bus (``timeout`` is unused: a loopback send never waits)."""
+        if self._bus_off:
+            self.stats.dropped_bus_off += 1
+            return
         self._send_datagram(self._frame(msg, time.time()))
         self.stats.sent += 1
 
@@ -275,6 +336,9 @@ class LoopbackMulticastBus(BusABC):
         `MAX_BURST_FRAMES` allows: what `send` of each would do, with one wake-up of each
         receiver instead of one per frame. Raises `can.CanOperationError` when a datagram
         cannot be sent; the frames of the datagrams before it are on the bus."""
+        if self._bus_off:
+            self.stats.dropped_bus_off += len(msgs)
+            return
         wire_time = time.time()
         for start in range(0, len(msgs), MAX_BURST_FRAMES):
             chunk = msgs[start : start + MAX_BURST_FRAMES]
@@ -284,6 +348,8 @@ class LoopbackMulticastBus(BusABC):
     def _recv_internal(self, timeout: float | None) -> tuple[Message | None, bool]:
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
+            if self._own_errors:  # the controller's own, before anything on the wire
+                return self._own_errors.popleft(), True
             if self._burst:
                 msg = self._next_of_burst()
                 if msg is not None:
@@ -428,6 +494,11 @@ class LoopbackMulticastBus(BusABC):
         if own and not self.receive_own_messages:
             self.stats.dropped_own += 1
             return None
+        if self._bus_off:  # a controller off the bus hears nothing
+            self.stats.dropped_bus_off += 1
+            return None
+        if flags & FLAG_ERROR and not own:
+            self.stats.remote_error_frames += 1
         self.stats.received += 1
         return Message(
             timestamp=wire_time,  # the same for every receiver, as on a real bus
@@ -514,9 +585,10 @@ def main(argv: list[str] | None = None) -> None:
         name = f"lo{bus.port}"
         try:
             for msg in bus:
-                width = 8 if msg.is_extended_id else 3
+                width = 8 if msg.is_extended_id or msg.is_error_frame else 3
+                ident = candump_id(msg) if msg.is_error_frame else msg.arbitration_id
                 payload = "R" if msg.is_remote_frame else msg.data.hex().upper()
-                line = f"({msg.timestamp:.6f}) {name} {msg.arbitration_id:0{width}X}#{payload}"
+                line = f"({msg.timestamp:.6f}) {name} {ident:0{width}X}#{payload}"
                 print(line, flush=True)  # the frames are this tool's output, not a log
         except KeyboardInterrupt:
             pass

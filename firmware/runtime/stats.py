@@ -50,8 +50,13 @@ class NodeStats:
     period_jitter: dict[str, deque[float]] = field(default_factory=dict)
     ignored_own: int = 0
     ignored_foreign: int = 0
-    error_frames: int = 0
-    bus_losses: Counter[str] = field(default_factory=Counter)  # by role
+    error_frames: int = 0  # every error frame received, the bus's own or not
+    # Of those, the ones another sender put on a bus with no controller behind it
+    # (`firmware.runtime.bus.error_frame_is_own`): no state of this node's.
+    remote_error_frames: int = 0
+    bus_losses: Counter[str] = field(default_factory=Counter)  # by role, told to the board
+    # By role: the own controller's bus-offs back within the grace, never told to the board.
+    brief_bus_offs: Counter[str] = field(default_factory=Counter)
     reopen_attempts: Counter[str] = field(default_factory=Counter)  # by role, failed ones
     # Frames a board sent to a bus that was down (failed and not yet reopened), by name.
     dropped_bus_lost: Counter[str] = field(default_factory=Counter)
@@ -81,7 +86,9 @@ class NodeStats:
             "ignored_own": self.ignored_own,
             "ignored_foreign": self.ignored_foreign,
             "error_frames": self.error_frames,
+            "remote_error_frames": self.remote_error_frames,
             "bus_losses": dict(self.bus_losses),
+            "brief_bus_offs": dict(self.brief_bus_offs),
             "reopen_attempts": dict(self.reopen_attempts),
             "dropped_bus_lost": dict(self.dropped_bus_lost),
         }

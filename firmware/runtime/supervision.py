@@ -1,13 +1,18 @@
 """Bus supervision: a bus lost, back, reopened or given up; error frames.
 
 A bus is lost when (a) its receive raises (``can.CanError``, ``OSError``: an adapter
-unplugged, a driver gone), (b) an error frame carries SocketCAN's bus-off class bit
-(``CAN_ERR_BUSOFF`` in the ID, as python-can's socketcan hands it over), or (c) every send
-on it has failed for `firmware.runtime.transmit.SEND_FAILURE_LOST_S` (a transmit queue
-that never drains: no ACK, nobody else on the bus). The node logs one line naming the role
-and the cause, counts it (``bus_losses``) and calls `Board.on_bus_lost` for every role of
-that bus object, whose frames make the board safe (zero torque, a fault bit, an emergency
-frame on whatever still works). Then, per cause: (a) the bus object is shut down, frames
+unplugged, a driver gone), (b) its own controller went bus-off for longer than
+`BUS_OFF_GRACE_S` (an error frame with SocketCAN's ``CAN_ERR_BUSOFF`` class bit in the ID
+that `firmware.runtime.bus.error_frame_is_own` says is the bus's own, and no frame or
+``CAN_ERR_RESTARTED`` since), or (c) every send on it has failed for
+`firmware.runtime.transmit.SEND_FAILURE_LOST_S` (a transmit queue that never drains: no
+ACK, nobody else on the bus). The node logs one line naming the role and the cause, counts
+it (``bus_losses``) and calls `Board.on_bus_lost` for every role of that bus object, whose
+frames make the board safe (zero torque, a fault bit, an emergency frame on whatever still
+works). A bus-off back within `BUS_OFF_GRACE_S` is logged and counted
+(``brief_bus_offs``), and the board never hears of it: shorter than the wheels' command
+timeout, it cost no board a frame it acts on, and a balance loop latched for it would drop
+the rider for nothing. Then, per cause: (a) the bus object is shut down, frames
 for it are dropped and counted (``dropped_bus_lost``), and the node calls ``reopen(role)``
 every `REOPEN_INTERVAL_S`; (b) the bus object is kept, and any frame received on it again
 (or SocketCAN's ``CAN_ERR_RESTARTED``) means it is back; (c) the node keeps sending, and
@@ -20,7 +25,11 @@ Cause (c) never stops the node: a board alone on its bus waits for the others, s
 CAN controller in error-passive keeps retrying.
 
 Error frames never reach the board. They are counted (``error_frames``) and logged at most
-once per `ERROR_FRAME_LOG_INTERVAL_S`, with the count since the last such line.
+once per `ERROR_FRAME_LOG_INTERVAL_S`, with the count since the last such line. One that
+is not the bus's own (another sender's, on a bus with no controller behind it: the loopback
+fallback, in-process and virtual buses, vcan) says nothing of this node's controller: it is
+counted apart (``remote_error_frames``), logged apart, as a frame no genuine node sends,
+and changes nothing else.
 
 The board's answers (`on_bus_lost`, `on_bus_back`) go to the outbox like every handler's:
 a bus lost while sending is reported after the frames being sent, never in their middle.
@@ -35,6 +44,9 @@ from dataclasses import dataclass
 import can
 
 from firmware.boards.base import Board
+from firmware.boards.wheel import COMMAND_TIMEOUT_S
+from firmware.runtime.bus import error_frame_is_own
+from firmware.runtime.can_errors import CAN_ERR_BUSOFF, CAN_ERR_RESTARTED, error_classes
 from firmware.runtime.receive import Receiver
 from firmware.runtime.routing import Route, Routing
 from firmware.runtime.stats import NodeStats
@@ -46,9 +58,10 @@ log = logging.getLogger("firmware.runtime.node.supervision")
 BUS_GRACE_S = 2.0  # default: how long a lost bus may take to come back before the node stops
 REOPEN_INTERVAL_S = 0.1  # between attempts to reopen a failed bus
 ERROR_FRAME_LOG_INTERVAL_S = 5.0
-# SocketCAN error classes (linux/can/error.h), in the ID of an error frame.
-CAN_ERR_BUSOFF = 0x040
-CAN_ERR_RESTARTED = 0x100
+# How long the own controller may stay bus-off before the board is told (`on_bus_lost`):
+# the wheels' command timeout (they judge the master by its TORQUE_CMD stream alone). A
+# controller back from bus-off within it has cost no wheel a command it would act on.
+BUS_OFF_GRACE_S = COMMAND_TIMEOUT_S
 
 # Why a bus was lost (see the module docstring).
 LOST_FAILED = "failed"  # receive raised: the bus object is shut down and reopened
@@ -88,6 +101,24 @@ class Loss:
     next_attempt: float = 0.0
     attempts: int = 0
     last_error: str | None = None
+    told: bool = False  # the board had `on_bus_lost` (a bus-off: only past the grace)
+
+
+class _Throttle:
+    """At most one log line per interval, saying how many events it stands for."""
+
+    def __init__(self, interval_s: float) -> None:
+        self._interval_s = interval_s
+        self._at: float | None = None
+        self._count = 0  # events since the last line, this one included
+
+    def due(self, now: float) -> int:
+        """Count one event; the events the line stands for when one is due now, else 0."""
+        self._count += 1
+        if self._at is not None and now - self._at < self._interval_s:
+            return 0
+        count, self._at, self._count = self._count, now, 0
+        return count
 
 
 class BusSupervisor:
@@ -125,8 +156,12 @@ class BusSupervisor:
         self._request_stop = request_stop
         self.losses: dict[str, Loss] = {}  # by role: every role of a lost bus object
         self.failure: BusFailure | None = None
-        self._error_log_at: float | None = None  # wall time of the last error-frame line
-        self._error_frames_logged = 0
+        self._bus_off_grace_s = BUS_OFF_GRACE_S
+        # Separate lines: a flood of other senders' error frames must not hide the
+        # controller's own, nor a storm of short bus-offs the rest.
+        self._own_errors_log = _Throttle(ERROR_FRAME_LOG_INTERVAL_S)
+        self._remote_errors_log = _Throttle(ERROR_FRAME_LOG_INTERVAL_S)
+        self._brief_bus_off_log = _Throttle(ERROR_FRAME_LOG_INTERVAL_S)
 
     @property
     def lost_buses(self) -> Mapping[str, str]:
@@ -161,20 +196,45 @@ class BusSupervisor:
             self.back(loss)
 
     def error_frame(self, msg: can.Message, route: Route) -> None:
+        """An error frame received on `route`: counted and logged; the bus's own bus-off
+        starts a loss (told to the board past `BUS_OFF_GRACE_S`), its own restart ends one;
+        another sender's changes nothing."""
         self._stats.error_frames += 1
         now = self.wall()
-        if self._error_log_at is None or now - self._error_log_at >= ERROR_FRAME_LOG_INTERVAL_S:
+        bus = "+".join(route.names)
+        classes = error_classes(msg)
+        data = bytes(msg.data).hex() or "none"
+        if not error_frame_is_own(route.bus, msg):
+            self._stats.remote_error_frames += 1
+            count = self._remote_errors_log.due(now)
+            if count:
+                log.warning(
+                    "%s: error frame from another sender on the %s bus (ID 0x%03X: %s, data "
+                    "%s): no node sends one, and it says nothing of this node's controller, "
+                    "so it changes nothing; %d such in all since the last such line, further "
+                    "ones are counted for %.0f s before the next line",
+                    self._name,
+                    bus,
+                    msg.arbitration_id,
+                    classes,
+                    data,
+                    count,
+                    ERROR_FRAME_LOG_INTERVAL_S,
+                )
+            return
+        count = self._own_errors_log.due(now)
+        if count:
             log.warning(
-                "%s: error frame on the %s bus (ID 0x%03X, data %s), %d in all since the "
+                "%s: error frame on the %s bus (ID 0x%03X: %s, data %s), %d in all since the "
                 "last such line; further ones are counted for %.0f s before the next line",
                 self._name,
-                "+".join(route.names),
+                bus,
                 msg.arbitration_id,
-                bytes(msg.data).hex() or "none",
-                self._stats.error_frames - self._error_frames_logged,
+                classes,
+                data,
+                count,
                 ERROR_FRAME_LOG_INTERVAL_S,
             )
-            self._error_log_at, self._error_frames_logged = now, self._stats.error_frames
         if msg.arbitration_id & CAN_ERR_BUSOFF:
             self.lost(route, LOST_BUS_OFF, "the controller went bus-off (error frame)")
         elif msg.arbitration_id & CAN_ERR_RESTARTED:
@@ -183,19 +243,18 @@ class BusSupervisor:
     # -- lost and back --------------------------------------------------------------------
 
     def lost(self, route: Route, kind: str, cause: str) -> None:
-        """Take note of a lost bus, make the board safe, and (failed) drop the bus object."""
+        """Take note of a lost bus, make the board safe (a bus-off: once past its grace),
+        and (failed) drop the bus object."""
         roles = route.names
         loss = self.losses.get(roles[0])
         if loss is not None and (loss.kind == LOST_FAILED or kind != LOST_FAILED):
             return  # already lost, and the bus object is no worse off than known
         now = self.wall()
-        fresh = loss is None
         if loss is None:
             loss = Loss(roles, kind, cause, now)
             for role in roles:
                 self.losses[role] = loss
-                self._stats.bus_losses[role] += 1
-        else:  # a kept bus (bus-off, no ACK) has now failed outright; the board knows
+        else:  # a kept bus (bus-off, no ACK) has now failed outright
             loss.kind, loss.cause = kind, cause
         if kind == LOST_FAILED:
             self._routing.fail(route)
@@ -206,6 +265,19 @@ class BusSupervisor:
                 log.debug(
                     "%s: shutting down the failed %s bus: %s", self._name, "+".join(roles), error
                 )
+        if kind == LOST_BUS_OFF:
+            log.warning(
+                "%s: the controller of the %s bus went bus-off: the board is told if it is "
+                "not back within %.0f ms",
+                self._name,
+                "+".join(roles),
+                1e3 * self._bus_off_grace_s,
+            )
+            return  # `check` tells the board once the grace is over
+        self._tell(loss)
+
+    def _tell(self, loss: Loss) -> None:
+        """Log the loss, count it, and (once) have the board make itself safe."""
         plan = {
             LOST_FAILED: (
                 f"reopening it for up to {self._grace_s:.1f} s"
@@ -214,28 +286,47 @@ class BusSupervisor:
             ),
             LOST_BUS_OFF: f"waiting up to {self._grace_s:.1f} s for it to come back",
             LOST_NO_ACK: "waiting for a send to succeed",
-        }[kind]
+        }[loss.kind]
         log.warning(
             "%s: lost the %s bus (%s): board in safe state, %s",
             self._name,
-            "+".join(roles),
-            cause,
+            "+".join(loss.roles),
+            loss.cause,
             plan,
         )
-        if fresh:
-            for role in roles:
-                self._outbox.put(self._board.on_bus_lost(role, self._now()))
+        if loss.told:
+            return  # the board knows: a kept bus that has now failed outright
+        loss.told = True
+        for role in loss.roles:
+            self._stats.bus_losses[role] += 1
+        for role in loss.roles:
+            self._outbox.put(self._board.on_bus_lost(role, self._now()))
 
     def back(self, loss: Loss) -> None:
         for role in loss.roles:
             del self.losses[role]
+        # Frames were missed while the bus was down, not lost in transit.
         self._receiver.restart_roles(loss.roles)
-        log.warning(
-            "%s: the %s bus is back after %.2f s",
-            self._name,
-            "+".join(loss.roles),
-            self.wall() - loss.since,
-        )
+        lasted = self.wall() - loss.since
+        if not loss.told and lasted >= self._bus_off_grace_s:
+            self._tell(loss)  # past its grace before a poll's `check` saw it (a stall)
+        if not loss.told:  # a bus-off back within its grace: the board never knew
+            for role in loss.roles:
+                self._stats.brief_bus_offs[role] += 1
+            count = self._brief_bus_off_log.due(self.wall())
+            if count:
+                log.warning(
+                    "%s: the controller of the %s bus is back from bus-off after %.1f ms, "
+                    "within %.0f ms: the board was not told; %d such in all since the last "
+                    "such line",
+                    self._name,
+                    "+".join(loss.roles),
+                    1e3 * lasted,
+                    1e3 * self._bus_off_grace_s,
+                    count,
+                )
+            return
+        log.warning("%s: the %s bus is back after %.2f s", self._name, "+".join(loss.roles), lasted)
         for role in loss.roles:
             self._outbox.put(self._board.on_bus_back(role, self._now()))
 
@@ -247,6 +338,8 @@ class BusSupervisor:
             return  # given up already: the stop is on its way
         now = self.wall()
         for loss in {id(x): x for x in self.losses.values()}.values():
+            if not loss.told and now - loss.since >= self._bus_off_grace_s:
+                self._tell(loss)  # a bus-off past its grace
             if loss.kind == LOST_FAILED and self._reopen is not None and now >= loss.next_attempt:
                 if self._try_reopen(loss):
                     continue
@@ -288,6 +381,8 @@ class BusSupervisor:
         for loss in self.losses.values():
             if loss.kind == LOST_FAILED and self._reopen is not None:
                 waits.append(loss.next_attempt)
+            if not loss.told:
+                waits.append(loss.since + self._bus_off_grace_s)
             if loss.kind != LOST_NO_ACK:
                 waits.append(loss.since + self._grace_s)
         return max(0.0, min(waits) - self.wall()) if waits else None
