@@ -32,6 +32,11 @@ IO_DBC: Path = Path(__file__).resolve().parent / "plant_io.dbc"
 NODE_IDS: Mapping[str, int] = MappingProxyType(
     {"MASTER": 1, "WHEEL_L": 2, "WHEEL_R": 3, "HMI": 4, "MASTER_B": 5}
 )
+# Who may send another node's messages in its place (with the same CAN IDs): the
+# hot-standby master sends MASTER's after it took over (firmware/boards/standby.py). Each
+# substitute MACs them in a SecOC data-ID slot of its own (`can_db.secoc`), so a receiver
+# can tell which of them sent a frame.
+SUBSTITUTES: Mapping[str, tuple[str, ...]] = MappingProxyType({"MASTER": ("MASTER_B",)})
 HEARTBEAT_BASE_ID = 0x700
 EMCY_BASE_ID = 0x080
 
@@ -96,6 +101,7 @@ __all__ = [
     "HEARTBEAT_BASE_ID",
     "IO_DBC",
     "NODE_IDS",
+    "SUBSTITUTES",
     "VEHICLE_DBC",
     "counter_modulo",
     "emcy_name",

@@ -362,6 +362,8 @@ class Codec:
         layout = spec.secured
         assert layout is not None
         if not session.authenticated:
+            # No MAC to tell the slots apart: the DBC sender, as far as this node can tell.
+            session.source, session.repeat = layout.sender, False
             fault = frame_fault(spec, data)
             if fault == REASON_CRC:
                 session.crc_failed(layout)

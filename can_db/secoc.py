@@ -5,29 +5,43 @@ A message whose DBC has a ``*_MAC`` signal is *secured*: its sender appends the 
 of ``AES-CMAC(key, DataID ‖ authentic payload ‖ FV)`` and every receiver recomputes it,
 with a 128-bit key shared by the boards of one scooter (`escooter.keys`).
 
-- DataID: the 11-bit CAN ID as two bytes, big-endian (SecOCDataId), so a MAC of one message
-  is no MAC of another.
+- DataID (SecOCDataId), two bytes, big-endian: the 11-bit CAN ID for the message's DBC
+  sender, so a MAC of one message is no MAC of another. A node that may send the message in
+  its sender's place (`can_db.SUBSTITUTES`: the hot-standby master for MASTER) has a slot of
+  its own, ``(its node id << 11) | CAN ID``: a receiver tells the two apart by the slot that
+  verifies (`SecOCSession.source`), and neither's frame verifies as the other's.
 - Authentic payload: every byte of the frame but the MAC's own, in byte order.
 - FV, the freshness value: 64 bits, big-endian. It is time-based (SecOC's "timestamp"
   freshness, with the host's clock in place of a vehicle's synchronised global time):
   the sender's wall clock in milliseconds, moved to the nearest value whose low bits equal
-  the frame's E2E rolling counter (``*_COUNTER``, tick mod 16 today), and never below the FV
-  of its previous frame. Only those low bits travel (SecOC's truncated freshness value):
-  the counter, unchanged, so the lock-step logic that reads it as tick mod 16 is untouched.
+  the frame's E2E rolling counter (``*_COUNTER``, tick mod 16 for the cyclic messages, +1
+  per frame for the sporadic EMCY), and never below the FV of its previous frame, so frames
+  sent within one millisecond get distinct FVs. Only those low bits travel (SecOC's
+  truncated freshness value): the counter, unchanged, so the lock-step logic that reads it
+  as tick mod 16 is untouched.
 - The receiver rebuilds the full FV from the counter, the frame's bus time stamp (or its
-  own clock, where the stamp is on another clock) and the last FV it accepted of that
-  message: the candidates with those low bits up to that clock + `SKEW_MS` (or
-  `AHEAD_WRAPS` counter wraps past the last FV accepted, for a sender whose burst ran ahead
-  of its clock), down to the last accepted FV (a repeat of that frame is the E2E check's
-  "repeated", not a forgery) and no further back than `MAX_AGE_MS`, tried outward from the
-  likeliest (the clock, or just after the last FV). Each candidate costs one CMAC;
-  normally the first one verifies.
+  own clock, where the stamp is on another clock) and what it accepted of that message in
+  that slot, and tries few candidates (each one more chance for a random MAC): the FVs with
+  those low bits within `SKEW_MS` of the time stamp, and within `AHEAD_WRAPS` counter wraps
+  of the highest FV accepted (a sender whose burst ran ahead of its clock, lock-step faster
+  than real time), the likeliest first. Normally the first one verifies.
+- Anti-replay window (as IPsec's and DTLS's, RFC 4303 §3.4.3, RFC 6347 §4.1.2.6): the
+  highest FV accepted and a bitmap of the FVs accepted within `REPLAY_WINDOW_MS` below it.
+  A candidate already accepted, or older than the window, is not tried; one not accepted
+  yet is, even below the highest. So a forged frame whose MAC matched by chance is taken
+  once and changes one sample: its FV, even ahead of the clock, never makes the genuine
+  stream's next FVs stale (a window that only moved forward did: one forgery 64 ms ahead
+  locked the genuine frames out for as long).
 
-So a frame is taken at most once per FV and never once a newer one was; a replayed old
-log carries FVs older than `MAX_AGE_MS` (another run: rejected) or than the last accepted
-one (this run: rejected), and a rogue sender without the key gets a 24-bit MAC right once in
-16.7 million tries. Frames that fail are rejected with the reason "auth" and logged (once,
-then counted: `AuthLog`), naming the message and its DBC sender.
+Accepted once per FV: a replayed old log carries FVs older than the window or the clock
+(rejected), and a rogue sender without the key gets a 24-bit MAC right once in 16.7
+million tries per candidate (`scripts/forgery_odds.py` prints the odds of every secured
+message). The one exception is the frame accepted last, again, byte for byte (a lock-step
+tick re-sent): it costs no CMAC, is no new data, and comes back as accepted with
+`SecOCSession.repeat` set, so the E2E check sees it as "repeated" (a real-time receiver
+refuses it: `firmware.runtime.receive`). Frames that fail are rejected with the reason
+"auth", counted per message (`SecOCSession.rejected`) and logged (once, then counted:
+`can_db.log_repeats`), naming the message and its DBC sender.
 
 Authentication off (`SecOCSession` without a key, for hardware without AES): the MAC field
 carries the CRC-8 SAE J1850 of `can_db.e2e` in its first byte and zeros in the others, so
@@ -39,36 +53,53 @@ from __future__ import annotations
 import hmac
 import logging
 import time
-from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from dataclasses import dataclass
 
 from cryptography.hazmat.primitives import cmac
 from cryptography.hazmat.primitives.ciphers import algorithms
 
+import can_db
 from can_db.e2e import crc8_j1850
+from can_db.log_repeats import RepeatedLine
 
 log = logging.getLogger(__name__)
 
 KEY_BYTES = 16  # AES-128, as SecOC's CMAC profiles
 FV_BYTES = 8  # the full freshness value in the MAC's input
 FV_UNIT_S = 0.001  # one FV step: a millisecond of the sender's clock
+DATA_ID_BYTES = 2  # SecOCDataId
+# A substitute sender's DataID: its node id above the 11 bits of the CAN ID.
+SLOT_SHIFT = 11
 # Clock difference (and rounding to the counter's low bits) tolerated between a sender and
 # its receivers: the FV is within half a counter wrap of the sender's clock, and a board on
-# another host keeps its clock to a few ms (NTP).
+# another host keeps its clock to a few ms (NTP). Candidates on the clock's side come from
+# within this much of it.
 SKEW_MS = 24
-# Oldest FV a receiver accepts behind its clock: a frame that late is stale anyway, and a
-# run that ended that long ago cannot be replayed into this one.
-MAX_AGE_MS = 1000
-# How far past the last FV accepted a frame's may be, in counter wraps: a sender that sent a
-# burst (a backlog of ticks after a stall) runs ahead of its clock by one FV per frame, and
-# a receiver that lost frames of that burst must still find the next one.
-AHEAD_WRAPS = 4
+# How far past the highest FV accepted a frame's may be, in counter wraps: a sender that
+# sent a burst (a backlog of ticks after a stall, or lock-step faster than real time) runs
+# ahead of its clock by one FV per frame, and a receiver that lost up to 2 wraps - 1 frames
+# of that burst must still find the next one. Each wrap is one more candidate.
+AHEAD_WRAPS = 2
+# The anti-replay window below the highest FV accepted: an FV not accepted yet within it is
+# still taken. It must outlast how far a forged frame's FV may run ahead of the genuine
+# stream (SKEW_MS + AHEAD_WRAPS wraps, 56 ms a forgery): only many forgeries within it
+# stacked on one another, at odds of 2^-16 a candidate, could push the highest further.
+REPLAY_WINDOW_MS = 1024
 # A frame's bus time stamp at most this far behind the receiver's clock anchors its FV
 # window (a receiver reading a backlog late still finds the FV at once); one further back,
 # or ahead, is on another clock (an adapter's own, the in-process bus's counter): the
 # receiver's clock anchors then.
 MAX_BACKLOG_S = 5.0
 AUTH_LOG_EVERY_S = 1.0  # failures after the first are logged as counts, at most this often
+
+
+def slot_data_id(frame_id: int, slot: str, sender: str) -> int:
+    """The SecOC DataID of message `frame_id` sent by `slot`: the CAN ID for its DBC
+    `sender` (the MACs of before slots existed), ``node id << 11 | CAN ID`` for another."""
+    if slot == sender:
+        return frame_id
+    return (can_db.NODE_IDS[slot] << SLOT_SHIFT) | frame_id
 
 
 @dataclass(frozen=True)
@@ -84,6 +115,17 @@ class SecuredLayout:
     mac_bytes: int
     counter: str  # the E2E counter signal: the truncated FV
     counter_bits: int
+    # The DataID slots a receiver tries, the DBC sender's first, then its substitutes'
+    # (`can_db.SUBSTITUTES`), each as (node, DataID).
+    slots: tuple[tuple[str, int], ...] = ()
+
+    def slot_of(self, node: str) -> tuple[str, int]:
+        """The slot `node` sends in: its own where it may substitute for the sender, else
+        the sender's (a tool or bench holding the key)."""
+        for slot in self.slots:
+            if slot[0] == node:
+                return slot
+        return self.slots[0] if self.slots else (self.sender, self.frame_id)
 
     def authentic(self, data: bytes | bytearray) -> bytes:
         """The payload without the MAC field, in byte order."""
@@ -107,10 +149,12 @@ class Authenticator:
             )
         self._base = cmac.CMAC(algorithms.AES(bytes(key)))
 
-    def tag(self, frame_id: int, authentic: bytes, fv: int, length: int) -> bytes:
+    def tag(self, data_id: int, authentic: bytes, fv: int, length: int) -> bytes:
         """The first `length` bytes of CMAC(DataID ‖ authentic ‖ FV)."""
         mac = self._base.copy()
-        mac.update(frame_id.to_bytes(2, "big") + authentic + fv.to_bytes(FV_BYTES, "big"))
+        mac.update(
+            data_id.to_bytes(DATA_ID_BYTES, "big") + authentic + fv.to_bytes(FV_BYTES, "big")
+        )
         return mac.finalize()[:length]
 
 
@@ -133,67 +177,82 @@ class TxFreshness:
         return fv
 
 
-@dataclass
 class RxFreshness:
-    """Receiver side of one message: the last FV accepted, and the candidates of a frame."""
+    """Receiver side of one message in one slot: the anti-replay window (the highest FV
+    accepted, a bitmap of those accepted below it) and the candidates of a frame."""
 
-    bits: int
-    last: int | None = None
-    modulus: int = field(init=False)
+    def __init__(self, bits: int, window: int = REPLAY_WINDOW_MS) -> None:
+        self.modulus = 1 << bits
+        self.window = window
+        self.highest: int | None = None
+        self._seen = 0  # bit i: FV highest − i was accepted (i < window)
+        self.latest: bytes | None = None  # the frame accepted last (a re-sent one is that)
 
-    def __post_init__(self) -> None:
-        self.modulus = 1 << self.bits
+    def seen(self, fv: int) -> bool:
+        """Accepted already, or too old to tell (below the window)."""
+        highest = self.highest
+        if highest is None or fv > highest:
+            return False
+        age = highest - fv
+        return age >= self.window or bool(self._seen >> age & 1)
 
-    def candidates(self, counter: int, now_ms: int) -> Iterator[int]:
-        """FVs with low bits `counter` the frame may carry, the likeliest first (module
-        doc): outward from the clock, or from just after the last FV accepted when that is
-        ahead of the clock."""
+    def candidates(self, counter: int, now_ms: int) -> list[int]:
+        """FVs with low bits `counter` the frame may carry and that were not accepted yet,
+        the likeliest first (module doc): within `SKEW_MS` of the clock, and within
+        `AHEAD_WRAPS` wraps of the highest FV accepted, on both sides (a stream that runs
+        ahead of the clock, lock-step faster than real time, follows its highest FV: one a
+        forgery pushed ahead must not lose it)."""
         m = self.modulus
-        high = now_ms + SKEW_MS
-        low = now_ms - MAX_AGE_MS
+        spans = [(now_ms - SKEW_MS, now_ms + SKEW_MS)]
         expected = now_ms
-        if self.last is not None:
-            high = max(high, self.last + AHEAD_WRAPS * m)
-            low = max(low, self.last)
-            expected = max(expected, self.last + 1)
-        nearest = expected + (counter - expected + m // 2) % m - m // 2
-        above, below = nearest, nearest - m
-        while above <= high or below >= low:
-            if low <= above <= high:
-                yield above
-            if low <= below <= high:
-                yield below
-            above += m
-            below -= m
+        highest = self.highest
+        if highest is not None:
+            reach = AHEAD_WRAPS * m
+            spans.append((highest - reach + 1, highest + reach))
+            expected = max(expected, highest + 1)
+        floor = highest - self.window + 1 if highest is not None else None
+        found = set()
+        for low, high in spans:
+            if floor is not None:
+                low = max(low, floor)
+            fv = low + (counter - low) % m
+            while fv <= high:
+                if not self.seen(fv):
+                    found.add(fv)
+                fv += m
+        return sorted(found, key=lambda fv: (abs(fv - expected), fv))
 
-    def accept(self, fv: int) -> None:
-        if self.last is None or fv > self.last:
-            self.last = fv
+    def accept(self, fv: int, data: bytes | None = None) -> None:
+        """`fv` verified (or was sent by this node): never again."""
+        highest = self.highest
+        if highest is None or fv > highest:
+            shift = fv - highest if highest is not None else self.window
+            kept = (self._seen << shift) & ((1 << self.window) - 1) if shift < self.window else 0
+            self._seen = kept | 1
+            self.highest = fv
+        else:
+            self._seen |= 1 << (highest - fv)
+        self.latest = data
 
 
 class AuthLog:
     """The lines of one message's failures: the first at once, then the count at most every
-    `AUTH_LOG_EVERY_S` while they go on (a rogue sender floods; the log must not)."""
+    `AUTH_LOG_EVERY_S` while they go on (a rogue sender floods; the log must not), and
+    `flush` says how many came after the last line."""
 
     def __init__(self, clock: Callable[[], float] = time.monotonic) -> None:
         self._clock = clock
-        self.total = 0
-        self._unlogged = 0
-        self._logged_at: float | None = None
+        self._line = RepeatedLine(log, AUTH_LOG_EVERY_S)
+
+    @property
+    def total(self) -> int:
+        return self._line.total
 
     def failure(self, level: int, text: str) -> None:
-        self.total += 1
-        now = self._clock()
-        if self._logged_at is None or now - self._logged_at >= AUTH_LOG_EVERY_S:
-            if self._unlogged:
-                text = f"{text} ({self._unlogged} more since the last line)"
-            else:
-                text = f"{text}; further failures are counted"
-            log.log(level, "%s", text)
-            self._logged_at = now
-            self._unlogged = 0
-        else:
-            self._unlogged += 1
+        self._line.emit(self._clock(), level, text)
+
+    def flush(self) -> bool:
+        return self._line.flush(self._clock())
 
 
 class SecOCSession:
@@ -201,7 +260,9 @@ class SecOCSession:
 
     A `Codec` given a session (`Codec.with_session`) fills the MAC of every secured frame it
     encodes and verifies it in `decode_checked`; one session per node, since the freshness
-    is the node's own.
+    is the node's own. After each `verify`, `source` names the slot's node that verified the
+    frame (None when it failed) and `repeat` says whether it was the latest accepted frame
+    again, byte for byte.
     """
 
     def __init__(
@@ -214,9 +275,12 @@ class SecOCSession:
         self._auth = Authenticator(key) if key is not None else None
         self._clock = clock
         self._tx: dict[int, TxFreshness] = {}
-        self._rx: dict[int, RxFreshness] = {}
+        self._rx: dict[tuple[int, str], RxFreshness] = {}
         self._logs: dict[int, AuthLog] = {}
         self.rejected: dict[str, int] = {}  # secured message → frames rejected
+        self.source: str | None = None  # the last verify's slot (module doc)
+        self.repeat = False  # the last verify's frame was the latest accepted again
+        self.cmacs = 0  # CMACs computed by verify: what frames cost this node
 
     @property
     def authenticated(self) -> bool:
@@ -226,45 +290,67 @@ class SecOCSession:
         return int(self._clock() / FV_UNIT_S)
 
     def protect(self, layout: SecuredLayout, data: bytearray, counter: int) -> None:
-        """Write the MAC of `data` (its counter `counter`) into its MAC field."""
+        """Write the MAC of `data` (its counter `counter`) into its MAC field, in this
+        node's slot (`SecuredLayout.slot_of`)."""
         if self._auth is None:
             return  # the codec's frame carries the unauthenticated CRC already
         tx = self._tx.get(layout.frame_id)
         if tx is None:
             tx = self._tx[layout.frame_id] = TxFreshness(layout.counter_bits)
         fv = tx.next(counter, self._now_ms())
+        slot, data_id = layout.slot_of(self.node)
+        tag = self._auth.tag(data_id, layout.authentic(data), fv, layout.mac_bytes)
+        data[layout.mac_byte : layout.mac_byte + layout.mac_bytes] = tag
         # What this node sent is as good as accepted: a copy of it played back later is
         # stale to this node too, so only a second sender's newer frame verifies here (a
         # duplicate node id, firmware.runtime.receive), never a replay of its own.
-        self._rx_freshness(layout).accept(fv)
-        tag = self._auth.tag(layout.frame_id, layout.authentic(data), fv, layout.mac_bytes)
-        data[layout.mac_byte : layout.mac_byte + layout.mac_bytes] = tag
+        rx = self._rx_freshness(layout, slot)
+        if not rx.seen(fv):
+            rx.accept(fv)  # no bytes: a copy of this node's frame is no repeat to it
 
-    def _rx_freshness(self, layout: SecuredLayout) -> RxFreshness:
-        rx = self._rx.get(layout.frame_id)
+    def _rx_freshness(self, layout: SecuredLayout, slot: str) -> RxFreshness:
+        key = (layout.frame_id, slot)
+        rx = self._rx.get(key)
         if rx is None:
-            rx = self._rx[layout.frame_id] = RxFreshness(layout.counter_bits)
+            rx = self._rx[key] = RxFreshness(layout.counter_bits)
         return rx
 
     def verify(
         self, layout: SecuredLayout, data: bytes, counter: int, stamp: float | None = None
     ) -> bool:
-        """True when `data`'s MAC verifies with a fresh FV (which is then the last one
-        accepted); False, logged, otherwise. `stamp`: the frame's bus time stamp [s], which
-        anchors the FV window when it is plausible (`MAX_BACKLOG_S`)."""
+        """True when `data`'s MAC verifies in one of the message's slots with an FV not
+        accepted before (which is then accepted) or `data` is the latest accepted frame
+        again (`repeat`); False, counted and logged, otherwise. `source`: the slot's node.
+        `stamp`: the frame's bus time stamp [s], which anchors the FV window when it is
+        plausible (`MAX_BACKLOG_S`)."""
         auth = self._auth
         assert auth is not None, "verify() needs a key; without one the codec checks the CRC"
-        rx = self._rx_freshness(layout)
-        field = bytes(data[layout.mac_byte : layout.mac_byte + layout.mac_bytes])
+        self.source = None
+        self.repeat = False
+        data = bytes(data)
+        field = data[layout.mac_byte : layout.mac_byte + layout.mac_bytes]
         authentic = layout.authentic(data)
         wall = now = self._clock()
         if stamp is not None and 0.0 <= wall - stamp <= MAX_BACKLOG_S:
             now = stamp
-        for fv in rx.candidates(counter, int(now / FV_UNIT_S)):
-            tag = auth.tag(layout.frame_id, authentic, fv, layout.mac_bytes)
-            if hmac.compare_digest(tag, field):
-                rx.accept(fv)
+        now_ms = int(now / FV_UNIT_S)
+        slots = layout.slots or ((layout.sender, layout.frame_id),)
+        for slot, _ in slots:
+            rx = self._rx.get((layout.frame_id, slot))
+            if rx is not None and rx.latest == data:
+                self.source, self.repeat = slot, True
                 return True
+        # The DBC sender's slot first (the usual sender), then the substitutes', each with
+        # its own window: a frame that verifies nowhere costs every slot's candidates.
+        for slot, data_id in slots:
+            rx = self._rx_freshness(layout, slot)
+            for fv in rx.candidates(counter, now_ms):
+                self.cmacs += 1
+                tag = auth.tag(data_id, authentic, fv, layout.mac_bytes)
+                if hmac.compare_digest(tag, field):
+                    rx.accept(fv, data)
+                    self.source = slot
+                    return True
         self.rejected[layout.name] = self.rejected.get(layout.name, 0) + 1
         late = wall - stamp if stamp is not None and stamp > 1e9 else 0.0  # a Unix time?
         if late > MAX_BACKLOG_S:
@@ -287,6 +373,17 @@ class SecOCSession:
         self._log(layout).failure(logging.WARNING, self._about(layout, text))
         return False
 
+    def replayed(self, layout: SecuredLayout) -> None:
+        """A receiver refused the latest accepted frame again (`repeat`): in real time no
+        sender repeats a frame byte for byte, so it is a replay; counted and logged as a
+        failure."""
+        self.rejected[layout.name] = self.rejected.get(layout.name, 0) + 1
+        text = (
+            f"{layout.name} from {self.source or layout.sender} came again byte for byte: a "
+            "replay of its latest frame, rejected"
+        )
+        self._log(layout).failure(logging.WARNING, self._about(layout, text))
+
     def crc_failed(self, layout: SecuredLayout) -> None:
         """Authentication off, and a secured frame failed its CRC: perhaps a MAC."""
         self.rejected[layout.name] = self.rejected.get(layout.name, 0) + 1
@@ -296,10 +393,16 @@ class SecOCSession:
         )
         self._log(layout).failure(logging.WARNING, self._about(layout, text))
 
+    def flush_logs(self) -> None:
+        """Log how many failures came after each message's last line (at the node's stop,
+        or whenever a summary is due)."""
+        for entry in self._logs.values():
+            entry.flush()
+
     def _log(self, layout: SecuredLayout) -> AuthLog:
         entry = self._logs.get(layout.frame_id)
         if entry is None:
-            entry = self._logs[layout.frame_id] = AuthLog()
+            entry = self._logs[layout.frame_id] = AuthLog(self._clock)
         return entry
 
     def _about(self, layout: SecuredLayout, text: str) -> str:

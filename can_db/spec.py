@@ -10,9 +10,10 @@ from dataclasses import dataclass
 
 from cantools.database.can import Message, Signal
 
+import can_db
 from can_db.compiled import Checks, MessagePlan, compile_message, is_integral
 from can_db.e2e import COUNTER_SUFFIX, CRC_SUFFIX, MAC_SUFFIX
-from can_db.secoc import SecuredLayout
+from can_db.secoc import SecuredLayout, slot_data_id
 
 # Reasons `Codec.check` returns; EMCY FAULT_DETAIL has a choice of the same name, upper-case.
 REASON_LENGTH = "length"
@@ -68,16 +69,23 @@ def secured_layout(message: Message, mac: Signal, counter: Signal | None) -> Sec
         )
     if len(message.senders) != 1:
         raise ValueError(f"{message.name} is secured but has senders {message.senders}: give one")
+    sender = message.senders[0]
+    slots: tuple[str, ...] = (sender,)
+    # A substitute sends the sender's messages, not its emergencies: those are the node's
+    # own (the standby's are EMCY_MASTER_B), and a slot no one uses only adds candidates.
+    if message.frame_id != can_db.EMCY_BASE_ID + can_db.NODE_IDS.get(sender, -1):
+        slots += can_db.SUBSTITUTES.get(sender, ())
     return SecuredLayout(
         name=message.name,
         frame_id=message.frame_id,
-        sender=message.senders[0],
+        sender=sender,
         length=message.length,
         mac_signal=mac.name,
         mac_byte=mac.start // 8,
         mac_bytes=mac.length // 8,
         counter=counter.name,
         counter_bits=counter.length,
+        slots=tuple((slot, slot_data_id(message.frame_id, slot, sender)) for slot in slots),
     )
 
 

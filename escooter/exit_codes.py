@@ -14,7 +14,7 @@ EXIT_OK = 0  # the scenario ran to its end and the rider stayed up
 EXIT_FAILURE = 1  # the tool could not do its job: a bus failed, a node crashed, the disk filled
 EXIT_USAGE = 2  # the input was wrong (nothing was started): as argparse's own usage errors
 EXIT_FELL = 3  # the body fell (metrics `fell`: its tilt passed 45 deg)
-EXIT_SAFETY_STOP = 4  # a board went safe for a fault and stayed so (its last EMCY), no fall
+EXIT_SAFETY_STOP = 4  # a board went safe for a fault and stayed so (its last authenticated EMCY)
 EXIT_ENDED_EARLY = 5  # the run stopped before the scenario's end, rider upright, no other cause
 EXIT_INTERRUPTED = 130  # SIGINT, as a shell reports it (128 + 2)
 EXIT_TERMINATED = 143  # SIGTERM (128 + 15): every node was stopped first
@@ -27,7 +27,10 @@ TABLE: tuple[tuple[int, str], ...] = (
     (EXIT_INTERRUPTED, "stopped by SIGINT (Ctrl-C); every node was stopped first"),
     (EXIT_TERMINATED, "stopped by SIGTERM; every node was stopped first"),
     (EXIT_FAILURE, "the tool failed: a bus, a node, or the disk (the line on stderr says)"),
-    (EXIT_SAFETY_STOP, "a safety stop: a board's last EMCY is a fault never cleared, no fall"),
+    (
+        EXIT_SAFETY_STOP,
+        "a safety stop: a board's last authenticated EMCY is a fault never cleared, no fall",
+    ),
     (EXIT_ENDED_EARLY, "the run stopped before the scenario's end, rider upright"),
 )
 

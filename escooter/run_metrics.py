@@ -5,11 +5,14 @@ process and what the hypervisor took, read after the run from the nodes' result 
 from __future__ import annotations
 
 import json
+import logging
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from escooter.emergencies import NO_KEY, JudgedEmergencies, judge_emergencies
 from escooter.host_steal import StealMonitor
+from escooter.keys import KeyFileError, Security
 from escooter.process_cpu import CpuMonitor
 from escooter.recorder import Recording, latched_faults
 from firmware.boards.base import IO, VEHICLE
@@ -18,6 +21,8 @@ from firmware.runtime.stats import percentile
 
 if TYPE_CHECKING:  # the launcher imports this module
     from escooter.launch import Child, LaunchConfig
+
+log = logging.getLogger(__name__)
 
 DEFAULT_BITRATE = 1_000_000  # a SPEC without one: CAN's highest standard bitrate
 
@@ -66,6 +71,7 @@ def run_metrics(
     bitrate = specs[VEHICLE].bitrate or DEFAULT_BITRATE
     if span > 0:
         bus_load = 100.0 * recording.vehicle_bits / span / bitrate
+    judged = _judged_emergencies(config, recording)
     cpu_per_tick = None
     window = plant.get("run_window")
     if window and period and plant.get("simulated_s"):
@@ -74,10 +80,14 @@ def run_metrics(
         mode=config.mode,
         frames=dict(sorted(recording.frames.items())),
         unknown_frames=sum(recording.unknown.values()),
-        # Every EMCY frame: [time stamp, EMCY message, error code]; and the boards whose
-        # last EMCY is a fault never cleared (a safety stop): {EMCY message: code}.
-        emergencies=[list(e) for e in recording.emergencies],
-        latched_faults=latched_faults(recording.emergencies),
+        # Every EMCY frame a board sent (its MAC verifies): [time stamp, EMCY message, error
+        # code]; the boards whose last EMCY is a fault never cleared (a safety stop):
+        # {EMCY message: code}; and the frames on EMCY IDs no board sent: [time stamp, EMCY
+        # message, the code claimed, why refused] (escooter/emergencies.py).
+        emergencies=[list(e) for e in judged.genuine],
+        latched_faults=latched_faults(judged.genuine),
+        unauthenticated_emergencies=[list(e) for e in judged.suspicious],
+        emergencies_authenticated=judged.authenticated,
         recorder_dropped=sum(recording.dropped.values()),
         lost_frames=lost,
         bad_frames=bad,
@@ -101,3 +111,17 @@ def run_metrics(
         logs={role: str(config.log_dir / f"{role}.log") for role in (VEHICLE, IO)},
     )
     return metrics
+
+
+def _judged_emergencies(config: LaunchConfig, recording: Recording) -> JudgedEmergencies:
+    """The run's EMCY frames sorted by their MAC with the key its nodes were given."""
+    try:
+        key = Security.from_options(config.secoc_key, config.no_auth).key
+    except KeyFileError as error:
+        # The nodes read it at their start; gone since, no frame can be verified, and none
+        # is taken for a board's word.
+        log.warning("the run's EMCY frames cannot be verified: %s", error)
+        judged = JudgedEmergencies(authenticated=True)
+        judged.suspicious = [(*e, NO_KEY) for e in recording.emergencies]
+        return judged
+    return judge_emergencies(recording.emergency_frames, key, config.mode == "realtime")

@@ -578,10 +578,14 @@ def _payloads(message: Message, rng) -> list[bytes]:
         out.append(bytes(data))
     out += [rng.randbytes(message.length - 1), rng.randbytes(message.length + 1)]
     out += [bytes(message.length), b"\xff" * message.length]
-    if crc is None:
-        # One valid payload for sure: random bytes seldom hit the choices of a message that
-        # is all enumerations (the NMT command: 5 commands × 6 node ids of 65,536).
-        out.append(message.encode({s.name: _mid_value(s) for s in message.signals}))
+    # One valid payload for sure: random bytes seldom hit the choices of a message that is
+    # mostly enumerations (the NMT command: 5 commands × 6 node ids of 65,536; an EMCY: 21
+    # error codes of 65,536, its CRC right once in 256).
+    valid = bytearray(message.encode({s.name: _mid_value(s) for s in message.signals}))
+    if crc is not None:
+        i = crc.start // 8
+        valid[i] = crc8_j1850(bytes(valid[:i] + valid[i + 1 :]))
+    out.append(bytes(valid))
     return out
 
 

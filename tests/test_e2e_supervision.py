@@ -159,8 +159,9 @@ def test_restart_goes_back_to_nodata() -> None:
 @pytest.mark.parametrize("offset", range(16))
 def test_two_interleaved_senders_are_invalid_within_a_few_frames(offset: int) -> None:
     """A second sender on the same ID, its own counter, at the same rate: INVALID within
-    eight frames (four periods, 20 ms at 200 Hz) from the first rogue frame, whatever its
-    counter's offset from the legitimate one."""
+    nine frames (4.5 periods, 22.5 ms at 200 Hz) from the first rogue frame, whatever its
+    counter's offset from the legitimate one (one frame more than a stream that forgave
+    no odd frame: the first rogue frame a step or two ahead looks like one forgery)."""
     sup = valid()
     legit, rogue = 8, 8 + offset
     t = 8 * T
@@ -174,7 +175,7 @@ def test_two_interleaved_senders_are_invalid_within_a_few_frames(offset: int) ->
         if sup.state is E2EState.INVALID:
             break
     assert sup.state is E2EState.INVALID, f"offset {offset}: still {sup.state}"
-    assert frame < 8, f"offset {offset}: INVALID only after {frame + 1} frames"
+    assert frame < 9, f"offset {offset}: INVALID only after {frame + 1} frames"
 
 
 def test_config_refuses_nonsense() -> None:
@@ -195,3 +196,40 @@ def test_lockstep_repeats_are_re_sent_ticks_not_stale_data() -> None:
     for _ in range(10):
         assert sup.frame(7, "repeated", None).status is E2EStatus.REPEATED
     assert sup.state is E2EState.VALID
+
+
+@pytest.mark.parametrize("forged", range(16))
+def test_one_forged_frame_changes_one_sample_whatever_its_counter(forged: int) -> None:
+    """A forgery whose MAC matched by chance (SecOC let it through) with any counter, between
+    two genuine frames: the next genuine frames are OK and usable, the stream stays VALID;
+    at most the forged frame itself is out of sequence, or takes the genuine one's counter
+    (then that one is a repeat: the forgery replaced one sample)."""
+    sup = valid()
+    t = 8 * T
+    sup.frame(8, None, t)
+    sup.frame(forged, None, t + T / 2)
+    checks = [sup.frame(c, None, t + k * T) for k, c in enumerate((9, 10, 11, 12), start=1)]
+    statuses = [c.status for c in checks]
+    if forged == 9:
+        assert statuses[0] is E2EStatus.REPEATED and checks[0].usable
+        statuses = statuses[1:]
+    assert all(s is E2EStatus.OK for s in statuses), (forged, statuses)
+    assert all(c.usable and c.state is E2EState.VALID for c in checks), forged
+
+
+def test_forgeries_now_and_then_over_a_long_stream_never_invalidate_it() -> None:
+    """One forged frame (random counter) every 17 periods over 2,000 frames: every genuine
+    frame but a forgery's twin stays usable."""
+    import random
+
+    rng = random.Random(7)
+    sup = valid()
+    t, refused = 8 * T, 0
+    for k in range(8, 2008):
+        check = sup.frame(k % 16, None, t)
+        refused += not check.usable
+        if k % 17 == 0:
+            sup.frame(rng.randrange(16), None, t + T / 2)
+        t += T
+    assert sup.state is E2EState.VALID
+    assert refused == 0

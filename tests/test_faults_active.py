@@ -4,7 +4,7 @@ a board acts on), the history is what was sent (emergency frames, their count).
 Board logic first (frames in, frames out); then whole rides: the in-process lock-step bench
 and the multi-process real-time run, whose vehicle.log must hold no emergency frame at all
 on a normal ride, and whose wheels must still catch a stalled master within the watchdog's
-50 ms, measured from the frames' time stamps, and clear the fault when it is back.
+3 periods, measured from the frames' time stamps, and clear the fault when it is back.
 """
 
 from __future__ import annotations
@@ -88,7 +88,7 @@ class Wheel:
                 self.frame(command(self.tick, mode=mode))
 
     def lapse(self) -> list[Frame]:
-        """The runtime's watchdog: no good TORQUE_CMD for 50 ms."""
+        """The runtime's watchdog: no good TORQUE_CMD for 3 periods."""
         out = self.board.on_timeout("TORQUE_CMD", self.now)
         self.sent += out
         return out
@@ -119,31 +119,29 @@ def test_the_watchdog_is_not_armed_at_power_up():
     w = Wheel()
     w.run(12, commands=False)
     assert w.lapse() == [] and not w.board.armed
-    w.frame(heartbeat())
+    w.frame(heartbeat())  # a heartbeat arms nothing: it carries no MAC
     w.run(12, commands=False)
-    assert w.lapse() == []  # the master is up, but has commanded nothing yet
+    assert w.lapse() == [] and not w.board.armed
     assert w.status()["FAULT_CMD_TIMEOUT"] == 0 and w.board.active_faults() == []
     assert w.emergencies() == []
 
 
-def test_commands_arm_only_once_the_master_is_operational():
+def test_only_a_valid_balance_command_arms_the_watchdog():
     w = Wheel()
-    w.run(3)  # commands before the master's first heartbeat came
-    w.run(11, commands=False)
+    w.frame(command(1, fault="auth"))  # forged: fails its MAC
+    w.run(3, commands=False)
     assert w.lapse() == [] and not w.board.armed
-    w.frame(heartbeat())
-    w.run(1)
+    w.run(1)  # the master's first authenticated BALANCE command
     assert w.board.armed
-    w.run(11, commands=False)
-    assert w.lapse()[0].signals["ERROR_CODE"] == "TORQUE_CMD_TIMEOUT"
+    w.run(3, commands=False)
+    assert w.lapse()[-1].signals["ERROR_CODE"] == "TORQUE_CMD_TIMEOUT"
 
 
 def test_a_stall_is_active_while_it_lasts_and_stays_in_the_history():
     w = Wheel()
-    w.frame(heartbeat())
     w.run(5)
-    w.run(10, commands=False)  # the master stalls
-    emcy = w.lapse()
+    w.run(3, commands=False)  # the master stalls
+    emcy = [f for f in w.lapse() if f.name == "EMCY_WHEEL_L"]
     assert [f.signals["ERROR_CODE"] for f in emcy] == ["TORQUE_CMD_TIMEOUT"]
     assert w.board.active_faults() == ["CMD_TIMEOUT"]
     status = w.status()
@@ -160,21 +158,30 @@ def test_a_stall_is_active_while_it_lasts_and_stays_in_the_history():
     assert drive.signals["DRIVE_TORQUE"] == 7.0  # followed again
 
 
-@pytest.mark.parametrize("how", ["mode off", "master stopped", "board stopped"])
+@pytest.mark.parametrize("how", ["mode off", "board stopped"])
 def test_an_orderly_stop_disarms_the_watchdog(how: str):
     w = Wheel()
-    w.frame(heartbeat())
     w.run(5)
     if how == "mode off":
-        w.run(1, mode=MODE_OFF)  # the master's last word: the bridge off
-    elif how == "master stopped":
-        w.frame(heartbeat(STOPPED))
+        w.run(1, mode=MODE_OFF)  # the master's last word, authenticated: the bridge off
     else:
         w.board.stop(w.now)
     w.run(12, commands=False)
     assert w.lapse() == [] and not w.board.armed and w.emergencies() == []
-    if how == "master stopped":  # and its heartbeat's silence after STOPPED is no loss
-        assert w.board.on_node_lost("MASTER", w.now + 0.3) == []
+
+
+def test_a_heartbeat_saying_stopped_disarms_nothing():
+    """A dead master's heartbeat forged STOPPED: the wheel still goes to zero and says so."""
+    w = Wheel()
+    w.run(5, commands=True)
+    w.frame(heartbeat(STOPPED))
+    w.run(3, commands=False)
+    emcy = w.lapse()
+    assert [f.signals["ERROR_CODE"] for f in emcy if f.name == "EMCY_WHEEL_L"] == [
+        "TORQUE_CMD_TIMEOUT"
+    ]
+    drives = [f.signals["DRIVE_TORQUE"] for f in emcy if f.name == "MOTOR_DRIVE_L"]
+    assert drives == [0.0]
 
 
 def test_no_fault_when_the_drive_loop_itself_stopped():
@@ -186,27 +193,6 @@ def test_no_fault_when_the_drive_loop_itself_stopped():
     late = w.now + COMMAND_TIMEOUT_S
     assert w.board.on_timeout("TORQUE_CMD", late) == []
     assert w.board.armed and w.board.active_faults() == []
-
-
-def test_master_lost_is_latched_when_its_heartbeat_is_back():
-    """Issue 12 §5: a master that stalled past the heartbeat timeout and resumes is not
-    followed again silently: the wheel stays safe (zero torque) and says so."""
-    w = Wheel()
-    assert w.board.on_node_lost("MASTER", 0.3) == []  # never heard: not monitored yet
-    w.frame(heartbeat())
-    w.run(3)
-    lost = [f for f in w.board.on_node_lost("MASTER", w.now) if f.name == "EMCY_WHEEL_L"]
-    assert lost[0].signals["ERROR_CODE"] == "HEARTBEAT_LOST"
-    assert lost[0].signals["FAULT_NODE"] == can_db.NODE_IDS["MASTER"]
-    assert w.status()["FAULT_MASTER_LOST"] == 1
-    assert w.board.on_node_back("MASTER", w.now) == []  # no NO_ERROR: nothing cleared
-    w.frame(heartbeat())
-    w.sent.clear()
-    w.run(5)  # the master's commands again, for 60 N·m? 5 N·m: none reaches the motor
-    drives = [f.signals["DRIVE_TORQUE"] for f in w.sent if f.name == "MOTOR_DRIVE_L"]
-    assert drives and all(d == 0.0 for d in drives)
-    assert w.status()["FAULT_MASTER_LOST"] == 1
-    assert w.board.safe and "MASTER_LOST" in w.board.active_faults()
 
 
 def test_a_bad_command_shows_in_the_next_status_only():
@@ -350,7 +336,7 @@ def gap_around(stamps: list[float], t: float) -> tuple[float, float] | None:
 
 def unexplained(frames: list[LogFrame]) -> list[tuple[float, str, int]]:
     """The emergency frames that the bus itself does not explain: a TORQUE_CMD_TIMEOUT
-    needs the master's commands to have stopped for the watchdog's 50 ms and to have come
+    needs the master's commands to have stopped for the watchdog's 15 ms and to have come
     back (the old boards fired before the first command and after the last), a
     HEARTBEAT_LOST the master's heartbeat to have stopped for 300 ms, and a NO_ERROR an
     explained fault of the same node before it. On a machine that stalls a process now and
@@ -427,7 +413,7 @@ def test_a_stalled_master_is_caught_within_the_watchdog_and_cleared_when_it_is_b
         assert int(fired.signals["ERROR_CODE"]) == TIMEOUT_CODE and fired.t < gap[1]
         assert int(cleared.signals["ERROR_CODE"]) == NO_ERROR_CODE
         detect = fired.t - gap[0]
-        # 50 ms of watchdog; the rest is the poll and the scheduling of a shared machine.
+        # 15 ms of watchdog; the rest is the poll and the scheduling of a shared machine.
         assert COMMAND_TIMEOUT_S <= detect < COMMAND_TIMEOUT_S + SLACK_S, (wheel, detect)
         assert 0 <= cleared.t - gap[1] < 0.1, (wheel, cleared.t - gap[1])
         statuses = [f for f in frames if f.name == f"WHEEL_STATUS_{wheel[-1]}"]

@@ -95,10 +95,26 @@ def test_master_status_tilt_state_and_fault_bits(board: HmiBoard, vehicle: Codec
     assert v.tilt_deg == pytest.approx(math.degrees(0.1), abs=0.01)
     assert v.master_state == "FAULT"
     assert v.faults == ["MASTER:TILT_CUTOFF", "MASTER:WHEEL_L"]
-    # TORQUE_SATURATED is a flag, not a fault.
+    # TORQUE_SATURATED is a flag, not a fault. A new state shows once two frames say it.
     board.on_frame(rx(vehicle, "MASTER_STATUS", STATE=2, TORQUE_SATURATED=1), 0.02)
+    assert board.view().master_state == "FAULT"
+    board.on_frame(rx(vehicle, "MASTER_STATUS", STATE=2, TORQUE_SATURATED=1), 0.04)
     v = board.view()
     assert v.master_state == "BALANCING" and v.faults == []
+
+
+def test_one_status_saying_another_state_is_never_shown(board: HmiBoard, vehicle: Codec) -> None:
+    """Under a brute force a 16-bit MAC matches now and then: one accepted forgery, between
+    two genuine frames, never reaches the screen."""
+    for t in (0.0, 0.02):
+        board.on_frame(rx(vehicle, "MASTER_STATUS", STATE=2), t)
+    board.on_frame(rx(vehicle, "MASTER_STATUS", STATE=3, FAULT_TILT_CUTOFF=1), 0.03)
+    assert board.view().master_state == "BALANCING" and board.view().faults == []
+    board.on_frame(rx(vehicle, "MASTER_STATUS", STATE=2), 0.04)
+    board.on_frame(rx(vehicle, "WHEEL_STATUS_L", FAULT_CMD_TIMEOUT=0), 0.04)
+    board.on_frame(rx(vehicle, "WHEEL_STATUS_L", FAULT_CMD_TIMEOUT=1, FAULT_ENCODER=1), 0.045)
+    board.on_frame(rx(vehicle, "WHEEL_STATUS_L", FAULT_CMD_TIMEOUT=0), 0.05)
+    assert board.view().master_state == "BALANCING" and board.view().faults == []
 
 
 def test_wheel_fault_bits_are_shown(board: HmiBoard, vehicle: Codec) -> None:
@@ -217,6 +233,7 @@ def test_an_orderly_stop_is_no_fault(board: HmiBoard, vehicle: Codec) -> None:
     board.on_frame(rx(vehicle, "HEARTBEAT_MASTER", NMT_STATE=4), 0.4)
     assert board.view().master_state == "BALANCING"  # what a heartbeat says is not shown
     board.on_frame(rx(vehicle, "MASTER_STATUS", STATE=4), 0.4)
+    board.on_frame(rx(vehicle, "MASTER_STATUS", STATE=4), 0.4)  # its stop frames
     board.on_timeout("MASTER_STATUS", 0.6)
     v = board.view()
     assert v.master_state == "STOPPED" and not v.master_lost and v.faults == []
@@ -231,6 +248,7 @@ def test_a_wheel_fault_is_shown_while_active_and_kept_in_the_history(
     assert board.view().faults == ["WHEEL_L:CMD_TIMEOUT"]
     board.on_frame(rx(vehicle, "EMCY_WHEEL_L", ERROR_CODE="NO_ERROR", ERROR_REGISTER=0), 0.1)
     board.on_frame(rx(vehicle, "WHEEL_STATUS_L", FAULT_CMD_TIMEOUT=0), 0.1)
+    board.on_frame(rx(vehicle, "WHEEL_STATUS_L", FAULT_CMD_TIMEOUT=0), 0.105)
     v = board.view()
     assert v.faults == []
     assert v.last_emcy == {"WHEEL_L": "NO_ERROR"} and v.emcy_counts == {"WHEEL_L": 1}

@@ -9,6 +9,7 @@ from pathlib import Path
 
 from escooter.cli.run import _host_stalls
 from escooter.host_steal import HostStall, StallTracker, StealMonitor, read_steal
+from firmware.boards.wheel import COMMAND_TIMEOUT_S
 
 
 def _write_stat(path: Path, steal: tuple[int, int]) -> None:
@@ -65,7 +66,8 @@ def test_without_proc_stat_nothing_is_measured(tmp_path: Path) -> None:
 
 
 def test_a_failed_run_names_a_stall_past_the_command_timeout_and_no_shorter_one() -> None:
-    said = _host_stalls({"host_stalls": [[1.0, 0, 30.0], [2.0, 1, 100.0]]})
+    shorter = 0.8e3 * COMMAND_TIMEOUT_S  # below the wheels' command timeout
+    said = _host_stalls({"host_stalls": [[1.0, 0, shorter], [2.0, 1, 100.0]]})
     assert "CPU 1 for 100 ms" in said and "1 stall(s)" in said
-    assert _host_stalls({"host_stalls": [[1.0, 0, 40.0]]}) == ""
+    assert _host_stalls({"host_stalls": [[1.0, 0, shorter]]}) == ""
     assert _host_stalls({}) == ""  # a run from before the metric, or no /proc/stat

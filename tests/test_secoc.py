@@ -26,7 +26,7 @@ import pytest
 
 import can_db
 from can_db.codec import Codec
-from can_db.secoc import MAX_AGE_MS, SKEW_MS, SecOCSession
+from can_db.secoc import SKEW_MS, SecOCSession
 from escooter.bench import make_boards, run_lockstep
 from escooter.host_steal import stalls_past_watchdog
 from escooter.keys import KeyFileError, Security, default_key_file, ensure_key, read_key
@@ -155,10 +155,10 @@ def test_forged_replayed_and_stale_frames_are_rejected(plain: Codec) -> None:
         assert wheel.decode_checked(frame)[2] == "auth", frame
     # The latest one again is a repeat of what was applied (the E2E check says "repeated").
     assert wheel.decode_checked(sent[-1])[2] is None
-    # A frame as old as MAX_AGE_MS, to a receiver that has seen nothing yet (an old run's
+    # A frame older than SKEW_MS, to a receiver that has seen nothing yet (an old run's
     # log played into a new run): stale.
     fresh = plain.with_session(SecOCSession(KEY, "WHEEL_R", clock))
-    clock.t += MAX_AGE_MS / 1000 + 2 * SKEW_MS / 1000
+    clock.t += 2 * SKEW_MS / 1000
     assert fresh.decode_checked(sent[5])[2] == "auth"
     # And the stream goes on.
     assert wheel.decode_checked(command(master, 21 % 16))[2] is None
@@ -214,6 +214,133 @@ def test_authentication_off_on_one_side_is_said_on_the_other(
     lines = [r.getMessage() for r in caplog.records]
     assert "TORQUE_CMD from MASTER carries no MAC, only the CRC of authentication off" in lines[0]
     assert "fails the CRC of authentication off: does its sender authenticate?" in lines[1]
+
+
+def test_a_brute_force_changes_one_sample_per_forgery_and_never_locks_the_stream_out(
+    plain: Codec,
+) -> None:
+    """A keyless sender floods random WHEEL_STATUS_L frames (random MAC, its counter random
+    or the genuine stream's next) at 3 kHz between the genuine statuses at 200 Hz: 200,000
+    forged frames. Every genuine frame is accepted, but one whose freshness value a forgery
+    took just before it (the forgery stood in for that one sample); each forgery accepted is
+    accepted once. A window that only moves forward failed this: an accepted forgery's FV
+    ahead of the clock made the next genuine statuses stale."""
+    import random
+
+    rng = random.Random(20)
+    clock = FakeClock()
+    wheel = plain.with_session(SecOCSession(KEY, "WHEEL_L", clock))
+    master = SecOCSession(KEY, "MASTER", clock)
+    layout = plain.secured("WHEEL_STATUS_L")
+    assert layout is not None
+    values = dict(plain.defaults("WHEEL_STATUS_L"))
+    forged_per_period = 15  # 3 kHz against 200 Hz
+    accepted: list[bytes] = []
+    took_its_place = refused = tick = 0
+    while tick * forged_per_period < 200_000:
+        counter = tick % 16
+        values["WHEEL_STATUS_COUNTER"] = counter
+        genuine = bytes(wheel.encode("WHEEL_STATUS_L", values).data)
+        forged_same_counter = False
+        for k in range(forged_per_period):
+            data = bytearray(rng.randbytes(8))
+            fake = counter if k % 2 else rng.randrange(16)
+            data[5] = (data[5] & 0xF0) | fake
+            stamp = clock.t - 0.005 + (k + 1) * 0.005 / (forged_per_period + 1)
+            if master.verify(layout, bytes(data), fake, stamp):
+                accepted.append(bytes(data))
+                forged_same_counter |= fake == counter
+        if not master.verify(layout, genuine, counter, clock.t):
+            refused += 1
+            took_its_place += forged_same_counter
+        else:
+            # The forgeries accepted so far, played back: none is accepted twice.
+            for old in accepted[-3:]:
+                assert not master.verify(layout, old, old[5] & 0x0F, clock.t), old.hex()
+        clock.t += PERIOD_S
+        tick += 1
+    assert len(accepted) >= 3  # the odds: about 3 candidates a frame, 2^16 MACs
+    assert refused == took_its_place, (refused, took_its_place, len(accepted))
+    assert refused <= len(accepted)
+
+
+def test_a_burst_of_emergencies_in_one_millisecond_verifies_at_a_receiver_booted_late(
+    plain: Codec,
+) -> None:
+    """EMCY frames are sporadic, their counter +1 a frame: five within a millisecond get
+    five freshness values, and a receiver started after they were sent (it has accepted
+    nothing of that message) verifies each, once; the compiled codec covers them."""
+    clock = FakeClock()
+    master = plain.with_session(SecOCSession(KEY, "MASTER", clock))
+    assert plain.plan("EMCY_MASTER") is not None and plain.secured("EMCY_MASTER") is not None
+    values = {**plain.defaults("EMCY_MASTER"), "ERROR_CODE": "BAD_FRAME", "FAULT_DETAIL": "AUTH"}
+    burst = []
+    for counter in range(5):
+        burst.append(master.encode("EMCY_MASTER", {**values, "EMCY_COUNTER": (9 + counter) % 16}))
+        burst[-1].timestamp = clock.t
+        clock.t += 0.0002
+    assert len({bytes(f.data[5:]) for f in burst}) == 5
+    clock.t += 0.010
+    wheel = plain.with_session(SecOCSession(KEY, "WHEEL_L", clock))
+    for frame in burst:
+        name, got, fault = wheel.decode_checked(frame)
+        assert (name, fault) == ("EMCY_MASTER", None)
+        assert got["ERROR_CODE"] == 33296 and got["FAULT_DETAIL"] == 9
+        assert wheel.session is not None and wheel.session.source == "MASTER"
+    assert [wheel.decode_checked(f)[2] for f in burst[:-1]] == ["auth"] * 4
+
+
+def test_a_forged_emergency_fails_with_auth(plain: Codec) -> None:
+    clock = FakeClock()
+    hmi = plain.with_session(SecOCSession(KEY, "HMI", clock))
+    values = {**plain.defaults("EMCY_WHEEL_L"), "ERROR_CODE": "NO_ERROR", "EMCY_COUNTER": 3}
+    forged = plain.encode("EMCY_WHEEL_L", values)  # no key: the CRC of authentication off
+    assert hmi.decode_checked(forged) == ("EMCY_WHEEL_L", {}, "auth")
+    bent = bytearray(
+        plain.with_session(SecOCSession(KEY, "WHEEL_L", clock)).encode("EMCY_WHEEL_L", values).data
+    )
+    bent[0] ^= 1  # another error code under a good MAC
+    msg = can.Message(arbitration_id=0x082, data=bent, is_extended_id=False)
+    assert hmi.decode_checked(msg) == ("EMCY_WHEEL_L", {}, "auth")
+
+
+def test_the_standby_macs_the_masters_messages_in_a_slot_of_its_own(plain: Codec) -> None:
+    """MASTER_B, after its takeover, sends TORQUE_CMD and MASTER_STATUS with MASTER's IDs
+    in its own DataID slot: a wheel verifies either and says whose it was; MASTER's MACs are
+    those of DataID = CAN ID, as before slots existed; a standby frame replayed fails."""
+    from cryptography.hazmat.primitives import cmac
+    from cryptography.hazmat.primitives.ciphers import algorithms
+
+    clock = FakeClock()
+    master = plain.with_session(SecOCSession(KEY, "MASTER", clock))
+    standby = plain.with_session(SecOCSession(KEY, "MASTER_B", clock))
+    wheel = plain.with_session(SecOCSession(KEY, "WHEEL_L", clock))
+    session = wheel.session
+    assert session is not None
+    first = command(master, 0)
+    # The reference CMAC over the CAN ID, the authentic bytes and the FV (the clock in ms
+    # moved to the counter's low bits): MASTER's MAC is what it was.
+    fv = int(clock.t * 1000) - 7
+    fv += (0 - fv) % 16
+    mac = cmac.CMAC(algorithms.AES(KEY))
+    mac.update(b"\x01\x10" + bytes(first.data[:5]) + fv.to_bytes(8, "big"))
+    assert bytes(first.data[5:]) == mac.finalize()[:3]
+    assert wheel.decode_checked(first)[2] is None and session.source == "MASTER"
+    clock.t += PERIOD_S
+    taken = command(standby, 1)
+    assert bytes(taken.data[5:]) != bytes(
+        command(plain.with_session(SecOCSession(KEY, "MASTER", FakeClock(clock.t))), 1).data[5:]
+    )
+    assert wheel.decode_checked(taken)[2] is None and session.source == "MASTER_B"
+    clock.t += PERIOD_S
+    assert wheel.decode_checked(command(standby, 2))[2] is None and session.source == "MASTER_B"
+    assert wheel.decode_checked(taken)[2] == "auth" and session.source is None
+    status = {**plain.defaults("MASTER_STATUS"), "STATE": 2, "MASTER_STATUS_COUNTER": 4}
+    hmi = plain.with_session(SecOCSession(KEY, "HMI", clock))
+    assert hmi.decode_checked(standby.encode("MASTER_STATUS", status))[2] is None
+    assert hmi.session is not None and hmi.session.source == "MASTER_B"
+    # Emergencies are each node's own: the standby's are EMCY_MASTER_B, one slot.
+    assert [n for n, _ in plain.secured("EMCY_MASTER").slots] == ["MASTER"]
 
 
 # -- keys -----------------------------------------------------------------------------------

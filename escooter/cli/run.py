@@ -51,8 +51,12 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
             "bit stuffing, at the SPEC's bitrate or 1 Mbit/s), realtime_factor, cpu_ms_per_tick "
             "(each node's user + system CPU per tick over the plant's run, start-up excluded, "
             "and their total; /proc/<pid>/stat), nodes, and "
-            "emergencies (every EMCY frame), latched_faults (the boards whose last EMCY is a fault "
-            "never cleared: a safety stop), host_steal_ms and host_stalls (CPU time the "
+            "emergencies (every EMCY frame a board sent: its MAC verifies with the run's key), "
+            "latched_faults (the boards whose last such EMCY is a fault never cleared: a safety "
+            "stop), unauthenticated_emergencies (frames on EMCY IDs whose MAC does not verify: "
+            "forged, replayed or fuzzed; recorded, never a verdict), emergencies_authenticated "
+            "(false with --no-auth: a CRC is all there is to check, and anyone can forge a "
+            "safety stop), host_steal_ms and host_stalls (CPU time the "
             "hypervisor took, /proc/stat: [time stamp, CPU, ms] of each stall of 20 ms or "
             "more). " + epilog()
         ),
@@ -111,7 +115,8 @@ def _summary(m: dict[str, Any], log_dir: Path) -> str:
             f"TORQUE_CMD jitter p99 {fmt(m.get('period_jitter_ms'), '.3f', ' ms')}",
             f"faults       lost {m['lost_frames']}, bad {m['bad_frames']}, repeated "
             f"{m['repeated_frames']}, deadline misses {m['deadline_misses']}, not recorded "
-            f"{m.get('recorder_dropped', 0)}",
+            f"{m.get('recorder_dropped', 0)}, unauthenticated EMCY "
+            f"{len(m.get('unauthenticated_emergencies') or [])}",
             f"nodes        {nodes}",
             f"files        {log_dir}/: vehicle.log, io.log, trajectory.csv, metrics.json, "
             "plant.json, <node>.json, <node>.out",
@@ -175,6 +180,9 @@ def run(args: argparse.Namespace) -> int:
     if result.error is not None:
         error(f"run: {result.error}")
     m = result.metrics
+    suspicious = _suspicious(m)
+    if suspicious is not None:
+        sys.stderr.write(f"{PROG} run: warning: {suspicious}\n")
     status = ride_status(
         result.status,
         fell=bool(m.get("fell")),
@@ -207,5 +215,14 @@ def _verdict(m: Mapping[str, Any]) -> str:
     latched = m.get("latched_faults") or {}
     if latched:
         faults = ", ".join(f"{sender} {code}" for sender, code in latched.items())
-        return f"safety stop: {faults} (never cleared)"
+        if m.get("emergencies_authenticated", True):
+            return f"safety stop: {faults} (never cleared)"
+        return f"safety stop: {faults} (never cleared; --no-auth: unauthenticated, forgeable)"
     return f"the run ended early, at {fmt(m.get('duration_s'), '.3f', ' s')}"
+
+
+def _suspicious(m: Mapping[str, Any]) -> str | None:
+    """The line on frames on EMCY IDs that no board sent (escooter/emergencies.py)."""
+    from escooter.emergencies import describe
+
+    return describe(m.get("unauthenticated_emergencies") or [])

@@ -166,6 +166,24 @@ class _StatusFeed:
     signals: Mapping[str, float] | None = None
     stale: bool = False
     ticks_at: int = 0  # plant ticks heard when the latest good frame came
+    # A new state (STATE, fault bits, DRIVE_MODE) heard once, not yet shown: it shows once a
+    # second frame in a row says it, so that one accepted forgery (a 16-bit MAC matches now
+    # and then under a brute force) never shows a state its sender is not in.
+    pending: tuple[int, ...] | None = None
+
+    def heard(self, signals: Mapping[str, float], state: tuple[str, ...], ticks: int) -> None:
+        """A good frame: shown at once if it says the state shown, else once confirmed."""
+        said = tuple(int(signals.get(name, 0)) for name in state)
+        shown = (
+            None
+            if self.signals is None
+            else tuple(int(self.signals.get(name, 0)) for name in state)
+        )
+        self.stale, self.ticks_at = False, ticks
+        if shown is None or said == shown or said == self.pending:
+            self.signals, self.pending = dict(signals), None
+        else:
+            self.pending = said
 
     def lapse(self, ticks: int | None) -> None:
         """Its watchdog lapsed; `ticks`: plant ticks heard so far, None without a plant."""
@@ -206,6 +224,13 @@ class HmiBoard(Board):
         # Names from the DBC, so a renamed or added fault bit shows without a code change.
         self._master_fault_bits = self._fault_bits(MASTER_STATUS)
         self._wheel_fault_bits = {n: self._fault_bits(m) for n, m in WHEEL_STATUS.items()}
+        # What a status says of its sender's state, as opposed to its measured values.
+        self._state_signals = (
+            "STATE",
+            "DRIVE_MODE",
+            *self._master_fault_bits,
+            *self._wheel_fault_bits["WHEEL_L"],
+        )
         self._state_names = _choices(v, MASTER_STATUS, "STATE")
         self._display_states = {
             name: raw for raw, name in _choices(v, STATUS, "DISPLAY_STATE").items()
@@ -242,6 +267,7 @@ class HmiBoard(Board):
             n: _choice_value(v, can_db.emcy_name(n), "ERROR_CODE", "NO_ERROR") for n in HEARD_NODES
         }
         self._stopped_name = "STOPPED"  # MASTER_STATUS.STATE's, and the screen's
+        self._wheel_stopped = _choice_value(v, "WHEEL_STATUS_L", "DRIVE_MODE", "STOPPED")
         self._now = 0.0  # the latest time handed to the board
         self._status_by_frame = {MASTER_STATUS: "MASTER", **self._wheel_by_frame}
         self._ticks: int | None = None  # PLANT_TICKs heard; None: no plant on this bus
@@ -363,7 +389,7 @@ class HmiBoard(Board):
         self._unverified_at[node] = now
 
     def _heard(self, feed: _StatusFeed, signals: Mapping[str, float]) -> None:
-        feed.signals, feed.stale, feed.ticks_at = dict(signals), False, self._ticks or 0
+        feed.heard(signals, self._state_signals, self._ticks or 0)
 
     def _on_button(self, pressed: bool, now: float) -> list[Frame]:
         if pressed and not self._button:
@@ -396,10 +422,16 @@ class HmiBoard(Board):
         return []
 
     def _stopped(self, node: str) -> bool:
-        """The master stopped in order: its last authenticated status said so."""
-        if node not in (PRIMARY, STANDBY) or self._master.signals is None:
-            return False
-        return self._state_names.get(int(self._master.signals["STATE"])) == self._stopped_name
+        """The node stopped in order: its last authenticated status said so (the master's
+        STATE, a wheel's DRIVE_MODE STOPPED)."""
+        if node in (PRIMARY, STANDBY):
+            signals = self._master.signals
+            return signals is not None and (
+                self._state_names.get(int(signals["STATE"])) == self._stopped_name
+            )
+        feed = self._wheels.get(node)
+        signals = feed.signals if feed is not None else None
+        return signals is not None and int(signals.get("DRIVE_MODE", 0)) == self._wheel_stopped
 
     def on_node_back(self, node: str, now: float) -> list[Frame]:
         if node in self._alive:

@@ -477,13 +477,12 @@ class MasterBoard(Board):
     def _stopped_frames(self) -> list[Frame]:
         """Stopped in order: the wheels switched off (an authenticated MODE OFF disarms
         their watchdog) and a last MASTER_STATUS saying STOPPED, authenticated, for the
-        HMI (a heartbeat saying so carries no MAC)."""
+        HMI (a heartbeat saying so carries no MAC); twice, as the HMI shows a new state
+        once two frames in a row say it."""
         out = self.output
         pitch, rate = (out.theta, out.theta_dot) if out is not None else (0.0, 0.0)
-        return [
-            _zero_torque(MODE_OFF),
-            self._status_frame(MasterState.STOPPED, pitch, rate, saturated=False),
-        ]
+        status = self._status_frame(MasterState.STOPPED, pitch, rate, saturated=False)
+        return [_zero_torque(MODE_OFF), status, status]
 
     def _emergency(
         self, code: str, register: int = 1, about: str | None = None, detail: str = "NONE"

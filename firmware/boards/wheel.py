@@ -14,43 +14,43 @@ board as a dsPIC runs it; the lock-step clock runs it as
 `firmware.runtime.lockstep.wheel.LockstepWheel`, which drives each encoder sample with the
 command of a fixed number of ticks before, and sends the status with it.
 
-Safety (the fault model, docs/faults.md): the command watchdog is armed by the first valid
-TORQUE_CMD in MODE BALANCE after the master's heartbeat said OPERATIONAL, as CANopen's
-heartbeat consumer monitors a node only once it has heard it and ODrive's axis watchdog
-only matters in closed-loop control; a command in MODE OFF, a master heartbeat saying it
-is no longer OPERATIONAL, or `stop` disarms it. Armed, no valid TORQUE_CMD for 50 ms while
+Safety (the fault model, docs/faults.md): presence and authority come only from
+authenticated frames. The master is judged by its TORQUE_CMD stream alone (a MAC that
+verifies; the primary's or, after a takeover, the hot standby's under its own data ID);
+heartbeats, EMCY and NMT frames carry no proof and arm, disarm or lapse nothing. The
+command watchdog is armed by the first valid TORQUE_CMD in MODE BALANCE, as ODrive's axis
+watchdog only matters in closed-loop control; only a valid command in MODE OFF (or `stop`)
+disarms it. Armed, no valid TORQUE_CMD for `COMMAND_TIMEOUT_PERIODS` control periods while
 the drive loop runs (an encoder sample within the last two periods: the loop that checks
 the watchdog is clocked by the encoder, as ODrive checks its watchdog in its control loop)
-→ the torque ramps to zero, the fault CMD_TIMEOUT is active (FAULT_CMD_TIMEOUT in every
-WHEEL_STATUS) and an emergency TORQUE_CMD_TIMEOUT goes out. The next valid command clears
-the active fault (an emergency NO_ERROR says so once nothing is active) and the wheel
-drives it: a master that stalled for a moment is followed again. The history is what was
-sent: the emergency frames, and their count by code in `fault_history`. A rejected
-TORQUE_CMD (CRC, range, counter) is counted, ignored, and FAULT_CMD_BAD is set in the next
-status frame only ("since the last status frame").
+→ zero torque at once (a wheel never holds a torque nobody commands), the fault CMD_TIMEOUT
+active (FAULT_CMD_TIMEOUT in every WHEEL_STATUS) and an emergency TORQUE_CMD_TIMEOUT about
+the master. The next valid command clears the active fault (an emergency NO_ERROR says so
+once nothing is active) and the wheel drives it: a master that stalled for a moment, or
+the standby that took over, is followed. The history is what was sent: the emergency
+frames, and their count by code in `fault_history`. A rejected TORQUE_CMD (MAC, range,
+counter) is counted, ignored, and FAULT_CMD_BAD is set in the next status frame only
+("since the last status frame"); failing their MAC at an intrusion's rate
+(`firmware.boards.attack_report`), an emergency INTRUSION says so once per attack.
 
-The master lost (`firmware.boards.master_watch`: its heartbeat, once heard, lapsing for
-300 ms unless its last one said STOPPED; the master is MASTER, or the hot-standby MASTER_B
-after its takeover) → FAULT_MASTER_LOST active, zero torque at once and an emergency
-HEARTBEAT_LOST about the master; latched (issue 12 §5): a master back from a stall is not
-followed again silently, the wheel stays safe until it is restarted or reset. The reset is
-CiA 301's NMT command (`firmware.boards.nmt_control`: RESET_NODE or RESET_COMMUNICATION with
-this wheel's node id or 0 = all): only while the master heartbeats OPERATIONAL again does it
-clear the latched faults (the master lost, a duplicate id, the bus error of a bus that is
-back), restart the NMT state machine (a boot-up heartbeat, then OPERATIONAL), send NO_ERROR
-once nothing is active and leave the watchdog disarmed until the next valid command arms it;
-the held command is zero and, in lock-step, the first `delay_periods` drives are zero, as at
-power-up. With the master still missing it refuses: nothing changes, a warning is logged and
-the emergency HEARTBEAT_LOST is sent again. START, STOP and ENTER_PRE_OPERATIONAL are logged
-and ignored.
+NMT (`firmware.boards.nmt_control`): a command for this wheel's node id or 0 is refused
+while it balances (armed, following BALANCE commands), with an emergency NMT_REFUSED once
+per flood; at rest it is acted on as CiA 301 says. A reset (RESET_NODE,
+RESET_COMMUNICATION) clears the latched faults (a duplicate id, the bus error of a bus that
+is back), restarts the NMT state machine (a boot-up heartbeat, then OPERATIONAL), sends
+NO_ERROR once nothing is active and leaves the watchdog disarmed until the next valid
+command arms it; the held command is zero and, in lock-step, the first `delay_periods`
+drives are zero, as at power-up. STOP and ENTER_PRE_OPERATIONAL stop it following commands
+(zero torque) until START or a reset.
 
 E2E (issue 12 §1, `firmware.runtime.e2e_supervision`): TORQUE_CMD is supervised; while its
 stream is INVALID the wheel drives zero, FAULT_CMD_BAD stays set, and an emergency
 BAD_FRAME names the cause (FAULT_DETAIL); VALID again clears it. In real time a command
 that answers samples more than two encoder periods old (or waited on the bus longer than
-the watchdog) is never applied. A frame of this board's id from another sender, or a second
-MASTER heartbeating, is a duplicate node id: latched safe, an emergency DUPLICATE_NODE_ID,
-and with its own id taken the board leaves OPERATIONAL.
+the watchdog) is never applied. A frame of this board's id from another sender, proven by
+authenticated frames, is a duplicate node id: latched safe, an emergency DUPLICATE_NODE_ID,
+and with its own id taken the board leaves OPERATIONAL; unproven (a heartbeat, a replay),
+it is only reported.
 
 A bus lost (`on_bus_lost`) → zero torque at once, not ramped (a dead bus brings no newer
 command, and the old one is stale), FAULT_BUS_ERROR set (it stays set: the DBC's "error
@@ -102,6 +102,7 @@ E2E_DETAIL = {
     "repeated": "COUNTER_REPEATED",
 }
 MODE_OFF, MODE_BALANCE = 0, 1
+STOPPED = 3  # WHEEL_STATUS.DRIVE_MODE of the last status of a driver stopped in order
 # Active faults, by the WHEEL_STATUS bit that shows them (without FAULT_).
 CMD_TIMEOUT, CMD_BAD, MASTER_LOST, BUS_ERROR = "CMD_TIMEOUT", "CMD_BAD", "MASTER_LOST", "BUS_ERROR"
 
@@ -521,11 +522,25 @@ class WheelBoard(Board):
         return [self._emergency("BUS_OFF_RECOVERED")]
 
     def stop(self, now: float) -> list[Frame]:
+        """Zero torque, and a last status saying STOPPED (authenticated, for the HMI: a
+        heartbeat saying so carries no MAC), twice: the HMI shows a new state once two
+        frames in a row say it."""
         super().stop(now)
         self._armed = False
         self._command = 0.0
         self._drop_queued()
-        return [self._drive_frame(0.0)]
+        out = [self._drive_frame(0.0)]
+        status = next((f for f in self._status if f.name.startswith("WHEEL_STATUS_")), None)
+        if status is not None:
+            counter = (int(status.signals["WHEEL_STATUS_COUNTER"]) + 1) % COUNTER_MODULO
+            for step in (1, 2):
+                signals = {
+                    **status.signals,
+                    "WHEEL_STATUS_COUNTER": (counter + step - 1) % COUNTER_MODULO,
+                    "DRIVE_MODE": STOPPED,
+                }
+                out.append(Frame(VEHICLE, status.name, signals))
+        return out
 
     def _emergency(
         self, code: str, register: int = 1, about: str | None = None, detail: str = "NONE"

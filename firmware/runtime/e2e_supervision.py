@@ -18,6 +18,14 @@ The check (`E2ESupervisor.frame`), per frame, from its CRC, its counter and its 
 - ``OK``: the counter moved by 1 … `max_delta_counter` (up to max_delta − 1 frames lost,
   within the tolerance), or the first frame after a (re)start.
 
+One frame off the sequence does not take the stream with it. A WRONG_SEQUENCE frame leaves
+the reference counter where it was: the next frame is OK in step with either (the stream
+went on: the odd one was a forgery whose MAC matched by chance; or the sender did jump, and
+this frame follows its jump). And a frame in step with the reference before the last one is
+OK once per `window` frames (the frame before it moved the reference a step or two ahead:
+a forgery in sequence). So an accepted forgery changes one sample, never the next genuine
+ones; two senders interleaved still break the sequence on nearly every frame.
+
 ``NO_NEW_DATA`` is the arrival-time half: a frame that comes more than
 ``(1 + tolerance_periods)`` periods after the one before it, its counter not moved on
 with the silence (a sender that skipped periods is no late one), brings one NO_NEW_DATA
@@ -175,6 +183,9 @@ class E2ESupervisor:
         self._ok = 0
         self._errors = 0
         self._last_counter: int | None = None
+        self._previous_counter: int | None = None  # the reference before the last OK
+        self._jumped: int | None = None  # the counter of the last WRONG_SEQUENCE frame
+        self._since_forgiven = config.window  # frames since one was forgiven (docstring)
         self._last_arrival: float | None = None
         # The status that last pushed the state to INVALID: the cause a board reports.
         self.cause: E2EStatus | None = None
@@ -186,7 +197,8 @@ class E2ESupervisor:
         self.state = E2EState.NODATA
         self._window.clear()
         self._ok = self._errors = 0
-        self._last_counter = None
+        self._last_counter = self._previous_counter = self._jumped = None
+        self._since_forgiven = self.config.window
         self._last_arrival = None
 
     def frame(self, counter: int | None, fault: str | None, arrival: float | None) -> E2ECheck:
@@ -231,20 +243,43 @@ class E2ESupervisor:
     def _sequence(self, counter: int | None, periods: float | None) -> E2EStatus:
         if counter is None:
             return E2EStatus.OK  # no counter (a message protected by arrival time only)
-        last, self._last_counter = self._last_counter, counter % self._modulus
+        counter %= self._modulus
+        self._since_forgiven += 1
+        last = self._last_counter
         if last is None:
+            self._follow(counter)
             return E2EStatus.OK
         delta = (counter - last) % self._modulus
         if delta == 0:
             return E2EStatus.REPEATED
-        if delta <= self.config.max_delta_counter:
-            return E2EStatus.OK
+        max_delta = self.config.max_delta_counter
         # Silent for `periods`: a sender that skipped that many (it answers samples, and its
         # sends lag them by up to its freshness window) moved its counter as far.
         skipped = periods is not None and periods >= SKIP_MIN_PERIODS
-        if skipped and delta <= periods + self.config.max_delta_counter:  # type: ignore[operator]
+        if delta <= max_delta or (skipped and delta <= periods + max_delta):  # type: ignore[operator]
+            self._follow(counter)
             return E2EStatus.OK
+        jumped = self._jumped
+        if jumped is not None and 0 < (counter - jumped) % self._modulus <= max_delta:
+            self._follow(counter)  # the sender jumped, and this frame follows its jump
+            return E2EStatus.OK
+        previous = self._previous_counter
+        if (
+            previous is not None
+            and 0 < (counter - previous) % self._modulus <= max_delta
+            and self._since_forgiven > self.config.window
+        ):
+            # The frame before moved the reference ahead, and this one is in step with the
+            # stream before it: that frame was the odd one (a forgery in sequence).
+            self._since_forgiven = 0
+            self._last_counter, self._jumped = counter, None
+            return E2EStatus.OK
+        self._jumped = counter  # the reference stays: one odd frame is no new sequence
         return E2EStatus.WRONG_SEQUENCE
+
+    def _follow(self, counter: int) -> None:
+        self._previous_counter, self._last_counter = self._last_counter, counter
+        self._jumped = None
 
     def _add(self, status: E2EStatus) -> None:
         """E2E_SMCheck: record `status` in the window and move the state."""

@@ -293,7 +293,7 @@ class Node:
             if self._supervisor.losses:
                 self._supervisor.frame_seen(route)
             accepted = self._receiver.accept(msg, route, self._clock.now)
-            if accepted is not None and accepted.entry.own:
+            if accepted is not None and accepted.entry.own and accepted.duplicate_of:
                 # A frame of this board's own id from another sender: the board's only.
                 name = accepted.entry.name
                 self._outbox.put(
@@ -338,6 +338,8 @@ class Node:
                     None if e2e is None else e2e.status.value,
                     usable,
                     accepted.age,
+                    accepted.authenticated,
+                    accepted.source,
                 )
                 self._outbox.put(board.on_frame(received, now))
         if self._outbox.batches:

@@ -45,6 +45,7 @@ import can
 import can_db
 from can_db.codec import Codec
 from can_db.e2e import CounterCheck, CounterStatus
+from can_db.spec import REASON_AUTH
 from firmware.boards.base import VEHICLE, Board
 from firmware.runtime.e2e_supervision import E2ECheck, E2EConfig, E2ESupervisor
 from firmware.runtime.routing import ROLE_ORDER, Route, RxEntry
@@ -78,12 +79,28 @@ class Accepted:
     e2e: E2ECheck | None = None  # its E2E verdict, for a supervised message
     duplicate_of: str | None = None  # a node whose id another sender uses
     proven: bool = True  # shown by an authenticated frame, or authentication is off
+    # A secured message whose MAC verified (authentication off: whose CRC checked), and the
+    # node whose data-ID slot verified it (`can_db.secoc`); False/None for anything else.
+    authenticated: bool = False
+    source: str | None = None
 
 
 def _authenticates(entry: RxEntry) -> bool:
     """Whether this entry's bus runs SecOC (its codec has a session with a key)."""
     session = entry.codec.session
     return session is not None and session.authenticated
+
+
+def _verified(entry: RxEntry, fault: str | None) -> tuple[bool, str | None]:
+    """(authenticated, source) of a frame of `entry` just decoded with `fault` (the
+    `Accepted` fields): its session's verdict for a secured message, else (False, None)."""
+    layout = entry.codec.secured(entry.name)
+    if layout is None or fault not in (None, REASON_REPEATED):
+        return False, None
+    session = entry.codec.session
+    if session is None:  # a plain codec: authentication off, its CRC checked
+        return True, layout.sender
+    return True, session.source
 
 
 @dataclass
@@ -163,14 +180,25 @@ class Receiver:
                 return None
             # Not this board's echo: another sender uses this board's id.
             proven = True
-            if _authenticates(entry):
+            session = entry.codec.session
+            if session is not None and session.authenticated:
                 if entry.codec.secured(name) is None:
                     proven = False
                 else:
-                    _, _, fault = entry.codec.decode_checked(msg)  # type: ignore[misc]
+                    _, signals, fault = entry.codec.decode_checked(msg)  # type: ignore[misc]
+                    if fault is None and session.repeat:
+                        fault = REASON_AUTH  # a copy of a frame verified already: a replay
                     if fault is not None:
                         stats.bad[name][fault] += 1  # a forgery or a replay of this board's
                         return None
+                    if session.source != self._node:
+                        # A substitute's own slot (the standby's commands after its
+                        # takeover): no second node with this id, but evidence for the
+                        # board, as any authenticated frame it receives.
+                        stats.frames_rx[name] += 1
+                        return Accepted(
+                            entry, signals, None, 0, authenticated=True, source=session.source
+                        )
                     verified = self._own_verified.setdefault(name, deque(maxlen=PROOF_FRAMES))
                     verified.append(now)
                     if len(verified) < PROOF_FRAMES or now - verified[0] > PROOF_WINDOW_S:
@@ -181,6 +209,17 @@ class Receiver:
         decoded = entry.codec.decode_checked(msg)
         assert decoded is not None  # the table holds the codec's own IDs only
         _, signals, fault = decoded
+        session = entry.codec.session
+        if self._realtime and fault is None and session is not None and session.repeat:
+            # The latest frame again, byte for byte: in real time no sender repeats one (a
+            # stuck counter gets a new FV, so a new MAC, within a counter wrap), so it is a
+            # replay, refused below E2E as a forgery is: a flood of it must not push the
+            # genuine OKs out of the E2E window.
+            layout = entry.codec.secured(name)
+            assert layout is not None
+            session.replayed(layout)
+            signals, fault = {}, REASON_AUTH
+        authenticated, source = _verified(entry, fault)
         lost = 0
         check = entry.check
         if fault is None and check is not None:
@@ -218,7 +257,9 @@ class Receiver:
                 self.duplicates[name] += 1
                 duplicate_of = node
                 proven = not _authenticates(entry)  # a heartbeat carries no MAC
-        return Accepted(entry, signals, fault, lost, age, e2e, duplicate_of, proven)
+        return Accepted(
+            entry, signals, fault, lost, age, e2e, duplicate_of, proven, authenticated, source
+        )
 
     def restart_message(self, name: str) -> None:
         """The counter checks of `name` start a new sequence (its watchdog lapsed: a 4-bit

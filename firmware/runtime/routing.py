@@ -289,9 +289,12 @@ class Routing:
                     tick=lockstep and role == IO and message.name == TICK_FRAME,
                     watches=tuple(w for w in timers.watches if w.name == message.name),
                     consumer=timers.heartbeats.get(message.name) if role == VEHICLE else None,
+                    # A sporadic message's counter (an EMCY's) is only its truncated
+                    # freshness, +1 a frame and 0 again when its sender restarts: SecOC
+                    # judges its freshness, and there is no stream to count losses in.
                     check=(
                         checks.setdefault(key, CounterCheck(info.counter_bits))
-                        if info.counter is not None and not info.own
+                        if info.counter is not None and not info.own and message.cycle_time
                         else None
                     ),
                 )

@@ -213,8 +213,14 @@ class Transmitter:
             if not sent:
                 return
         if role in self._send_failing:
-            del self._send_failing[role]
-            log.info("%s: sending on the %s bus works again", self._name, role)
+            first, count = self._send_failing.pop(role)
+            log.info(
+                "%s: sending on the %s bus works again, after %s failed in %.2f s",
+                self._name,
+                role,
+                f"{count} send" + ("s" if count != 1 else ""),
+                self._supervisor.wall() - first,
+            )
             self._supervisor.sent_again(role)
         for name, _ in sent:
             stats.frames_tx[name] += 1

@@ -24,6 +24,13 @@ class LockstepWheel(WheelBoard):
         self._delay = CommandDelay(delay_periods)
         self.stale_drives = 0  # drives sent without their own command (loss)
 
+    @property
+    def command_timeout_s(self) -> float:
+        """The command timeout in plant time: the drive of tick k waits for the command of
+        k − d, and the plant ticks on once the drives are in, so a command may be read up to
+        d + 1 ticks after its tick without the master being any late."""
+        return super().command_timeout_s + (self._delay.delay_periods + 1) * self._period_s
+
     def background_buses(self) -> frozenset[str]:
         # A command is read when the next encoder sample wakes the board, which then drives
         # with it at once; only a drive still waiting wakes on the vehicle bus.
