@@ -74,3 +74,29 @@ def lowest_bitrate(
         if bus_load_percent(databases, bitrate, periods_override) < limit_percent:
             return bitrate
     return None
+
+
+def main() -> None:
+    """Print the vehicle bus's worst-case load from the DBC (`python -m can_db.bus_load`)."""
+    from can_db import load_io, load_vehicle
+
+    vehicle = load_vehicle()
+    emcy_every_5_ms: dict[str, float | None] = {
+        m.name: 5.0 for m in vehicle.messages if m.name.startswith("EMCY_")
+    }
+    rows = [
+        ("vehicle bus", [vehicle], None),
+        ("vehicle bus, every EMCY at 5 ms", [vehicle], emcy_every_5_ms),
+        ("vehicle and io on one bus", [vehicle, load_io()], None),
+    ]
+    for label, dbs, override in rows:
+        loads = ", ".join(
+            f"{bus_load_percent(dbs, rate, override):.2f} % at {rate // 1000} kbit/s"
+            for rate in (1_000_000, 500_000)
+        )
+        lowest = lowest_bitrate(dbs, periods_override=override)
+        print(f"{label}: {loads}; lowest standard bitrate under 50 %: {lowest} bit/s")
+
+
+if __name__ == "__main__":
+    main()

@@ -562,10 +562,14 @@ def test_kill_9_of_the_primary_mid_ride_the_standby_takes_over(tmp_path: Path) -
     first = max(i for i, (t, _) in enumerate(commands) if t <= taken_at)
     (last_t, last), (first_t, first_cmd) = commands[first - 1], commands[first]
     gap_s = first_t - last_t
-    assert (first_cmd["TORQUE_CMD_COUNTER"] - last["TORQUE_CMD_COUNTER"]) % 16 >= 4
+    assert (first_cmd["TORQUE_CMD_COUNTER"] - last["TORQUE_CMD_COUNTER"]) % 16 >= 3
     if by_kill:
         assert last_t <= killed_at + PERIOD_S < first_t
-    assert gap_s < 0.05, f"takeover took {1e3 * gap_s:.1f} ms: past the wheels' watchdog"
+    assert gap_s <= 0.02, f"takeover took {1e3 * gap_s:.1f} ms"
+    # One master at a time: from the standby's first command on, one stream, in sequence.
+    after_takeover = [int(s["TORQUE_CMD_COUNTER"]) for t, s in commands[first:]]
+    steps = {(b - a) % 16 for a, b in zip(after_takeover, after_takeover[1:], strict=False)}
+    assert 0 not in steps and max(steps) < 8, sorted(steps)
     assert commands[-1][0] > max(taken_at, killed_at) + 2.0  # it commanded to the end
     after, before = _tilt_rise_deg(tmp_path, _plant_time(io, cause_at))
     assert after - before < 1.0, (after, before)
