@@ -84,9 +84,13 @@ def latched_wheel() -> WheelBoard:
     return w
 
 
-def test_an_nmt_flood_while_balancing_is_refused_reported_once_and_changes_no_drive() -> None:
+def test_an_nmt_flood_while_balancing_is_refused_reported_once_and_changes_no_drive(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
     """An NMT frame carries no MAC: 200 Hz of resets to this wheel for 2 s while it
-    balances are all refused, said once on the bus, and every drive is the command's."""
+    balances are all refused, said once on the bus, and every drive is the command's; the
+    log has a line a second, each saying how many refusals it stands for."""
+    caplog.set_level("WARNING", logger="firmware.boards.nmt_control")
     w = balancing_wheel()
     said = []
     for k in range(20, 420):
@@ -97,6 +101,9 @@ def test_an_nmt_flood_while_balancing_is_refused_reported_once_and_changes_no_dr
         assert not [f for f in out if f.name.startswith(("HEARTBEAT", "MOTOR"))]
     assert said == ["NMT_REFUSED"]
     assert w.refused_resets == 400 and w.resets == 0 and w.nmt is NmtState.OPERATIONAL
+    lines = [r.getMessage() for r in caplog.records if "refused" in r.getMessage()]
+    assert 2 <= len(lines) <= 3, lines
+    assert "(and 199 times more in the 1.0 s" in lines[1], lines
     assert w.active_faults() == [] and w.balancing
 
 

@@ -16,6 +16,7 @@ import logging
 from collections.abc import Mapping
 
 from can_db import NODE_IDS, load_vehicle
+from can_db.log_repeats import RepeatedLine
 from firmware.boards.base import NmtState, Received
 
 log = logging.getLogger(__name__)
@@ -63,8 +64,7 @@ class NmtGate:
         self.halted = False
         self.refused = 0  # commands refused (balancing)
         self._last_refusal: float | None = None
-        self._logged_at: float | None = None
-        self._unlogged = 0  # refusals since the last line
+        self._refusals = RepeatedLine(log, REFUSAL_LOG_EVERY_S)
 
     def command(self, rx: Received) -> str | None:
         """The command of an NMT frame for this node; None for a bad frame or another
@@ -84,17 +84,12 @@ class NmtGate:
         self.refused += 1
         first = self._last_refusal is None or now - self._last_refusal >= REFUSAL_QUIET_S
         self._last_refusal = now
-        self._unlogged += 1
-        if first or self._logged_at is None or now - self._logged_at >= REFUSAL_LOG_EVERY_S:
-            repeated = self._unlogged - 1
-            log.warning(
-                "%s: NMT %s refused: the scooter is balancing and an NMT frame carries no MAC"
-                "%s",
-                self.node,
-                command,
-                f" ({repeated} more refused since the last line)" if repeated else "",
-            )
-            self._logged_at, self._unlogged = now, 0
+        self._refusals.emit(
+            now,
+            logging.WARNING,
+            f"{self.node}: NMT {command} refused: the scooter is balancing and an NMT frame "
+            "carries no MAC",
+        )
         return first
 
     def accept(self, command: str) -> None:
