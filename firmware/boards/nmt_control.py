@@ -35,6 +35,14 @@ NMT_ALL_NODES = 0
 # A refusal is said again (EMCY) only after this long without one: once per flood.
 REFUSAL_QUIET_S = 0.5
 REFUSAL_LOG_EVERY_S = 1.0  # refusals after the first are logged as counts
+# The emergency a board sends of a refusal: register 0 (no fault of its own), AUTH (what
+# the command lacked).
+REFUSAL: Mapping[str, str | int] = {
+    "ERROR_CODE": "NMT_REFUSED",
+    "ERROR_REGISTER": 0,
+    "FAULT_NODE": 0,
+    "FAULT_DETAIL": "AUTH",
+}
 _STATE_AFTER = {
     "START": NmtState.OPERATIONAL,
     "STOP": NmtState.STOPPED,
@@ -77,6 +85,17 @@ class NmtGate:
             log.warning("%s: NMT command %s ignored: not a CiA 301 command", self.node, command)
             return None
         return command
+
+    def admit(self, rx: Received, balancing: bool, now: float) -> tuple[str | None, bool]:
+        """An NMT frame: (the command to act on, None if none; whether to say a refusal on
+        the bus, `REFUSAL`). While the board balances every command is refused."""
+        command = self.command(rx)
+        if command is None:
+            return None, False
+        if balancing:
+            return None, self.refuse(command, now)
+        self.accept(command)
+        return command, False
 
     def refuse(self, command: str, now: float) -> bool:
         """Refuse `command` (the scooter balances). True: say it on the bus (the first of

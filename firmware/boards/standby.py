@@ -59,7 +59,7 @@ import can_db
 from can_db import NODE_IDS, emcy_name, heartbeat_name
 from firmware.boards.base import VEHICLE, Board, Frame, NmtState, Received
 from firmware.boards.master import SAMPLES, MasterBoard
-from firmware.boards.nmt_control import NMT_COMMAND, NmtGate
+from firmware.boards.nmt_control import NMT_COMMAND, REFUSAL, NmtGate
 from firmware.boards.redundancy import PRIMARY, STANDBY, TAKEOVER, takeover_code
 
 log = logging.getLogger(__name__)
@@ -197,25 +197,11 @@ class StandbyMasterBoard(Board):
         return self.master.balancing if self.took_over else self._armed
 
     def _on_nmt(self, rx: Received, now: float) -> list[Frame]:
-        command = self._nmt.command(rx)
+        command, refused = self._nmt.admit(rx, self.balancing, now)
+        if refused:
+            return [Frame(VEHICLE, STANDBY_EMCY, dict(REFUSAL))]
         if command is None:
             return []
-        if self.balancing:
-            if not self._nmt.refuse(command, now):
-                return []
-            return [
-                Frame(
-                    VEHICLE,
-                    STANDBY_EMCY,
-                    {
-                        "ERROR_CODE": "NMT_REFUSED",
-                        "ERROR_REGISTER": 0,
-                        "FAULT_NODE": 0,
-                        "FAULT_DETAIL": "AUTH",
-                    },
-                )
-            ]
-        self._nmt.accept(command)
         if command in NmtGate.RESETS:
             self._refused = False
             self.nmt = NmtState.OPERATIONAL

@@ -73,7 +73,7 @@ from can_db.frames import tick_low
 from can_db.spec import REASON_AUTH
 from firmware.boards.attack_report import AttackReport
 from firmware.boards.base import IO, VEHICLE, Board, Frame, NmtState, Received
-from firmware.boards.nmt_control import NMT_COMMAND, NmtGate
+from firmware.boards.nmt_control import NMT_COMMAND, REFUSAL, NmtGate
 from firmware.boards.redundancy import PRIMARY
 from firmware.wheel_driver import Fault, WheelDriver, WheelDriverConfig
 
@@ -413,12 +413,11 @@ class WheelBoard(Board):
         """An NMT command for this wheel (its node id or 0): refused while balancing, for
         it carries no MAC (`firmware.boards.nmt_control`); at rest acted on as CiA 301
         says."""
-        command = self._nmt.command(rx)
+        command, refused = self._nmt.admit(rx, self.balancing, now)
+        if refused:
+            return [Frame(VEHICLE, emcy_name(self.node), dict(REFUSAL))]
         if command is None:
             return []
-        if self.balancing:
-            return self._emergency_if(self._nmt.refuse(command, now), "NMT_REFUSED")
-        self._nmt.accept(command)
         if command in NmtGate.RESETS:
             return self.reset(command)
         self.nmt = NmtGate.state_after(command)
@@ -426,9 +425,6 @@ class WheelBoard(Board):
             self._armed = False  # stopped in order: its silence is no fault
             return self._go_safe()
         return []
-
-    def _emergency_if(self, say: bool, code: str) -> list[Frame]:
-        return [self._emergency(code, register=0, detail="AUTH")] if say else []
 
     def reset(self, command: str = "RESET_NODE") -> list[Frame]:
         """NMT RESET_NODE / RESET_COMMUNICATION at rest (the module docstring): clear the
