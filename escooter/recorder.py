@@ -152,8 +152,9 @@ CLEARS = ("NO_ERROR", "BUS_OFF_RECOVERED")  # a board saying its fault is gone
 # An emergency frame that does not decode to a code of the DBC: no board sends one (a
 # fuzzer's, noise), so it says nothing of a board.
 UNDECODABLE = "UNDECODABLE"
-# Not a stop: the hot-standby master took over, and the ride goes on.
-NOT_A_STOP = (*CLEARS, "TAKEOVER", UNDECODABLE)
+# Not a stop: the hot-standby master took over, or a board reports an attack it refused
+# (frames failing their MAC, an NMT command while balancing), and the ride goes on.
+NOT_A_STOP = (*CLEARS, "TAKEOVER", "INTRUSION", "NMT_REFUSED", UNDECODABLE)
 
 
 def latched_faults(emergencies: list[tuple[float, str, str]]) -> dict[str, str]:

@@ -318,6 +318,11 @@ def test_a_safety_stop_is_a_fault_never_cleared() -> None:
     stall = [(1.0, "EMCY_WHEEL_L", "TORQUE_CMD_TIMEOUT"), (1.1, "EMCY_WHEEL_L", "NO_ERROR")]
     assert latched_faults(stall) == {}  # the ride went on
     assert latched_faults([(2.0, "EMCY_MASTER_B", "TAKEOVER")]) == {}  # so it does here
+    # A board's report of an attack it refused stops nothing, and clears nothing either.
+    refused = [(2.0, "EMCY_WHEEL_L", "NMT_REFUSED"), (2.1, "EMCY_MASTER", "INTRUSION")]
+    assert latched_faults(refused) == {}
+    tilt = [(1.0, "EMCY_MASTER", "TILT_CUTOFF"), *refused]
+    assert latched_faults(tilt) == {"EMCY_MASTER": "TILT_CUTOFF"}
     lost = [*stall, (3.0, "EMCY_WHEEL_R", "HEARTBEAT_LOST")]
     assert latched_faults(lost) == {"EMCY_WHEEL_R": "HEARTBEAT_LOST"}
     # A fuzzer's frame on an EMCY ID: a code the DBC does not define is no board's word.

@@ -105,6 +105,9 @@ def test_an_nmt_flood_while_balancing_is_refused_reported_once_and_changes_no_dr
     assert 2 <= len(lines) <= 3, lines
     assert "(and 199 times more in the 1.0 s" in lines[1], lines
     assert w.active_faults() == [] and w.balancing
+    # The flood over: NO_ERROR 0.5 s after its last frame, so the report does not stay.
+    after = [code for k in range(420, 540) for code in emcy(tick(w, k))]
+    assert after == ["NO_ERROR"]
 
 
 def test_at_rest_a_reset_clears_the_latched_faults_and_restarts() -> None:

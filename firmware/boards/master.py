@@ -106,12 +106,13 @@ class MasterBoard(Board):
         self._done_tick: int | None = None
         self._command: Frame | None = None
         self.faults: set[str] = set()
-        self._nmt = NmtGate(self.node)  # NMT: refused while balancing, acted on at rest
         # The timeouts of §3 and, in real time, the stale samples of §5.
         self._watch = SampleWatch(SIDES)
         self._last_frame_at: float | None = None  # when this board last heard anything
         self.duplicates: set[str] = set()
-        self._attack = AttackReport()  # impostors: unauthenticated frames with a node's id
+        # Attacks said once each: impostors, MAC failures at an intrusion's rate, NMT.
+        self._attack = AttackReport()
+        self._nmt = NmtGate(self.node, self._attack)  # refused while balancing
 
     @property
     def _period_s(self) -> float:

@@ -5,10 +5,11 @@ on a 2 s press of its button (`firmware.boards.hmi`), a host tool as
 
 An NMT frame carries no MAC: anyone on the bus can send one. So a board that moves the
 scooter (the master, a wheel) refuses every NMT command while the scooter balances and
-reports it (EMCY NMT_REFUSED, once per flood, the refusals counted and logged with their
-count); at rest it acts on them as CiA 301 says (`NmtGate`): START → OPERATIONAL, STOP →
-STOPPED, ENTER_PRE_OPERATIONAL → PRE_OPERATIONAL (no process data in either), the resets →
-a boot-up message, then OPERATIONAL."""
+reports it (EMCY NMT_REFUSED, once per flood, and NO_ERROR once the flood is over; the
+refusals counted and logged with their count); at rest it acts on them as CiA 301 says
+(`NmtGate`): START → OPERATIONAL, STOP → STOPPED, ENTER_PRE_OPERATIONAL →
+PRE_OPERATIONAL (no process data in either), the resets → a boot-up message, then
+OPERATIONAL."""
 
 from __future__ import annotations
 
@@ -17,6 +18,7 @@ from collections.abc import Mapping
 
 from can_db import NODE_IDS, load_vehicle
 from can_db.log_repeats import RepeatedLine
+from firmware.boards.attack_report import AttackReport
 from firmware.boards.base import NmtState, Received
 
 log = logging.getLogger(__name__)
@@ -32,8 +34,6 @@ NMT_COMMANDS: Mapping[int, str] = {
 }
 NMT_RESETS = frozenset({"RESET_NODE", "RESET_COMMUNICATION"})
 NMT_ALL_NODES = 0
-# A refusal is said again (EMCY) only after this long without one: once per flood.
-REFUSAL_QUIET_S = 0.5
 REFUSAL_LOG_EVERY_S = 1.0  # refusals after the first are logged as counts
 # The emergency a board sends of a refusal: register 0 (no fault of its own), AUTH (what
 # the command lacked).
@@ -64,14 +64,16 @@ class NmtGate:
 
     RESETS = NMT_RESETS
 
-    def __init__(self, node: str) -> None:
+    def __init__(self, node: str, attack: AttackReport) -> None:
         self.node = node
+        # The board's report of the attacks on it: a refusal is said once per flood, and
+        # the board's NO_ERROR follows once the flood is over.
+        self._attack = attack
         self.acted = 0  # commands acted on (at rest)
         # Stopped or pre-operational by an NMT command: no process data until START or a
         # reset (CiA 301).
         self.halted = False
         self.refused = 0  # commands refused (balancing)
-        self._last_refusal: float | None = None
         self._refusals = RepeatedLine(log, REFUSAL_LOG_EVERY_S)
 
     def command(self, rx: Received) -> str | None:
@@ -101,8 +103,7 @@ class NmtGate:
         """Refuse `command` (the scooter balances). True: say it on the bus (the first of
         a flood)."""
         self.refused += 1
-        first = self._last_refusal is None or now - self._last_refusal >= REFUSAL_QUIET_S
-        self._last_refusal = now
+        first = self._attack.seen("NMT", now)
         self._refusals.emit(
             now,
             logging.WARNING,

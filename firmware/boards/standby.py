@@ -57,6 +57,7 @@ from collections.abc import Mapping
 
 import can_db
 from can_db import NODE_IDS, emcy_name, heartbeat_name
+from firmware.boards.attack_report import AttackReport
 from firmware.boards.base import VEHICLE, Board, Frame, NmtState, Received
 from firmware.boards.master import SAMPLES, MasterBoard
 from firmware.boards.nmt_control import NMT_COMMAND, REFUSAL, NmtGate
@@ -109,7 +110,8 @@ class StandbyMasterBoard(Board):
         self._sample_age = 0.0  # of the latest IMU sample handed to the master
         self._status_counter: int | None = None  # the primary's last MASTER_STATUS counter
         self._refused = False  # a takeover was due but its own master had a fault
-        self._nmt = NmtGate(self.node)
+        self._attack = AttackReport()  # its NMT refusals: once per flood, then NO_ERROR
+        self._nmt = NmtGate(self.node, self._attack)
 
     @property
     def took_over(self) -> bool:
@@ -158,7 +160,11 @@ class StandbyMasterBoard(Board):
         return self._after(self.master.on_frame(rx, now), now)
 
     def on_task(self, task: str, now: float) -> list[Frame]:
-        return self._pass(self.master.on_task(task, now))
+        out = self._pass(self.master.on_task(task, now))
+        if self._attack.over(now) and not self.master.faults:
+            no_error = {**REFUSAL, "ERROR_CODE": "NO_ERROR", "FAULT_DETAIL": "NONE"}
+            out.append(Frame(VEHICLE, STANDBY_EMCY, no_error))  # the NMT flood is over
+        return out
 
     def on_timeout(self, watched: str, now: float) -> list[Frame]:
         return self._pass(self.master.on_timeout(watched, now))

@@ -132,8 +132,6 @@ class WheelBoard(Board):
         # OPERATIONAL (see the module docstring); a lapse while disarmed is no fault.
         self._armed = False
         self._mode = MODE_OFF  # MODE of the last valid command
-        # NMT node control: refused while balancing, acted on at rest.
-        self._nmt = NmtGate(self.node)
         self._last_sample_at: float | None = None  # time of the last encoder sample
         self.buses_lost: set[str] = set()
         self._bus_fault = False  # latched: the DBC's "error passive or recovered from bus-off"
@@ -149,6 +147,8 @@ class WheelBoard(Board):
         # nor do impostors' (unauthenticated frames with a node's id): said once an attack,
         # failures once they come at an intrusion's rate.
         self._attack = AttackReport()
+        # NMT node control: refused while balancing, acted on at rest.
+        self._nmt = NmtGate(self.node, self._attack)
         # Nodes whose id another sender uses (this board's own, or a second MASTER):
         # latched, safe, not operational with its own id taken.
         self.duplicates: set[str] = set()
