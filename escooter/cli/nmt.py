@@ -1,10 +1,10 @@
 """`escooter nmt reset [NODE]`: CiA 301's NMT reset from the host, as an NMT master does.
 
-The documented way (docs/faults.md, "Clearing a latched fault") to clear a wheel that
-declared its master lost, beside the HMI's 2 s button press: one NMT_NODE_CONTROL frame
-(ID 0) on the vehicle bus, the same as ``cansend vcan0 000#8100``. The wheels act on it only
-while the master heartbeats OPERATIONAL; otherwise they refuse and send EMCY HEARTBEAT_LOST
-again, which `candump` or the HMI shows.
+The documented way (docs/faults.md, "NMT") to clear the boards' latched faults at rest,
+beside the HMI's 2 s button press: one NMT_NODE_CONTROL frame (ID 0) on the vehicle bus,
+the same as ``cansend vcan0 000#8100``. An NMT frame carries no MAC, so while the scooter
+balances the master and the wheels refuse it and send EMCY NMT_REFUSED, which `candump`
+or the HMI shows.
 """
 
 from __future__ import annotations
@@ -24,13 +24,13 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
 
     p = subparsers.add_parser(
         "nmt",
-        help="send a CiA 301 NMT reset on the vehicle bus (clears a wheel's latched master loss)",
+        help="send a CiA 301 NMT reset on the vehicle bus (clears latched faults at rest)",
         description=(
             "Send one NMT node-control frame (CAN ID 0x000, can_db/escooter.dbc "
             "NMT_NODE_CONTROL): RESET_NODE, or RESET_COMMUNICATION with --communication, to "
-            "NODE or to all nodes. A wheel that declared its master lost clears the fault only "
-            "while the master heartbeats OPERATIONAL; else it refuses and repeats its EMCY "
-            "HEARTBEAT_LOST."
+            "NODE or to all nodes. At rest the boards clear their latched faults and restart "
+            "(a boot-up heartbeat, then OPERATIONAL); while the scooter balances they refuse "
+            "it and send EMCY NMT_REFUSED."
         ),
         epilog=(
             "The same frame by hand: `cansend vcan0 000#8100` (RESET_NODE, all nodes), "

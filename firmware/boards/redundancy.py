@@ -1,7 +1,7 @@
 """What the hot-standby master (`firmware.boards.standby`) and the boards that accept its
 takeover (the wheels, the HMI) agree on: the two masters' node names and the emergency
 code of a takeover. Its own module, so that the wheel and the HMI need not import the
-standby (which imports the master, which imports the wheel's master watch)."""
+standby (which imports the master)."""
 
 from __future__ import annotations
 

@@ -16,8 +16,11 @@ previous period; a command resets the count. On the `TAKEOVER_SILENT_PERIODS`-th
 takes over: that period's TORQUE_CMD goes out, then EMCY_MASTER_B TAKEOVER with FAULT_NODE
 MASTER (who took over from whom), and from then on everything the wrapped master sends goes
 out (its emergencies as EMCY_MASTER_B). So the primary's last command answered tick j and
-the standby's first answers tick j + 3, inside the wheels' 3-period command timeout
-measured from the primary's last command's arrival. The TORQUE_CMD counter is the tick mod
+the standby's first answers tick j + 3, 15 ms and its own period's latency after the
+primary's last: the wheels' 3-period command timeout may lapse a few ms before it comes
+(zero torque, TORQUE_CMD_TIMEOUT, then NO_ERROR with the standby's first command; no fall,
+docs/faults.md). Taking over after one silent period would beat it, and would take over
+from every primary one period late on a loaded host. The TORQUE_CMD counter is the tick mod
 16 in either master, so the standby's continues the primary's sequence: the wheels' E2E
 supervision sees a short gap (a sender that skipped periods), not a second stream;
 MASTER_STATUS's counter is continued from the primary's last one. The standby's frames of

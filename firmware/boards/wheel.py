@@ -57,7 +57,7 @@ command, and the old one is stale), FAULT_BUS_ERROR set (it stays set: the DBC's
 passive or recovered from bus-off") and an emergency BUS_ERROR on the vehicle bus if that
 still works. While the vehicle bus is lost commands are ignored and every encoder sample
 drives zero; once it is back an emergency BUS_OFF_RECOVERED says so, and the board follows
-the next valid command (the master, having missed this board's heartbeat, has gone to
+the next valid command (the master, having missed this board's statuses, has gone to
 FAULT and commands zero).
 """
 
@@ -82,7 +82,7 @@ log = logging.getLogger(__name__)
 COUNTER_MODULO = counter_modulo("TORQUE_CMD")  # and WHEEL_STATUS/POS's (test_can_db)
 # The master is judged by its authenticated command stream alone: this many control
 # periods without a valid TORQUE_CMD is a master lost (zero torque at once, an emergency),
-# whatever any heartbeat says. The hot standby's first command comes within two.
+# whatever any heartbeat says.
 COMMAND_TIMEOUT_PERIODS = 3
 # ... at the default control rate, for the host tools that judge a run's stalls.
 COMMAND_TIMEOUT_S = COMMAND_TIMEOUT_PERIODS / WheelDriverConfig().rate_hz
