@@ -7,16 +7,27 @@ import subprocess
 import sys
 from pathlib import Path
 
+import can
 import pytest
 
+import can_db
+from can_db.codec import Codec
+from can_db.secoc import SecOCSession
 from escooter.campaign.analysis import (
     Logs,
     applied,
     detection,
     driven_after,
+    hmi_field,
+    hmi_lines,
+    last_drives,
     latched_master_lost,
     reaction,
+    read_error_frames,
+    stopped,
     takeover,
+    two_masters,
+    zero_drives,
 )
 from escooter.campaign.probes import Row
 from escooter.campaign.report import select, table
@@ -134,3 +145,82 @@ def test_every_chosen_probe_has_its_row_even_one_that_names_itself_otherwise(
     assert report.run_campaign(["disk full"], tmp_path, progress=False) == [said]
     saved = (tmp_path / report.ROWS_FILE).read_text().splitlines()
     assert [json.loads(line)["probe"] for line in saved] == [said.probe]
+
+
+# -- the control plane: forged frames are never a board's reaction --------------------------
+
+
+def _write_log(path: Path, frames: list[can.Message]) -> None:
+    from escooter.recorder import candump_line
+
+    path.write_text("".join(candump_line(m, "vcan0") for m in frames))
+
+
+def test_a_forged_emergency_is_no_detection_but_a_genuine_one_is(tmp_path: Path) -> None:
+    """The log holds a board's EMCY (its MAC verifies with the ride's key) and a keyless
+    sender's (it does not): only the board's is detected. A forged STOPPED heartbeat, byte
+    for byte the genuine one, is known by what the attacker sent, and is no ride's stop."""
+    key = bytes(range(16))
+    plain = Codec(can_db.load_vehicle())
+    t0 = 1_800_000_000.0
+    board = plain.with_session(SecOCSession(key, "MASTER", clock=lambda: t0 + 0.02))
+    emcy = {"ERROR_CODE": "WHEEL_STATUS_TIMEOUT", "ERROR_REGISTER": 1, "FAULT_NODE": 3}
+    forged = plain.encode("EMCY_HMI", {**plain.defaults("EMCY_HMI"), **emcy})
+    forged.timestamp = t0 + 0.01
+    genuine = board.encode("EMCY_MASTER", {**plain.defaults("EMCY_MASTER"), **emcy})
+    genuine.timestamp = t0 + 0.02
+    stop = plain.encode("HEARTBEAT_MASTER", {"NMT_STATE": 4})
+    stop.timestamp = t0 + 0.005
+    _write_log(tmp_path / "vehicle.log", [stop, forged, genuine])
+    _write_log(tmp_path / "io.log", [])
+    attack = [(t0 + 0.004, stop.arbitration_id, bytes(stop.data))]
+    logs = Logs.read(tmp_path, key, attack)
+    assert logs.forged == {0, 1}
+    found = detection(logs, t0)
+    assert found is not None and found.at == genuine.timestamp
+    assert found.what == "EMCY_MASTER:WHEEL_STATUS_TIMEOUT"
+    assert stopped(logs, t0) == float("inf")  # the forged STOPPED is no stop
+    # Without the key only the attacker's own frames are known: the forged EMCY counts.
+    assert detection(Logs.read(tmp_path, None, attack), t0).at == forged.timestamp
+
+
+def test_error_frames_keep_their_class_as_the_log_has_it(tmp_path: Path) -> None:
+    (tmp_path / "vehicle.log").write_text(
+        "(1.000000) vcan0 20000040#0000000000000000\n"
+        "(1.100000) vcan0 20000000#\n"
+        "(1.200000) vcan0 110#0011223344556677\n"
+    )
+    assert list(read_error_frames(tmp_path / "vehicle.log")) == [(1.0, 0x040), (1.1, 0)]
+
+
+def test_two_masters_at_once_are_two_commands_of_one_tick() -> None:
+    def cmd(t: float, counter: int) -> tuple[float, str, dict[str, float]]:
+        return (t, "TORQUE_CMD", {"TORQUE_CMD_COUNTER": counter})
+
+    one = [cmd(1.0 + 0.005 * k, k % 16) for k in range(40)]
+    assert two_masters(Logs(one, []), after=0.0) == 0
+    both = sorted([*one, *(cmd(1.1 + 0.005 * k + 0.001, (20 + k) % 16) for k in range(5))])
+    assert two_masters(Logs(both, []), after=0.0) == 5
+    assert two_masters(Logs(both, []), after=1.2) == 0
+
+
+def test_zero_and_last_drives_say_what_the_motors_hold() -> None:
+    io = [drive(1.0, "L", 5.0), drive(1.005, "L", 0.0), drive(1.0, "R", 6.9), drive(1.3, "L", 0.0)]
+    assert zero_drives(Logs([], io), 0.9, 1.1) == {"L": (1, 2), "R": (0, 1)}
+    assert last_drives(Logs([], io)) == {"L": (1.3, 0.0), "R": (1.0, 6.9)}
+
+
+def test_the_hmis_records_after_an_offset_and_their_fields(tmp_path: Path) -> None:
+    first = "t=1.00s speed=+0.0km/h tilt=+0.0deg state=BALANCING faults=none emcy=none\n"
+    (tmp_path / "hmi.out").write_text(first + "a log line\n" + first.replace("none", "X:Y", 1))
+    lines = hmi_lines(tmp_path, offset=len(first))
+    assert lines == [first.replace("none", "X:Y", 1).strip()]
+    assert hmi_field(lines[0], "faults") == "X:Y" and hmi_field(lines[0], "emcy") == "none"
+
+
+def test_the_control_plane_is_chosen_by_its_name_and_a_reaction_says_what_it_was() -> None:
+    chosen = select(["control plane"])
+    assert chosen and all(n in select(None) for n in chosen)
+    assert "NMT reset-node WHEEL_L @200 Hz 2 s" in chosen and "fuzz" not in " ".join(chosen)
+    text = table([Row("x", 1.5, "EMCY_WHEEL_L:NMT_REFUSED", None, reaction_by="reported")])
+    assert "| 1.5 | EMCY_WHEEL_L:NMT_REFUSED | — (reported) |" in text.splitlines()[2]

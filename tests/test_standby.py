@@ -27,7 +27,8 @@ from firmware.boards.hmi import HmiBoard
 from firmware.boards.master import MasterBoard, MasterBoardConfig
 from firmware.boards.redundancy import takeover_code
 from firmware.boards.standby import (
-    TAKEOVER_SILENT_PERIODS,
+    HOLD_PERIODS,
+    TAKEOVER_BEHIND_TICKS,
     PrimaryMasterBoard,
     StandbyMasterBoard,
 )
@@ -130,7 +131,7 @@ def test_held_back_while_the_primary_commands_and_warm_with_its_state() -> None:
         assert pair.tick(k) == []
         assert pair.standby.on_task("MASTER_STATUS", k * T) == []
         assert pair.standby.on_task("MASTER_ADAPT", k * T) == []
-    assert not pair.standby.took_over and pair.standby.silent_periods == 0
+    assert not pair.standby.took_over and pair.standby.behind_ticks <= 1
     # Warm: the same estimates and the same command, float for float.
     warm, primary = pair.standby.master.output, pair.primary.output
     assert warm is not None and primary is not None
@@ -138,14 +139,14 @@ def test_held_back_while_the_primary_commands_and_warm_with_its_state() -> None:
     assert abs(primary.torque_left_nm) > 0.1  # there was something to command
 
 
-def test_takes_over_after_exactly_two_silent_periods_continuing_the_counter() -> None:
+def test_takes_over_three_ticks_behind_the_primary_continuing_the_counter() -> None:
     pair = Pair()
     for k in range(40):
         pair.tick(k)
     pair.alive = False  # kill -9: the primary's last command answered tick 39
     silent = [pair.tick(k) for k in (40, 41)]
-    assert silent == [[], []]  # 40 still follows the command of 39, then 1 silent
-    assert pair.standby.silent_periods == TAKEOVER_SILENT_PERIODS - 1 == 1
+    assert silent == [[], []]  # 40 and 41: the primary's newest (39) 1 and 2 ticks behind
+    assert pair.standby.behind_ticks == TAKEOVER_BEHIND_TICKS - 1 == 2
     out = pair.tick(42)
     assert [f.name for f in out] == ["TORQUE_CMD", "EMCY_MASTER_B"]
     command, emcy = out
@@ -220,10 +221,25 @@ def test_a_late_period_neither_counts_nor_resets_the_silence() -> None:
     pair.alive = False
     s = pair.standby
     feed(s, 30)
-    feed(s, 31)  # silent 1
+    feed(s, 31)  # 2 behind
     feed(s, 32, age=1.5 * T)  # read late: no evidence either way
-    assert s.silent_periods == 1 and not s.took_over
+    assert s.behind_ticks == 2 and not s.took_over
     assert [f.name for f in feed(s, 33)] == ["TORQUE_CMD", "EMCY_MASTER_B"]
+
+
+def test_a_primary_command_read_a_period_late_is_no_silence() -> None:
+    """On a loaded host the standby may run its period k before it reads the primary's
+    command of k − 1: judged by ticks, that is 2 behind, never a takeover."""
+    pair = Pair()
+    for k in range(20):
+        pair.tick(k)
+    pair.alive = False  # the test hands the primary's commands over itself, a period late
+    for k in range(20, 60):
+        assert pair.tick(k) == []
+        previous = pair.commands.get(k - 1)
+        if previous is not None:
+            pair.standby.on_frame(primary_command(previous), k * T + 0.002)
+    assert not pair.standby.took_over and pair.standby.behind_ticks == 2
 
 
 @pytest.mark.parametrize(
@@ -295,17 +311,29 @@ def test_a_primary_never_yields_to_a_forgery(forged: str) -> None:
     assert command_of(feed(primary, 21)).signals["MODE"] == 1
 
 
-def test_a_primary_back_from_a_silence_holds_one_period_before_commanding() -> None:
-    """Two masters never command at once: a primary silent as long as the takeover takes
-    sends nothing for one period, in which it reads the standby's commands."""
+def test_a_primary_back_from_a_silence_holds_before_commanding() -> None:
+    """Two masters never command at once: a primary whose commands were as far apart as a
+    takeover needs sends nothing for two periods, in which it reads the standby's."""
     primary = PrimaryMasterBoard(new_master())
     primary.start(0.0)
     for k in range(20):
         feed(primary, k)
-    assert command_of(feed(primary, 23)) is None  # silent 20-22: held, listening
-    assert primary.held_periods == 1 and not primary.yielded
-    assert command_of(feed(primary, 24)) is not None  # nobody took over: it commands
-    assert command_of(feed(primary, 25)) is not None and primary.held_periods == 1
+    assert command_of(feed(primary, 21)) is not None  # 2 periods apart: no takeover yet
+    held = [command_of(feed(primary, k)) for k in (24, 25)]  # 21 → 24: it may have been
+    assert held == [None] * HOLD_PERIODS and primary.held_periods == 2 and not primary.yielded
+    assert command_of(feed(primary, 26)) is not None  # nobody took over: it commands
+    assert command_of(feed(primary, 27)) is not None and primary.held_periods == 2
+
+
+def test_a_primary_holding_yields_to_the_standbys_first_command() -> None:
+    primary = PrimaryMasterBoard(new_master())
+    primary.start(0.0)
+    for k in range(20):
+        feed(primary, k)
+    assert command_of(feed(primary, 23)) is None
+    command = Frame(VEHICLE, "TORQUE_CMD", {"TORQUE_L": 1.0, "TORQUE_R": 1.0, "MODE": 1})
+    primary.on_frame(Received(command, source="MASTER_B"), 23 * T + 0.003)
+    assert primary.yielded and [f for k in range(24, 30) for f in feed(primary, k)] == []
 
 
 def test_a_primary_with_a_standby_still_goes_safe_on_other_faults() -> None:

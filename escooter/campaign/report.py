@@ -11,7 +11,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from escooter.campaign.probes import PROBES, SPECIAL, Row, run_probe
+from escooter.campaign.probes import CONTROL_PLANE, PROBES, SPECIAL, Row, run_probe
 
 log = logging.getLogger(__name__)
 
@@ -20,6 +20,10 @@ COLUMNS = (
     "probe", "detected [ms]", "by", "reaction [ms]", "attacker frames applied", "fell",
     "max tilt [°]", "exit", "note",
 )  # fmt: skip
+
+
+# A word that is a group's name chooses its probes (`--only "control plane"`).
+GROUPS = {"control plane": [p.name for p in CONTROL_PLANE]}
 
 
 def names() -> list[str]:
@@ -32,7 +36,8 @@ def _slug(name: str) -> str:
 
 def select(wanted: Sequence[str] | None) -> list[str]:
     """The probes whose names contain one of `wanted` (all when None); a word that is a
-    probe's whole name chooses that one alone ("kill -9 master", not its standby's).
+    probe's whole name chooses that one alone ("kill -9 master", not its standby's), a
+    word that is a group's name (`GROUPS`) that group.
 
     :raises ValueError: a word that names no probe.
     """
@@ -42,6 +47,7 @@ def select(wanted: Sequence[str] | None) -> list[str]:
     chosen = []
     for word in wanted:
         exact = [n for n in every if word.lower() == n.lower()]
+        exact = exact or GROUPS.get(word.lower(), [])
         hits = exact or [n for n in every if word.lower() in n.lower()]
         if not hits:
             raise ValueError(f"no probe matches {word!r}; the probes: {'; '.join(every)}")
@@ -90,10 +96,19 @@ def _cell(value: object) -> str:
     return str(value).replace("|", "/")
 
 
+def _reaction(row: Row) -> str:
+    """The reaction's time, and what it was beside it: "12.3 (zero)", "— (reported)"."""
+    cell = _cell(row.reaction_ms)
+    return f"{cell} ({row.reaction_by})" if row.reaction_by else cell
+
+
 def table(rows: Sequence[Row]) -> str:
     """The rows as one Markdown table."""
     lines = ["| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
     for row in rows:
-        values = dataclasses.astuple(row)
+        values = [
+            row.probe, row.detected_ms, row.detected_by, _reaction(row), row.attacker_applied,
+            row.fell, row.max_tilt_deg, row.exit_code, row.note,
+        ]  # fmt: skip
         lines.append("| " + " | ".join(_cell(v) for v in values) + " |")
     return "\n".join(lines)

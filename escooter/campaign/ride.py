@@ -1,9 +1,15 @@
-"""One real-time ride of the campaign: `escooter run` in a child process, its nodes found."""
+"""One real-time ride of the campaign: `escooter run` in a child process, its nodes found.
+
+The ride authenticates with a key the analysis can read afterwards (`Ride.key`): the
+per-user default, or a key file of the ride's own (`key_file`, passed as --secoc-key), so
+that a test's ride shares its key with nobody.
+"""
 
 from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import os
 import shutil
 import signal
@@ -14,7 +20,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from escooter.keys import KeyFileError, default_key_file, read_key
 from firmware.runtime.loopback import free_ports
+
+log = logging.getLogger(__name__)
+
+ROOT = Path(__file__).resolve().parents[2]  # the checkout whose boards this ride runs
 
 # The ride's groups: none of the defaults (239.74.67.1/.2), so no default-port tool hears it.
 VEHICLE_GROUP, IO_GROUP = "239.74.67.81", "239.74.67.82"
@@ -27,6 +38,7 @@ NODE_ARGS = {  # the launcher's node names → what `escooter node` is called wi
     "wheel_right": (b"wheel", b"--side", b"right"),
     "hmi": (b"hmi",),
 }
+OPTIONAL_ARGS = {"master_standby": (b"master_standby",)}  # found when launched
 
 
 class RideError(Exception):
@@ -55,7 +67,7 @@ def _node_name(pid: int) -> str | None:
     if b"node" not in argv:
         return None
     rest = tuple(argv[argv.index(b"node") + 1 :])
-    for name, args in NODE_ARGS.items():
+    for name, args in {**NODE_ARGS, **OPTIONAL_ARGS}.items():
         if rest[: len(args)] == args:
             return name
     return None
@@ -69,9 +81,11 @@ class Ride:
     log_dir: Path
     duration_s: float = 12.0
     extra_args: tuple[str, ...] = ()
+    key_file: Path | None = None  # None: the per-user key (`escooter.keys`)
     vehicle: str = ""
     io: str = ""
     process: subprocess.Popen[bytes] | None = None
+    stdout: str = ""  # `escooter run --json`: the run's metrics
     stderr: str = ""
     nodes: dict[str, int] = field(default_factory=dict)
 
@@ -86,11 +100,16 @@ class Ride:
         # this ride booted, and its probe would hit the boards while they start.
         shutil.rmtree(self.log_dir, ignore_errors=True)
         self.log_dir.mkdir(parents=True)
+        key = () if self.key_file is None else ("--secoc-key", str(self.key_file))
+        # This checkout's boards, whatever the interpreter's installed copy points at.
+        path = os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))
         self.process = subprocess.Popen(
             [sys.executable, "-m", "escooter", "run", "--mode", "realtime", "--scenario",
              "ride", "--duration", repr(self.duration_s), "--log-dir", str(self.log_dir),
-             "--vehicle", self.vehicle, "--io", self.io, "--keep-going", *self.extra_args],
-            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+             "--vehicle", self.vehicle, "--io", self.io, "--keep-going", "--json", *key,
+             *self.extra_args],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+            env={**os.environ, "PYTHONPATH": path},
         )  # fmt: skip
 
     def wait_balancing(self) -> None:
@@ -124,15 +143,40 @@ class Ride:
         """Wait for the ride's end: its exit code and the last line it wrote on stderr."""
         assert self.process is not None
         try:
-            _, err = self.process.communicate(timeout=END_TIMEOUT_S)
+            out, err = self.process.communicate(timeout=END_TIMEOUT_S)
         except subprocess.TimeoutExpired:
             self.process.send_signal(signal.SIGINT)
-            _, err = self.process.communicate(timeout=30)
+            out, err = self.process.communicate(timeout=30)
+        self.stdout = out.decode(errors="replace")
         self.stderr = err.decode(errors="replace")
         lines = [line for line in self.stderr.splitlines() if line.strip()]
         return self.process.returncode, lines[-1] if lines else ""
 
+    def key(self) -> bytes | None:
+        """The ride's SecOC key, for the analysis to verify the boards' frames (None when
+        it cannot be read: then nothing is verified by MAC)."""
+        try:
+            return read_key(self.key_file or default_key_file())
+        except KeyFileError as error:
+            log.warning("cannot read the ride's key, so no MAC is checked: %s", error)
+            return None
+
+    def hmi_offset(self) -> int:
+        """How much the HMI has written to hmi.out so far: what it shows after an injection
+        is what comes after this."""
+        try:
+            return (self.log_dir / "hmi.out").stat().st_size
+        except OSError:
+            return 0
+
     def metrics(self) -> dict[str, Any]:
+        """What `escooter run --json` said of the ride (the plant's metrics, emergencies,
+        latched_faults, host_stalls ...); the plant's metrics.json alone if it said
+        nothing (it was stopped)."""
+        try:
+            return json.loads(self.stdout)
+        except ValueError:
+            pass
         try:
             return json.loads((self.log_dir / "metrics.json").read_text())
         except (OSError, ValueError):

@@ -11,21 +11,22 @@ leaves it; only its own heartbeat does, so the wheels and the HMI know it is the
 Takeover, on authenticated evidence only: the standby listens to the primary's TORQUE_CMD
 (authenticated: a forged or replayed one fails its MAC and is no sign of life; heartbeats,
 EMCY and NMT carry no proof of the primary's state and are not read for it). At each of its
-own control periods it counts one period of silence if no good TORQUE_CMD came since its
-previous period; a command resets the count. On the `TAKEOVER_SILENT_PERIODS`-th (2) it
-takes over: that period's TORQUE_CMD goes out, then EMCY_MASTER_B TAKEOVER with FAULT_NODE
-MASTER (who took over from whom), and from then on everything the wrapped master sends goes
-out (its emergencies as EMCY_MASTER_B). So the primary's last command answered tick j and
+own control periods it compares the tick its command answers with the tick the primary's
+newest command answered (their counters, tick mod 16); `TAKEOVER_BEHIND_TICKS` (3) behind,
+the commands of the two ticks before missing, it takes over: that period's TORQUE_CMD goes
+out, then EMCY_MASTER_B TAKEOVER with FAULT_NODE MASTER (who took over from whom), and from
+then on everything the wrapped master sends goes out (its emergencies as EMCY_MASTER_B).
+Counting by tick rather than by arrival, a primary command still unread in its socket at
+its period (a loaded host) is no silence. So the primary's last command answered tick j and
 the standby's first answers tick j + 3, 15 ms and its own period's latency after the
 primary's last: the wheels' 3-period command timeout may lapse a few ms before it comes
 (zero torque, TORQUE_CMD_TIMEOUT, then NO_ERROR with the standby's first command; no fall,
-docs/faults.md). Taking over after one silent period would beat it, and would take over
-from every primary one period late on a loaded host. The TORQUE_CMD counter is the tick mod
-16 in either master, so the standby's continues the primary's sequence: the wheels' E2E
-supervision sees a short gap (a sender that skipped periods), not a second stream;
-MASTER_STATUS's counter is continued from the primary's last one. The standby's frames of
-MASTER's messages carry a MAC under its own SecOC data ID (`can_db.secoc`), so every
-receiver, and a log read with the key, can tell which master sent a command.
+docs/faults.md). The TORQUE_CMD counter is the tick mod 16 in either master, so the
+standby's continues the primary's sequence: the wheels' E2E supervision sees a short gap (a
+sender that skipped periods), not a second stream; MASTER_STATUS's counter is continued
+from the primary's last one. The standby's frames of MASTER's messages carry a MAC under
+its own SecOC data ID (`can_db.secoc`), so every receiver, and a log read with the key, can
+tell which master sent a command.
 
 It takes over only while the primary was commanding BALANCE (its last authenticated
 command; not before its first, not after it switched the wheels OFF or to FAULT_STOP: the
@@ -41,8 +42,9 @@ standby in command: run with a standby beside it, the primary is a `PrimaryMaste
 which yields at the first authenticated TORQUE_CMD of the standby's data ID or at its
 authenticated EMCY TAKEOVER, whichever it reads first: it sends nothing of MASTER's any
 more and its heartbeat says PRE_OPERATIONAL. So that two masters never command at once, a
-primary back from a silence as long as the standby's takeover holds its commands for one
-period, reading what the standby sent meanwhile, before it commands again. A forged
+primary whose own commands were 2.5 periods apart or more (it stalled: the standby may
+have taken over) sends none for `HOLD_PERIODS` (2), reading what the standby sent
+meanwhile, and commands again only if it saw none. A forged
 TAKEOVER, heartbeat or NMT frame fails its MAC or proves nothing, and changes neither
 board. A plain MasterBoard (no standby configured) would instead go to FAULT on the
 duplicate and command zero torque, against the standby's stream.
@@ -68,10 +70,14 @@ from firmware.boards.redundancy import PRIMARY, STANDBY, TAKEOVER, takeover_code
 
 log = logging.getLogger(__name__)
 
-TAKEOVER_SILENT_PERIODS = 2
-# A primary silent this many periods or more may have been replaced: it holds its
-# command for one period (the module docstring).
-YIELD_CHECK_PERIODS = TAKEOVER_SILENT_PERIODS + 0.5
+# It takes over at a control period of its own whose tick the newest primary command it has
+# heard is this many ticks behind: the commands of the two ticks before are missing (the
+# one before may still wait unread in its socket on a loaded host; two never do).
+TAKEOVER_BEHIND_TICKS = 3
+# A primary whose own commands were this many periods apart may have been replaced: it
+# holds its commands for `HOLD_PERIODS`, reading what the standby sent meanwhile.
+YIELD_CHECK_PERIODS = TAKEOVER_BEHIND_TICKS - 0.5
+HOLD_PERIODS = 2
 # A period counts toward the silence only if its sample was read within this many periods
 # of being sent (see the module docstring).
 IN_TIME_PERIODS = 1.0
@@ -106,10 +112,11 @@ class StandbyMasterBoard(Board):
         super().__init__()
         self.master = master
         self._period_s = 1.0 / master.config.controller.rate_hz
-        self.silent_periods = 0  # own periods in a row without a primary command
+        self.behind_ticks = 0  # at its last period: how far behind the primary's newest is
         self.took_over_at: float | None = None
         self._armed = False  # the primary commands BALANCE: its silence drops the rider
-        self._heard = False  # a primary command since the last counted period
+        self._primary_counter: int | None = None  # the tick its newest command answers
+        self._primary_at = 0.0  # when that command was read
         self._sample_age = 0.0  # of the latest IMU sample handed to the master
         self._status_counter: int | None = None  # the primary's last MASTER_STATUS counter
         self._refused = False  # a takeover was due but its own master had a fault
@@ -150,7 +157,7 @@ class StandbyMasterBoard(Board):
     def on_frame(self, rx: Received, now: float) -> list[Frame]:
         name = rx.frame.name
         if name == COMMAND:
-            self._primary_command(rx)
+            self._primary_command(rx, now)
             return []
         if name == STATUS:
             if rx.fault is None and rx.source != STANDBY and not self.took_over:
@@ -220,31 +227,36 @@ class StandbyMasterBoard(Board):
 
     # -- the takeover ---------------------------------------------------------------------
 
-    def _primary_command(self, rx: Received) -> None:
+    def _primary_command(self, rx: Received, now: float) -> None:
         if self.took_over or rx.fault is not None or rx.source == STANDBY:
             return  # its own echo, a repeat, or a frame that failed its MAC: no sign of life
-        self._heard = True
+        self._primary_counter = int(rx.frame.signals[COMMAND_COUNTER])
+        self._primary_at = now
         # Only the primary's authenticated command arms or disarms the takeover.
         self._armed = int(rx.frame.signals["MODE"]) == MODE_BALANCE
 
     def _after(self, out: list[Frame], now: float) -> list[Frame]:
         """The master's frames of one input; a control period among them is one period of
         the takeover count."""
-        period = any(f.name == COMMAND and COMMAND_COUNTER in f.signals for f in out)
-        takeover = self._count(now) if period and not self.took_over else []
+        period = next((f for f in out if f.name == COMMAND and COMMAND_COUNTER in f.signals), None)
+        takeover = []
+        if period is not None and not self.took_over:
+            takeover = self._count(int(period.signals[COMMAND_COUNTER]), now)
         return self._pass(out) + takeover
 
-    def _count(self, now: float) -> list[Frame]:
+    def _count(self, counter: int, now: float) -> list[Frame]:
+        """Its own control period answering tick `counter` (mod 16): take over if the
+        primary's newest command is `TAKEOVER_BEHIND_TICKS` behind it."""
         if self._sample_age > IN_TIME_PERIODS * self._period_s:
             return []  # read late: the vehicle frames sent meanwhile are not read yet
-        if self._heard:
-            self._heard, self.silent_periods = False, 0
-            return []
         if not self._armed or self.nmt is not NmtState.OPERATIONAL:
-            self.silent_periods = 0
+            self.behind_ticks = 0
             return []
-        self.silent_periods += 1
-        if self.silent_periods < TAKEOVER_SILENT_PERIODS:
+        assert self._primary_counter is not None  # armed by a command
+        self.behind_ticks = (counter - self._primary_counter) % COUNTER_MODULO
+        if now - self._primary_at > COUNTER_MODULO // 2 * self._period_s:
+            self.behind_ticks = COUNTER_MODULO // 2  # silent long enough for the counter to wrap
+        if self.behind_ticks < TAKEOVER_BEHIND_TICKS:
             return []
         if self.master.faults:
             if not self._refused:
@@ -258,10 +270,10 @@ class StandbyMasterBoard(Board):
             return []
         self.took_over_at = now
         log.warning(
-            "%s: no TORQUE_CMD from %s for %d control periods: taking over",
+            "%s: the newest TORQUE_CMD of %s answers a tick %d periods back: taking over",
             self.node,
             PRIMARY,
-            self.silent_periods,
+            self.behind_ticks,
         )
         return [
             Frame(
@@ -306,6 +318,7 @@ class PrimaryMasterBoard(Board):
         self.yielded_at: float | None = None
         self._commanded_at: float | None = None  # its latest control period's command
         self.held_periods = 0  # periods held back after a silence (the module docstring)
+        self._held_left = 0  # periods of the hold still to come
 
     @property
     def yielded(self) -> bool:
@@ -374,18 +387,23 @@ class PrimaryMasterBoard(Board):
             now - self._commanded_at > YIELD_CHECK_PERIODS * self._period_s
         )
         self._commanded_at = now
-        if not silent:
+        if self._held_left:
+            self._held_left -= 1
+        elif silent:
+            # Back from a silence the standby takes over in: its first commands may be in
+            # flight, so this board sends none until it has had time to read them.
+            self._held_left = HOLD_PERIODS - 1
+            log.warning(
+                "%s: silent for more than %.1f control periods: holding %d periods to see "
+                "whether %s took over",
+                PRIMARY,
+                YIELD_CHECK_PERIODS,
+                HOLD_PERIODS,
+                STANDBY,
+            )
+        else:
             return out
-        # Back from a silence the standby takes over in: this period's frames are held,
-        # while what the standby sent meanwhile is read.
         self.held_periods += 1
-        log.warning(
-            "%s: silent for more than %.0f control periods: holding one period to see "
-            "whether %s took over",
-            PRIMARY,
-            YIELD_CHECK_PERIODS,
-            STANDBY,
-        )
         return [f for f in out if f.name not in MASTER_FRAMES]
 
     def on_task(self, task: str, now: float) -> list[Frame]:
