@@ -958,3 +958,39 @@ def test_a_second_board_with_the_key_is_proven_by_three_frames_not_one(plain: Co
     assert accepted[:-1] == [None] * (PROOF_FRAMES - 1)  # one or two: not yet
     assert accepted[-1] is not None and accepted[-1].duplicate_of == "WHEEL_L"
     assert accepted[-1].proven and receiver.duplicates[name] == 1
+
+
+def test_a_replay_refused_in_real_time_leaves_the_next_unsecured_frame_alone(
+    plain: Codec,
+) -> None:
+    """The latest TORQUE_CMD again, byte for byte, is a replay in real time (refused as
+    "auth"); the unsecured frame read after it (MASTER_ADAPT, no MAC) is decoded as ever:
+    what the session says of its last verify speaks of the secured frame only."""
+    from types import SimpleNamespace
+
+    from firmware.runtime.receive import Receiver
+    from firmware.runtime.routing import RxEntry, message_info
+    from firmware.runtime.stats import NodeStats
+
+    clock = FakeClock()
+    master = plain.with_session(SecOCSession(KEY, "MASTER", clock))
+    plant = plain.with_session(SecOCSession(KEY, "PLANT", clock))
+    entries = {}
+    for name in ("TORQUE_CMD", "MASTER_ADAPT"):
+        info = message_info(plant, name, "PLANT")
+        entry = RxEntry(VEHICLE, name, plant, info, (VEHICLE, name), own=False, tick=False)
+        entries[plant.message(name).frame_id] = entry
+    route = SimpleNamespace(rx=entries)
+    receiver = Receiver(NodeStats(), node="PLANT", realtime=True, wall_time=clock)
+    command = master.encode(
+        "TORQUE_CMD", {"TORQUE_L": 1.0, "TORQUE_R": 1.0, "MODE": 1, "TORQUE_CMD_COUNTER": 3}
+    )
+    command.timestamp = clock.t
+    first = receiver.accept(command, route, now=clock.t)
+    assert first is not None and first.fault is None and first.authenticated
+    again = receiver.accept(command, route, now=clock.t)
+    assert again is not None and again.fault == "auth"  # a replay
+    adapt = master.encode("MASTER_ADAPT", {"GHAT": 1.0, "TAUHAT": 2.0})
+    adapt.timestamp = clock.t
+    accepted = receiver.accept(adapt, route, now=clock.t)
+    assert accepted is not None and accepted.fault is None and not accepted.authenticated

@@ -210,13 +210,14 @@ class Receiver:
         assert decoded is not None  # the table holds the codec's own IDs only
         _, signals, fault = decoded
         session = entry.codec.session
-        if self._realtime and fault is None and session is not None and session.repeat:
+        layout = entry.codec.secured(name) if session is not None else None
+        # (session.repeat speaks of the last frame verified: only a secured one's decode
+        # verified this frame.)
+        if self._realtime and fault is None and layout is not None and session.repeat:
             # The latest frame again, byte for byte: in real time no sender repeats one (a
             # stuck counter gets a new FV, so a new MAC, within a counter wrap), so it is a
             # replay, refused below E2E as a forgery is: a flood of it must not push the
             # genuine OKs out of the E2E window.
-            layout = entry.codec.secured(name)
-            assert layout is not None
             session.replayed(layout)
             signals, fault = {}, REASON_AUTH
         authenticated, source = _verified(entry, fault)
