@@ -2,9 +2,9 @@
 
 A scripted plant feeds the wheel's encoder and the master's ADC at 200 Hz of wall time; a
 recorder listens to the vehicle bus. Then a node is silenced mid-run and the others must
-react within the times the firmware promises: a wheel driver without a valid TORQUE_CMD
-for 50 ms ramps to zero and sends an emergency frame; the master without a wheel's
-heartbeat for 300 ms goes to FAULT and commands zero torque. Times are the frames' own
+react as the firmware promises: a wheel driver without a valid TORQUE_CMD for 3 periods
+drives zero and sends an emergency frame; the master without a wheel's statuses goes to
+FAULT and commands zero torque. Times are the frames' own
 time stamps (the virtual bus stamps each frame when it is sent).
 """
 
@@ -341,10 +341,10 @@ def test_an_interleaved_second_torque_sender_makes_the_command_invalid():
 
 
 @pytest.mark.slow
-def test_a_master_stalled_past_the_heartbeat_timeout_stays_lost_and_goes_safe():
-    """Issue 12 §5: SIGSTOP-like 0.4 s stall of the master. The wheels declare it lost and
-    stay safe when it is back (latched: no silent recovery); the master skips the periods
-    it missed instead of running them late and goes safe (CONTROL_STALL)."""
+def test_a_master_stalled_past_the_stall_limit_goes_safe_and_the_wheels_follow_its_zero():
+    """A 0.4 s stall of the master: the wheels drive zero within their command timeout and
+    say so; the master, back, skips the periods it missed instead of running them late and
+    goes safe (CONTROL_STALL): from then on it commands zero, which the wheels follow."""
     with Rig() as rig:
         assert wait_for(lambda: rig.master.output is not None)
         assert wait_for(lambda: rig.master.output.state is MasterState.BALANCING)
@@ -356,27 +356,27 @@ def test_a_master_stalled_past_the_heartbeat_timeout_stays_lost_and_goes_safe():
         assert rig.master.stale_periods >= 10  # skipped, not sent in a burst
         back = rig.first("EMCY_MASTER", stalled)
         time.sleep(0.2)
-        for side, wheel in zip(("L", "R"), rig.wheels, strict=True):
-            assert "HEARTBEAT_LOST" in rig.codes(f"EMCY_WHEEL_{side}")
-            assert "NO_ERROR" not in rig.codes(f"EMCY_WHEEL_{side}")
-            assert wheel.safe and "MASTER_LOST" in wheel.active_faults()
-            assert rig.first(f"WHEEL_STATUS_{side}", back + 0.1, FAULT_MASTER_LOST=1)
+        for side in ("L", "R"):
+            assert "TORQUE_CMD_TIMEOUT" in rig.codes(f"EMCY_WHEEL_{side}")
         after = [s for t, n, s in list(rig.seen) if n == "TORQUE_CMD" and t > back]
-        assert all(s["TORQUE_L"] == 0 and s["TORQUE_R"] == 0 for s in after)
+        assert after and all(s["TORQUE_L"] == 0 and s["TORQUE_R"] == 0 for s in after)
 
 
 @pytest.mark.slow
 def test_a_second_master_heartbeat_is_a_duplicate_node_id():
-    """Issue 12 §4: another MASTER heartbeating beside the real one (here saying STOPPED,
-    the probe's): each wheel reports DUPLICATE_NODE_ID about the master and goes safe."""
+    """Another MASTER heartbeating beside the real one (here saying STOPPED), with
+    authentication off, where nothing tells an impostor from a second board: the master,
+    whose id it is, goes safe (DUPLICATE_NODE_ID, pre-operational) and commands zero. The
+    wheels consume no heartbeat: they follow the master's zero."""
     with Rig() as rig:
         assert wait_for(lambda: rig.master.output is not None)
         assert wait_for(lambda: rig.master.output.state is MasterState.BALANCING)
         start = time.time() - rig.wall_t0
         with Sender(rig, "HEARTBEAT_MASTER", {"NMT_STATE": 4}, period_s=0.1):
-            assert wait_for(lambda: all(w.duplicates for w in rig.wheels), timeout=3.0)
-        for side, wheel in zip(("L", "R"), rig.wheels, strict=True):
-            assert wheel.duplicates == {"MASTER"} and wheel.safe
-            emcy = next(s for t, n, s in list(rig.seen) if n == f"EMCY_WHEEL_{side}" and t >= start)
-            assert emcy["FAULT_NODE"] == can_db.NODE_IDS["MASTER"]
-            assert "DUPLICATE_NODE_ID" in rig.codes(f"EMCY_WHEEL_{side}")
+            assert wait_for(lambda: "MASTER" in rig.master.duplicates, timeout=3.0)
+        assert "DUPLICATE_NODE_ID" in rig.codes("EMCY_MASTER")
+        said = rig.first("EMCY_MASTER", start)
+        time.sleep(0.1)
+        after = [s for t, n, s in list(rig.seen) if n == "TORQUE_CMD" and t > said]
+        assert after and all(s["TORQUE_L"] == 0 and s["TORQUE_R"] == 0 for s in after)
+        assert not any(w.duplicates for w in rig.wheels)
