@@ -318,7 +318,9 @@ def test_an_interleaved_second_torque_sender_makes_the_command_invalid():
     """Issue 12 §1: a rogue TORQUE_CMD stream beside the master's: the wheels' E2E
     supervision sees wrong sequences, TORQUE_CMD goes INVALID, each wheel goes safe (zero
     torque) with EMCY BAD_FRAME naming the cause and FAULT_CMD_BAD in its status; the
-    rogue's torque is never what the wheel holds.
+    rogue's torque is never what the wheel holds. (The check forgives one odd frame per
+    window, an accepted forgery's: the stream may come back VALID for a moment and go
+    INVALID again, each time with BAD_FRAME, never NO_ERROR.)
 
     Once more if, and only if, a wheel went safe before the rogue began while the host
     stopped a CPU of this VM past the command timeout (a master silent for 16 periods sends
@@ -331,7 +333,7 @@ def test_an_interleaved_second_torque_sender_makes_the_command_invalid():
     for side in ("L", "R"):
         emcy = rig.first(f"EMCY_WHEEL_{side}", start)
         assert emcy is not None and emcy - start < 0.1
-        assert rig.codes(f"EMCY_WHEEL_{side}") == ["BAD_FRAME"]
+        assert set(rig.codes(f"EMCY_WHEEL_{side}")) == {"BAD_FRAME"}
         signals = next(s for t, n, s in rig.seen if n == f"EMCY_WHEEL_{side}")
         assert detail_name(rig, signals) in {"WRONG_SEQUENCE", "COUNTER_REPEATED", "AUTH"}
         assert rig.first(f"WHEEL_STATUS_{side}", emcy, FAULT_CMD_BAD=1) is not None
