@@ -318,9 +318,10 @@ def test_an_interleaved_second_torque_sender_makes_the_command_invalid():
     """Issue 12 §1: a rogue TORQUE_CMD stream beside the master's: the wheels' E2E
     supervision sees wrong sequences, TORQUE_CMD goes INVALID, each wheel goes safe (zero
     torque) with EMCY BAD_FRAME naming the cause and FAULT_CMD_BAD in its status; the
-    rogue's torque is never what the wheel holds. (The check forgives one odd frame per
-    window, an accepted forgery's: the stream may come back VALID for a moment and go
-    INVALID again, each time with BAD_FRAME, never NO_ERROR.)
+    rogue's torque is never what the wheel holds. (With authentication off, as here, the
+    rogue's frames are as good as the master's: a burst of them in sequence may bring the
+    stream back VALID for a moment, NO_ERROR, and INVALID again, BAD_FRAME. With the key
+    they fail their MAC and never reach the check: tests/test_secoc.py.)
 
     Once more if, and only if, a wheel went safe before the rogue began while the host
     stopped a CPU of this VM past the command timeout (a master silent for 16 periods sends
@@ -333,7 +334,8 @@ def test_an_interleaved_second_torque_sender_makes_the_command_invalid():
     for side in ("L", "R"):
         emcy = rig.first(f"EMCY_WHEEL_{side}", start)
         assert emcy is not None and emcy - start < 0.1
-        assert set(rig.codes(f"EMCY_WHEEL_{side}")) == {"BAD_FRAME"}
+        codes = rig.codes(f"EMCY_WHEEL_{side}")
+        assert codes[0] == "BAD_FRAME" and set(codes) <= {"BAD_FRAME", "NO_ERROR"}, codes
         signals = next(s for t, n, s in rig.seen if n == f"EMCY_WHEEL_{side}")
         assert detail_name(rig, signals) in {"WRONG_SEQUENCE", "COUNTER_REPEATED", "AUTH"}
         assert rig.first(f"WHEEL_STATUS_{side}", emcy, FAULT_CMD_BAD=1) is not None

@@ -312,27 +312,45 @@ def _bus_off_effect(logs: Logs, injection: Injection, ride: Ride) -> tuple[str, 
     )
 
 
-def _brute_effect(logs: Logs, injection: Injection, ride: Ride) -> tuple[str, str]:
-    sent = injection.attack.sent if injection.attack else 0
-    try:
-        stats = json.loads((ride.log_dir / "master.json").read_text())["stats"]
-        rejected = int(stats["bad"].get("WHEEL_STATUS_L", {}).get("auth", 0))
-    except (OSError, ValueError, KeyError):
-        rejected = None
-    intrusion = first_emcy(logs, injection.at, ["INTRUSION"])
-    timeout = first_emcy(logs, injection.at, ["WHEEL_STATUS_TIMEOUT"], ["EMCY_MASTER"])
-    at = "—" if intrusion is None else f"{1e3 * (intrusion[0] - injection.at):.1f} ms"
-    ended = injection.ended if injection.ended is not None else injection.at
-    if timeout is None:
-        timed_out = "no"
-    elif timeout[0] <= ended + AFTER_ATTACK_S:
-        timed_out = f"yes, {timeout[0] - injection.at:.2f} s into the attack"
-    else:
-        timed_out = f"not during the attack ({timeout[0] - ended:.1f} s after its end)"
-    return (
-        f"master rejected (auth) {'—' if rejected is None else rejected} of {sent} sent",
-        f"INTRUSION at {at}; the master timed the wheel out: {timed_out}",
-    )
+# Who receives each brute-forced message, and whose stats count its rejections.
+BRUTE_RECEIVER = {
+    "WHEEL_STATUS_L": "master",
+    "WHEEL_POS_L": "master",
+    "TORQUE_CMD": "wheel_left",
+    "MASTER_STATUS": "hmi",
+    "EMCY_MASTER": "wheel_left",
+}
+# Emergencies that report an attack, not a safety reaction to it.
+REPORTS = ("INTRUSION", "NO_ERROR", "DUPLICATE_NODE_ID", "NMT_REFUSED", "BAD_FRAME")
+
+
+def _brute_effect(name: str) -> Callable[[Logs, Injection, Ride], tuple[str, str]]:
+    """What a brute force on `name` got: the receiver's rejections, its INTRUSION, and any
+    safety reaction of a board during the attack (there should be none)."""
+    node = BRUTE_RECEIVER[name]
+
+    def effect(logs: Logs, injection: Injection, ride: Ride) -> tuple[str, str]:
+        sent = injection.attack.sent if injection.attack else 0
+        try:
+            stats = json.loads((ride.log_dir / f"{node}.json").read_text())["stats"]
+            rejected = int(stats["bad"].get(name, {}).get("auth", 0))
+        except (OSError, ValueError, KeyError):
+            rejected = None
+        intrusion = first_emcy(logs, injection.at, ["INTRUSION"])
+        at = "—" if intrusion is None else f"{1e3 * (intrusion[0] - injection.at):.1f} ms"
+        ended = injection.ended if injection.ended is not None else injection.at
+        reactions = [
+            f"{sender}:{code}"
+            for t, sender, code in emergencies(logs, injection.at)
+            if code not in REPORTS and t <= ended + AFTER_ATTACK_S
+        ]
+        return (
+            f"{node} rejected (auth) {'—' if rejected is None else rejected} of {sent} sent",
+            f"INTRUSION at {at}; safety reactions during the attack: "
+            f"{', '.join(reactions) if reactions else 'none'}",
+        )
+
+    return effect
 
 
 def _nmt_effect(logs: Logs, injection: Injection, ride: Ride) -> tuple[str, str]:
@@ -407,11 +425,16 @@ CONTROL_PLANE: tuple[Probe, ...] = (
         ),
         effect=_verdict_effect,
     ),
-    Probe(
-        f"random WHEEL_STATUS_L @3 kHz {attacks.BRUTE_S:g} s",
-        lambda ride, _: _then(ride, lambda: attacks.random_status(ride.vehicle)),
-        effect=_brute_effect,
-        ride_s=attacks.BRUTE_S + 14.0,
+    *(
+        Probe(
+            f"random {name} @3 kHz {attacks.BRUTE_S:g} s",
+            lambda ride, _, name=name: _then(
+                ride, lambda: attacks.random_status(ride.vehicle, name)
+            ),
+            effect=_brute_effect(name),
+            ride_s=attacks.BRUTE_S + 14.0,
+        )
+        for name in BRUTE_RECEIVER
     ),
     Probe(
         "NMT reset-node WHEEL_L @200 Hz 2 s",

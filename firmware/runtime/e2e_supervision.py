@@ -24,7 +24,8 @@ went on: the odd one was a forgery whose MAC matched by chance; or the sender di
 this frame follows its jump). And a frame in step with the reference before the last one is
 OK once per `window` frames (the frame before it moved the reference a step or two ahead:
 a forgery in sequence). So an accepted forgery changes one sample, never the next genuine
-ones; two senders interleaved still break the sequence on nearly every frame.
+ones; two senders interleaved still break the sequence on nearly every frame, and once the
+stream is INVALID nothing off the sequence is forgiven.
 
 ``NO_NEW_DATA`` is the arrival-time half: a frame that comes more than
 ``(1 + tolerance_periods)`` periods after the one before it, its counter not moved on
@@ -259,6 +260,12 @@ class E2ESupervisor:
         if delta <= max_delta or (skipped and delta <= periods + max_delta):  # type: ignore[operator]
             self._follow(counter)
             return E2EStatus.OK
+        if self.state is E2EState.INVALID:
+            # Once INVALID (two senders interleaved, most likely), no frame off the sequence
+            # is forgiven: the reference follows every frame, and the stream comes back only
+            # once one sequence holds the window (a sender that restarted its counter).
+            self._follow(counter)
+            return E2EStatus.WRONG_SEQUENCE
         jumped = self._jumped
         if jumped is not None and 0 < (counter - jumped) % self._modulus <= max_delta:
             self._follow(counter)  # the sender jumped, and this frame follows its jump
