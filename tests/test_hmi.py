@@ -482,3 +482,16 @@ def test_plain_mode_never_drops_a_short_fault() -> None:
         "WHEEL_L:CMD_TIMEOUT",
         "none",
     ]
+
+
+def test_forged_statuses_at_an_intrusions_rate_are_said_on_the_bus_once(
+    board: HmiBoard, vehicle: Codec
+) -> None:
+    out = []
+    for k in range(30):  # 1 kHz of MASTER_STATUS failing their MAC
+        out += board.on_frame(rx(vehicle, "MASTER_STATUS", STATE=2, fault="auth"), 0.001 * k)
+    assert [(f.name, f.signals["ERROR_CODE"], f.signals["FAULT_NODE"]) for f in out] == [
+        ("EMCY_HMI", "INTRUSION", 1)
+    ]
+    done = board.on_task("HMI_STATUS", 0.6)  # the attack over
+    assert [f.signals.get("ERROR_CODE") for f in done if f.name == "EMCY_HMI"] == ["NO_ERROR"]

@@ -8,7 +8,9 @@ show honestly what it knows, and "no data" (None) where it knows nothing.
 What it shows of the boards' state comes from authenticated frames only: MASTER_STATUS,
 WHEEL_STATUS_* and the EMCY frames carry a MAC (`can_db.secoc`); a heartbeat carries none.
 A frame that fails its MAC is never shown: the screen says ``<NODE>:NOT_VERIFIED`` instead,
-for `NOT_VERIFIED_S` after the last one, and counts it (`HmiView.unverified`).
+for `NOT_VERIFIED_S` after the last one, and counts it (`HmiView.unverified`); failures at
+an intrusion's rate (`firmware.boards.attack_report`) are said on the bus too, EMCY_HMI
+INTRUSION naming the node they claim, once per attack, NO_ERROR once it is over.
 
 It shows the **active** faults, what is wrong now (docs/faults.md), as ``"<NODE>:<WHAT>"``
 strings, in node order then DBC order:
@@ -68,6 +70,7 @@ from dataclasses import dataclass, field
 import can_db
 from can_db.codec import Codec
 from can_db.spec import REASON_AUTH
+from firmware.boards.attack_report import AttackReport
 from firmware.boards.base import IO, VEHICLE, Board, Frame, NmtState, Received
 from firmware.boards.nmt_control import NMT_ALL_NODES, NMT_COMMAND
 from firmware.boards.redundancy import PRIMARY, STANDBY, takeover_code
@@ -260,6 +263,7 @@ class HmiBoard(Board):
         self._verified: set[str] = set()  # nodes an authenticated frame came from
         self._unverified: dict[str, int] = {}  # node → frames claiming it that failed MAC
         self._unverified_at: dict[str, float] = {}  # node → the latest of them
+        self._attack = AttackReport()  # MAC failures at an intrusion's rate: said once
         self._nmt: dict[str, str] = {}
         self._last_emcy: dict[str, str] = {}
         self._emcy_counts: dict[str, int] = {}
@@ -340,7 +344,7 @@ class HmiBoard(Board):
             self._bad_frames += 1
             log.debug("HMI: ignoring bad %s (%s)", rx.frame.name, rx.fault)
             if rx.fault == REASON_AUTH:
-                self._not_verified(rx.frame.name, now)
+                return self._not_verified(rx.frame.name, now)
             return []
         frame = rx.frame
         name, signals = frame.name, frame.signals
@@ -377,16 +381,33 @@ class HmiBoard(Board):
                 self._took_over = True
         return []
 
-    def _not_verified(self, name: str, now: float) -> None:
-        """A frame claiming a node's status or emergency failed its MAC: say so, show none
-        of it."""
+    def _not_verified(self, name: str, now: float) -> list[Frame]:
+        """A frame claiming a node's status or emergency failed its MAC: show none of it,
+        say so on the screen, and on the bus once they come at an intrusion's rate."""
         node = self._status_by_frame.get(name) or self._emcy_by_frame.get(name)
         if node is None:
-            return
+            return []
         if node not in self._unverified_at or now - self._unverified_at[node] > NOT_VERIFIED_S:
             log.warning("HMI: %s failed its MAC: not shown (a sender without the key?)", name)
         self._unverified[node] = self._unverified.get(node, 0) + 1
         self._unverified_at[node] = now
+        if not self._attack.failed(name, now):
+            return []
+        return [self._emergency("INTRUSION", about=node)]
+
+    def _emergency(self, code: str, about: str | None = None) -> Frame:
+        """EMCY_HMI: the HMI reports an attack on what it shows (never a fault of its own:
+        register 0)."""
+        return Frame(
+            VEHICLE,
+            can_db.emcy_name(self.node),
+            {
+                "ERROR_CODE": code,
+                "ERROR_REGISTER": 0,
+                "FAULT_NODE": 0 if about is None else can_db.NODE_IDS[about],
+                "FAULT_DETAIL": "AUTH" if code == "INTRUSION" else "NONE",
+            },
+        )
 
     def _heard(self, feed: _StatusFeed, signals: Mapping[str, float]) -> None:
         feed.heard(signals, self._state_signals, self._ticks or 0)
@@ -444,7 +465,8 @@ class HmiBoard(Board):
         # CANopen: process data only in OPERATIONAL (not before start, not after stop).
         if task != STATUS or self.nmt is not NmtState.OPERATIONAL:
             return []
-        return [self.status_frame()]
+        over = [self._emergency("NO_ERROR")] if self._attack.over(now) else []
+        return [self.status_frame(), *over]
 
     # -- what it shows ------------------------------------------------------------------
 
