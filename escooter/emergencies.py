@@ -64,7 +64,7 @@ class JudgedEmergencies:
 
 
 @contextlib.contextmanager
-def _quiet_secoc() -> Iterator[None]:
+def quiet_secoc() -> Iterator[None]:
     """The session's own line per refused frame reads as a board's complaint ("keys
     differ?"); the caller reports the suspicious frames once, with what they claimed."""
     secoc_log = logging.getLogger("can_db.secoc")
@@ -87,7 +87,7 @@ def judge_emergencies(
     session = SecOCSession(key, VERIFIER, clock=lambda: now[0])
     codec = Codec(can_db.load_vehicle()).with_session(session)
     judged = JudgedEmergencies(authenticated=key is not None)
-    with _quiet_secoc():
+    with quiet_secoc():
         for msg in frames:
             now[0] = msg.timestamp  # the frame's bus time is when a receiver would judge it
             message = codec.db.get_message_by_frame_id(msg.arbitration_id)

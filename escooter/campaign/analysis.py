@@ -34,7 +34,6 @@ reader keeps no error class but the bus error.
 from __future__ import annotations
 
 import bisect
-import contextlib
 import logging
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
@@ -46,6 +45,7 @@ import can_db
 from can_db.codec import Codec
 from can_db.frames import FrameError
 from can_db.secoc import SecOCSession
+from escooter.emergencies import quiet_secoc
 from escooter.recorder import read_log
 
 log = logging.getLogger(__name__)
@@ -103,7 +103,7 @@ class Logs:
         vehicle: list[Record] = []
         forged: set[int] = set()
         sources: dict[int, str] = {}
-        with _quiet_secoc():
+        with quiet_secoc():
             for msg in can.CanutilsLogReader(log_dir / "vehicle.log"):
                 try:
                     decoded = codec.decode(msg)
@@ -162,18 +162,6 @@ def _verify(codec: Codec, key: bytes | None, name: str, msg: can.Message) -> boo
     if checked is None or checked[2] is not None:
         return False
     return getattr(session, "source", None) or True
-
-
-@contextlib.contextmanager
-def _quiet_secoc() -> Iterator[None]:
-    """Each fresh session logs its first failure: a forged frame is what this looks for."""
-    logger = logging.getLogger("can_db.secoc")
-    level = logger.level
-    logger.setLevel(logging.ERROR)
-    try:
-        yield
-    finally:
-        logger.setLevel(level)
 
 
 def read_error_frames(path: Path) -> Iterator[tuple[float, int]]:
