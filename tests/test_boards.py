@@ -199,6 +199,31 @@ def test_the_master_consumes_no_heartbeat_a_forged_one_changes_nothing():
     assert m.faults == set() and feed_tick(m, 1)[0].signals["MODE"] == 1
 
 
+def test_the_master_refuses_nmt_while_balancing_and_resets_at_rest():
+    m = master()
+    m.start(0.0)
+    feed_tick(m, 0)
+    feed_tick(m, 1)
+    assert m.balancing
+    reset = rx(VEHICLE, "NMT_NODE_CONTROL", COMMAND=0x81, NODE_ID=0)
+    out = m.on_frame(reset, 0.01)
+    assert [(f.name, f.signals["ERROR_CODE"]) for f in out] == [("EMCY_MASTER", "NMT_REFUSED")]
+    assert m.on_frame(reset, 0.02) == []  # once per flood
+    assert feed_tick(m, 2)[0].signals["MODE"] == 1  # balancing on, nothing changed
+    m.on_bus_lost(IO, 0.03)  # a latched FAULT: the scooter is at rest
+    assert not m.balancing
+    out = m.on_frame(reset, 0.6)
+    assert [f.name for f in out] == ["HEARTBEAT_MASTER", "EMCY_MASTER"]
+    assert out[0].signals["NMT_STATE"] == 0 and out[1].signals["ERROR_CODE"] == "NO_ERROR"
+    assert m.faults == set() and m.output is None  # calibrating again from its next sample
+    stop = rx(VEHICLE, "NMT_NODE_CONTROL", COMMAND=0x02, NODE_ID=1)
+    feed_tick(m, 3)
+    m.on_bus_lost(IO, 0.7)
+    out = m.on_frame(stop, 0.71)
+    assert [f.name for f in out] == ["TORQUE_CMD", "MASTER_STATUS", "MASTER_STATUS"]
+    assert out[0].signals["MODE"] == 0 and feed_tick(m, 4) == []  # no process data
+
+
 def test_master_switches_the_motors_off_beyond_45_degrees():
     m = master()
     feed_tick(m, 0)

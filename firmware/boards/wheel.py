@@ -128,8 +128,8 @@ class WheelBoard(Board):
         self._drive: Frame | None = None  # MOTOR_DRIVE of self._tick, once sent
         self._command = 0.0  # latest valid command [N·m]
         self._timed_out = False
-        # The command watchdog: armed by a valid BALANCE command while the master is
-        # OPERATIONAL (see the module docstring); a lapse while disarmed is no fault.
+        # The command watchdog: armed by a valid BALANCE command, disarmed by a valid MODE
+        # OFF (the module docstring); a lapse while disarmed is no fault.
         self._armed = False
         self._mode = MODE_OFF  # MODE of the last valid command
         self._last_sample_at: float | None = None  # time of the last encoder sample
