@@ -86,6 +86,12 @@ AHEAD_WRAPS = 2
 # stream (SKEW_MS + AHEAD_WRAPS wraps, 56 ms a forgery): only many forgeries within it
 # stacked on one another, at odds of 2^-16 a candidate, could push the highest further.
 REPLAY_WINDOW_MS = 1024
+# A stream whose highest FV accepted is at most this far behind the clock: a frame's FV lies
+# between them (a sender slower than real time, lock-step on a slow machine, advances its FV
+# by more than SKEW_MS a frame, and a frame encoded then held before it went out is older
+# than its stamp), so those FVs are candidates too. A live stream's gap is one period (no
+# candidate beyond the SKEW_MS span); a stream silent for longer gets none.
+STREAM_GAP_MS = 256
 # A frame's bus time stamp at most this far behind the receiver's clock anchors its FV
 # window (a receiver reading a backlog late still finds the FV at once); one further back,
 # or ahead, is on another clock (an adapter's own, the in-process bus's counter): the
@@ -198,10 +204,11 @@ class RxFreshness:
 
     def candidates(self, counter: int, now_ms: int) -> list[int]:
         """FVs with low bits `counter` the frame may carry and that were not accepted yet,
-        the likeliest first (module doc): within `SKEW_MS` of the clock, and within
+        the likeliest first (module doc): within `SKEW_MS` of the clock, within
         `AHEAD_WRAPS` wraps of the highest FV accepted, on both sides (a stream that runs
         ahead of the clock, lock-step faster than real time, follows its highest FV: one a
-        forgery pushed ahead must not lose it)."""
+        forgery pushed ahead must not lose it), and between the highest FV and the clock
+        while that gap is within `STREAM_GAP_MS` (a sender slower than real time)."""
         m = self.modulus
         spans = [(now_ms - SKEW_MS, now_ms + SKEW_MS)]
         expected = now_ms
@@ -210,6 +217,8 @@ class RxFreshness:
             reach = AHEAD_WRAPS * m
             spans.append((highest - reach + 1, highest + reach))
             expected = max(expected, highest + 1)
+            if 0 < now_ms - highest <= STREAM_GAP_MS:
+                spans.append((highest + 1, now_ms))
         floor = highest - self.window + 1 if highest is not None else None
         found = set()
         for low, high in spans:
