@@ -208,11 +208,15 @@ class RxFreshness:
         `AHEAD_WRAPS` wraps of the highest FV accepted, on both sides (a stream that runs
         ahead of the clock, lock-step faster than real time, follows its highest FV: one a
         forgery pushed ahead must not lose it), and between the highest FV and the clock
-        while that gap is within `STREAM_GAP_MS` (a sender slower than real time)."""
+        while that gap is within `STREAM_GAP_MS` (a sender slower than real time); with
+        nothing accepted yet, back to `STREAM_GAP_MS` behind the clock."""
         m = self.modulus
-        spans = [(now_ms - SKEW_MS, now_ms + SKEW_MS)]
-        expected = now_ms
         highest = self.highest
+        # Nothing accepted yet (a receiver booted, a sender's first frame, encoded then held
+        # while its node started): its FV may be up to `STREAM_GAP_MS` behind the clock.
+        back = SKEW_MS if highest is not None else STREAM_GAP_MS
+        spans = [(now_ms - back, now_ms + SKEW_MS)]
+        expected = now_ms
         if highest is not None:
             reach = AHEAD_WRAPS * m
             spans.append((highest - reach + 1, highest + reach))

@@ -999,12 +999,12 @@ def test_a_replay_refused_in_real_time_leaves_the_next_unsecured_frame_alone(
 def test_a_sender_slower_than_real_time_holding_its_frames_is_followed(plain: Codec) -> None:
     """Lock-step on a slow machine (an emulated guest): a tick every 75 ms of wall time, and
     each frame encoded, then held 30 ms before it goes out (its stamp that much past its
-    FV). Once the receiver follows the stream, every frame verifies, none twice."""
+    FV). Every frame verifies, the first too, none twice."""
     clock = FakeClock()
     master, wheel = pair(plain, clock)
     for tick in range(40):
         msg = command(master, tick % 16)
-        clock.t += 0.030 if tick else 0.001  # encoded, then held before it went out
+        clock.t += 0.030  # encoded, then held before it went out (the first too)
         msg.timestamp = clock.t
         assert wheel.decode_checked(msg)[2] is None, tick
         assert wheel.decode_checked(msg)[2] is None  # the same frame again: a repeat

@@ -144,12 +144,21 @@ def test_candump_decodes_with_one_frame_per_tick(vm_run: Path) -> None:
     assert senders["TORQUE_CMD"] == {"MASTER"}
     assert senders["WHEEL_STATUS_L"] == {"WHEEL_L"}
     assert senders["WHEEL_STATUS_R"] == {"WHEEL_R"}
-    distinct = Counter(db.get_message_by_frame_id(fid).name for fid, _ in _distinct(frames))
+
+    # One frame per tick; a wheel stopped in order adds its last status, twice, saying so.
+    def per_tick(of: list[tuple[int, bytes]]) -> Counter[str]:
+        return Counter(
+            db.get_message_by_frame_id(fid).name
+            for fid, data in of
+            if str(db.decode_message(fid, data).get("DRIVE_MODE", "")) != "STOPPED"
+        )
+
+    distinct = per_tick(_distinct(frames))
     for name in ("TORQUE_CMD", "WHEEL_STATUS_L", "WHEEL_STATUS_R"):
         assert abs(distinct[name] - TICKS) <= 1, (name, distinct[name], TICKS)
     # lock-step resends (a tick not answered within RESEND_TIMEOUT_S is sent again) only
     # add echoes of frames already sent; without resends the raw counts are the distinct ones
-    raw = Counter(db.get_message_by_frame_id(fid).name for fid, _ in frames)
+    raw = per_tick(frames)
     resends = json.loads((vm_run / "run.json").read_text())["resends"]
     for name in ("TORQUE_CMD", "WHEEL_STATUS_L", "WHEEL_STATUS_R"):
         assert raw[name] >= distinct[name]
