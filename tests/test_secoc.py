@@ -26,7 +26,7 @@ import pytest
 
 import can_db
 from can_db.codec import Codec
-from can_db.secoc import SKEW_MS, SecOCSession
+from can_db.secoc import STREAM_GAP_MS, SecOCSession
 from escooter.bench import make_boards, run_lockstep
 from escooter.host_steal import stalls_past_watchdog
 from escooter.keys import KeyFileError, Security, default_key_file, ensure_key, read_key
@@ -155,10 +155,10 @@ def test_forged_replayed_and_stale_frames_are_rejected(plain: Codec) -> None:
         assert wheel.decode_checked(frame)[2] == "auth", frame
     # The latest one again is a repeat of what was applied (the E2E check says "repeated").
     assert wheel.decode_checked(sent[-1])[2] is None
-    # A frame older than SKEW_MS, to a receiver that has seen nothing yet (an old run's
+    # A frame older than STREAM_GAP_MS, to a receiver that has seen nothing yet (an old run's
     # log played into a new run): stale.
     fresh = plain.with_session(SecOCSession(KEY, "WHEEL_R", clock))
-    clock.t += 2 * SKEW_MS / 1000
+    clock.t += 2 * STREAM_GAP_MS / 1000
     assert fresh.decode_checked(sent[5])[2] == "auth"
     # And the stream goes on.
     assert wheel.decode_checked(command(master, 21 % 16))[2] is None
