@@ -124,6 +124,7 @@ class SecuredLayout:
     # The DataID slots a receiver tries, the DBC sender's first, then its substitutes'
     # (`can_db.SUBSTITUTES`), each as (node, DataID).
     slots: tuple[tuple[str, int], ...] = ()
+    periodic: bool = False  # a cycle time in the DBC: a stream, not sporadic frames
 
     def slot_of(self, node: str) -> tuple[str, int]:
         """The slot `node` sends in: its own where it may substitute for the sender, else
@@ -187,9 +188,13 @@ class RxFreshness:
     """Receiver side of one message in one slot: the anti-replay window (the highest FV
     accepted, a bitmap of those accepted below it) and the candidates of a frame."""
 
-    def __init__(self, bits: int, window: int = REPLAY_WINDOW_MS) -> None:
+    def __init__(
+        self, bits: int, window: int = REPLAY_WINDOW_MS, first_reach_ms: int = SKEW_MS
+    ) -> None:
         self.modulus = 1 << bits
         self.window = window
+        # How far behind the clock a first frame may be, with nothing accepted yet.
+        self.first_reach_ms = first_reach_ms
         self.highest: int | None = None
         self._seen = 0  # bit i: FV highest − i was accepted (i < window)
         self.latest: bytes | None = None  # the frame accepted last (a re-sent one is that)
@@ -209,12 +214,10 @@ class RxFreshness:
         ahead of the clock, lock-step faster than real time, follows its highest FV: one a
         forgery pushed ahead must not lose it), and between the highest FV and the clock
         while that gap is within `STREAM_GAP_MS` (a sender slower than real time); with
-        nothing accepted yet, back to `STREAM_GAP_MS` behind the clock."""
+        nothing accepted yet, back to `first_reach_ms` behind the clock."""
         m = self.modulus
         highest = self.highest
-        # Nothing accepted yet (a receiver booted, a sender's first frame, encoded then held
-        # while its node started): its FV may be up to `STREAM_GAP_MS` behind the clock.
-        back = SKEW_MS if highest is not None else STREAM_GAP_MS
+        back = SKEW_MS if highest is not None else self.first_reach_ms
         spans = [(now_ms - back, now_ms + SKEW_MS)]
         expected = now_ms
         if highest is not None:
@@ -325,7 +328,13 @@ class SecOCSession:
         key = (layout.frame_id, slot)
         rx = self._rx.get(key)
         if rx is None:
-            rx = self._rx[key] = RxFreshness(layout.counter_bits)
+            # A stream's first frame, in its sender's own slot, may have been held while its
+            # node started (`STREAM_GAP_MS`); a sporadic message's, or a substitute's slot,
+            # which waits idle for a takeover, gets no such reach: it would only add
+            # candidates for every forged frame until then.
+            stream = layout.periodic and slot == layout.sender
+            reach = STREAM_GAP_MS if stream else SKEW_MS
+            rx = self._rx[key] = RxFreshness(layout.counter_bits, first_reach_ms=reach)
         return rx
 
     def verify(

@@ -86,6 +86,7 @@ def secured_layout(message: Message, mac: Signal, counter: Signal | None) -> Sec
         counter=counter.name,
         counter_bits=counter.length,
         slots=tuple((slot, slot_data_id(message.frame_id, slot, sender)) for slot in slots),
+        periodic=bool(message.cycle_time),
     )
 
 
