@@ -146,11 +146,19 @@ def test_candump_decodes_with_one_frame_per_tick(vm_run: Path) -> None:
     assert senders["WHEEL_STATUS_R"] == {"WHEEL_R"}
 
     # One frame per tick; a wheel stopped in order adds its last status, twice, saying so.
+    def stopped(fid: int, data: bytes) -> bool:
+        """A status saying DRIVE_MODE STOPPED (read from the bytes: `data` may be the
+        authentic part only, without its MAC)."""
+        message = db.get_message_by_frame_id(fid)
+        if "DRIVE_MODE" not in [s.name for s in message.signals]:
+            return False
+        signal = message.get_signal_by_name("DRIVE_MODE")
+        raw = int.from_bytes(data, "little") >> signal.start & ((1 << signal.length) - 1)
+        return signal.choices is not None and str(signal.choices.get(raw)) == "STOPPED"
+
     def per_tick(of: list[tuple[int, bytes]]) -> Counter[str]:
         return Counter(
-            db.get_message_by_frame_id(fid).name
-            for fid, data in of
-            if str(db.decode_message(fid, data).get("DRIVE_MODE", "")) != "STOPPED"
+            db.get_message_by_frame_id(fid).name for fid, data in of if not stopped(fid, data)
         )
 
     distinct = per_tick(_distinct(frames))
