@@ -42,7 +42,7 @@ from can_db import NODE_IDS, counter_modulo, emcy_name, heartbeat_name
 from can_db.spec import REASON_AUTH
 from firmware.boards.attack_report import AttackReport
 from firmware.boards.base import VEHICLE, Board, Frame, NmtState, Received
-from firmware.boards.nmt_control import NMT_COMMAND, REFUSAL, NmtGate
+from firmware.boards.nmt_control import NMT_COMMAND, NmtGate
 from firmware.boards.sample_watch import IMU_WATCHED, STATUS_TIMEOUT_PERIODS, SampleWatch
 from firmware.master import MasterConfig, MasterController, MasterOutput, MasterState
 from firmware.samples import STANDSTILL, ImuSample, WheelStatus
@@ -187,7 +187,7 @@ class MasterBoard(Board):
     def _on_nmt(self, rx: Received, now: float) -> list[Frame]:
         command, refused = self._nmt.admit(rx, self.balancing, now)
         if refused:
-            return [Frame(VEHICLE, emcy_name(self.node), dict(REFUSAL))]
+            return [self._nmt.refusal()]
         if command is None:
             return []
         if command in NmtGate.RESETS:

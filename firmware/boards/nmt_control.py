@@ -16,10 +16,10 @@ from __future__ import annotations
 import logging
 from collections.abc import Mapping
 
-from can_db import NODE_IDS, load_vehicle
+from can_db import NODE_IDS, emcy_name, load_vehicle
 from can_db.log_repeats import RepeatedLine
 from firmware.boards.attack_report import AttackReport
-from firmware.boards.base import NmtState, Received
+from firmware.boards.base import VEHICLE, Frame, NmtState, Received
 
 log = logging.getLogger(__name__)
 
@@ -98,6 +98,10 @@ class NmtGate:
             return None, self.refuse(command, now)
         self.accept(command)
         return command, False
+
+    def refusal(self) -> Frame:
+        """The emergency this board sends of a refusal (`REFUSAL`)."""
+        return Frame(VEHICLE, emcy_name(self.node), dict(REFUSAL))
 
     def refuse(self, command: str, now: float) -> bool:
         """Refuse `command` (the scooter balances). True: say it on the bus (the first of

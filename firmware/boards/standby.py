@@ -215,7 +215,7 @@ class StandbyMasterBoard(Board):
     def _on_nmt(self, rx: Received, now: float) -> list[Frame]:
         command, refused = self._nmt.admit(rx, self.balancing, now)
         if refused:
-            return [Frame(VEHICLE, STANDBY_EMCY, dict(REFUSAL))]
+            return [self._nmt.refusal()]
         if command is None:
             return []
         if command in NmtGate.RESETS:

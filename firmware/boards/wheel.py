@@ -73,7 +73,7 @@ from can_db.frames import tick_low
 from can_db.spec import REASON_AUTH
 from firmware.boards.attack_report import AttackReport
 from firmware.boards.base import IO, VEHICLE, Board, Frame, NmtState, Received
-from firmware.boards.nmt_control import NMT_COMMAND, REFUSAL, NmtGate
+from firmware.boards.nmt_control import NMT_COMMAND, NmtGate
 from firmware.boards.redundancy import PRIMARY
 from firmware.wheel_driver import Fault, WheelDriver, WheelDriverConfig
 
@@ -415,7 +415,7 @@ class WheelBoard(Board):
         says."""
         command, refused = self._nmt.admit(rx, self.balancing, now)
         if refused:
-            return [Frame(VEHICLE, emcy_name(self.node), dict(REFUSAL))]
+            return [self._nmt.refusal()]
         if command is None:
             return []
         if command in NmtGate.RESETS:
