@@ -12,6 +12,7 @@ from __future__ import annotations
 import importlib
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -269,7 +270,22 @@ def children_of(pid: int) -> dict[str, int]:
 
 def realtime_ride(log_dir: Path, duration_s: float, stall_s: float | None = None) -> list[LogFrame]:
     """`escooter run --mode realtime` of `ride`; with `stall_s`, the master is stopped
-    (SIGSTOP) for that long once it balances, as a master that hangs for a moment."""
+    (SIGSTOP) for that long once it balances, as a master that hangs for a moment. Once
+    more if, and only if, the first ride failed while the host stopped a CPU past the
+    wheels' command timeout (`escooter run` names such a stall); the second counts."""
+    returncode, err = _ride_once(log_dir, duration_s, stall_s)
+    if returncode != 0 and "the host stopped this machine's CPU" in err:
+        shutil.rmtree(log_dir)
+        log_dir.mkdir()
+        returncode, err = _ride_once(log_dir, duration_s, stall_s)
+    # A stall the boards report is a safety stop (escooter.exit_codes, issue 12 §7).
+    safety_stop = getattr(importlib.import_module("escooter.exit_codes"), "EXIT_SAFETY_STOP", 0)
+    allowed = {0} if stall_s is None else {0, safety_stop}
+    assert returncode in allowed, err
+    return read_vehicle_log(log_dir / "vehicle.log")
+
+
+def _ride_once(log_dir: Path, duration_s: float, stall_s: float | None) -> tuple[int, str]:
     vehicle_port, io_port = free_ports(2)
     run = subprocess.Popen(
         [sys.executable, "-m", "escooter", "run", "--mode", "realtime", "--scenario", "ride",
@@ -295,11 +311,7 @@ def realtime_ride(log_dir: Path, duration_s: float, stall_s: float | None = None
         if run.poll() is None:
             run.kill()
             run.wait()
-    # A stall the boards report is a safety stop (escooter.exit_codes, issue 12 §7).
-    safety_stop = getattr(importlib.import_module("escooter.exit_codes"), "EXIT_SAFETY_STOP", 0)
-    allowed = {0} if stall_s is None else {0, safety_stop}
-    assert run.returncode in allowed, err.decode()
-    return read_vehicle_log(log_dir / "vehicle.log")
+    return run.returncode, err.decode()
 
 
 def _read(path: Path) -> str:
